@@ -1,0 +1,79 @@
+"""Checks shared by the public entry points, so every message reads the same."""
+
+from __future__ import annotations
+
+import math
+from numbers import Real
+
+import numpy as np
+
+__all__ = [
+    "check_embeddings",
+    "check_nonnegative",
+    "check_positive_int",
+    "check_probability_array",
+    "check_sample_ids",
+]
+
+
+def check_nonnegative(value, name: str) -> float:
+    """Return ``value`` as a float, or raise if it is not a finite number >= 0."""
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return value
+
+
+def check_positive_int(value, name: str, minimum: int = 1) -> int:
+    """Return ``value`` as an int, or raise if it is not an integer >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_probability_array(p: np.ndarray, name: str = "p", ids=None) -> None:
+    """Raise if any entry of ``p`` is outside [0, 1] or NaN, naming the first offender."""
+    bad = ~((p >= 0) & (p <= 1))  # NaN compares False both ways, so it counts as bad
+    if np.any(bad):
+        where = int(np.flatnonzero(bad.ravel())[0])
+        value = p.ravel()[where]
+        label = f"sample {ids[where]!r}" if ids is not None else f"index {where}"
+        raise ValueError(f"{name} must be in [0, 1], got {value!r} for {label}")
+
+
+def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarray:
+    """Return ``embeddings`` as a 2-D float array with finite values, or raise."""
+    array = np.asarray(embeddings)
+    if array.ndim != 2:
+        raise ValueError(f"Expected 2D {name} of shape (n_samples, n_features), got {array.ndim}D with shape {array.shape}")
+    if array.shape[0] == 0:
+        raise ValueError(f"Expected at least one sample in {name}, got shape {array.shape}")
+    if array.shape[1] == 0:
+        raise ValueError(f"Expected at least one feature in {name}, got shape {array.shape}")
+    if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
+        raise TypeError(f"Expected real-valued {name}, got dtype {array.dtype}")
+    array = array.astype(np.float32 if array.dtype == np.float16 else np.result_type(array.dtype, np.float32), copy=False)
+    finite = np.isfinite(array).all(axis=1)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        label = f"sample {ids[row]!r}" if ids is not None else f"row {row}"
+        raise ValueError(
+            f"{name} must be finite; {int((~finite).sum())} row(s) hold NaN or inf, the first is {label}"
+        )
+    return array
+
+
+def check_sample_ids(sample_ids, n: int) -> list[str]:
+    """Return the ids as a list of str, or raise on a wrong count or a duplicate."""
+    ids = [str(s) for s in sample_ids]
+    if len(ids) != n:
+        raise ValueError(f"Expected {n} sample ids (one per embedding row), got {len(ids)}")
+    if len(set(ids)) != len(ids):
+        seen: set[str] = set()
+        duplicate = next(s for s in ids if s in seen or seen.add(s))
+        raise ValueError(f"sample ids must be unique, {duplicate!r} appears more than once")
+    return ids

@@ -1,0 +1,359 @@
+"""Command line: thin parsing around the pipeline functions, plus printed summaries."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+__all__ = ["main"]
+
+_FIT_KEYS = (
+    "projection", "pca_components", "perplexity", "tsne_backend", "cluster", "eps", "eps_method",
+    "eps_quantile", "min_samples", "min_cluster_size", "noise_policy", "seed", "n_jobs",
+)
+_EMBED_KEYS = (
+    "model", "device", "batch_size", "workers", "resize", "image_size", "draft", "weights",
+    "store_dtype", "shard_size", "max_pixels",
+)
+
+
+def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
+    from .clustering import CLUSTER_METHODS, EPS_METHODS
+    from .likelihood import NOISE_POLICIES
+    from .projection import PROJECTIONS, TSNE_BACKENDS
+
+    g = parser.add_argument_group("projection and clustering")
+    g.add_argument("--projection", choices=PROJECTIONS, default="tsne3d",
+                   help="tsne3d: PCA then 3-D t-SNE with PCA init (the paper); tsne2d; pca: 3 principal components; none: raw embeddings (default: %(default)s)")
+    g.add_argument("--pca-components", type=int, default=50, help="PCA components before t-SNE, capped by n and dims (default: %(default)s)")
+    g.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity, capped at (n-1)/3 (default: %(default)s)")
+    g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne", help="t-SNE implementation (default: %(default)s)")
+    g.add_argument("--cluster", choices=CLUSTER_METHODS, default="dbscan", help="clustering method (default: %(default)s)")
+    g.add_argument("--eps", type=float, default=None,
+                   help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")
+    g.add_argument("--eps-method", choices=EPS_METHODS, default="quantile",
+                   help="how to choose eps when --eps is omitted: a quantile of the k-distances, or their knee (default: %(default)s)")
+    g.add_argument("--eps-quantile", type=float, default=0.5, help="k-distance quantile for --eps-method quantile (default: %(default)s)")
+    g.add_argument("--min-samples", type=int, default=5, help="DBSCAN/HDBSCAN min_samples, the point itself included (default: %(default)s)")
+    g.add_argument("--min-cluster-size", type=int, default=None, help="HDBSCAN min_cluster_size (default: max(2, min-samples))")
+    g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
+                   help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
+                        "nearest: noise joins its nearest cluster (default: %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="seed for every random step (default: %(default)s)")
+    g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
+
+
+def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
+    from .embedding import RESIZE_MODES, available_embeddings
+    from .sources import available_sources
+    from .store import _DTYPES
+
+    g = parser.add_argument_group("input and embedding")
+    g.add_argument("--dataset", choices=available_sources(), default=None,
+                   help="how to read SOURCE (default: folder for a directory, manifest for a .csv/.jsonl file)")
+    g.add_argument("--allow-outside-root", action="store_true", default=False,
+                   help="let manifest paths point outside the manifest's folder")
+    g.add_argument("--model", choices=available_embeddings(), default="efficientnet-lite0", help="embedding backend (default: %(default)s)")
+    g.add_argument("--weights", default=None, help="checkpoint to load instead of the backend's bundled weights")
+    g.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ... (default: %(default)s)")
+    g.add_argument("--batch-size", type=int, default=32, help="images per inference batch (default: %(default)s)")
+    g.add_argument("--workers", type=int, default=None, help="DataLoader decode workers (default: 0 for small inputs, else up to 4)")
+    g.add_argument("--resize", choices=RESIZE_MODES, default="squash",
+                   help="squash: whole frame to a square; center-crop: ImageNet-style crop (default: %(default)s)")
+    g.add_argument("--image-size", type=int, default=224, help="network input side in pixels (default: %(default)s)")
+    g.add_argument("--no-draft", dest="draft", action="store_false", default=True,
+                   help="decode JPEGs at full size instead of letting the decoder downscale in the DCT domain")
+    g.add_argument("--store-dtype", choices=_DTYPES, default="float32", help="embedding storage type (default: %(default)s)")
+    g.add_argument("--shard-size", type=int, default=1024, help="embeddings per store shard, the most a kill can lose (default: %(default)s)")
+    g.add_argument("--max-pixels", type=int, default=None, help="refuse images with more pixels (default: 178,956,970, as Pillow)")
+
+
+def _add_common(parser: argparse.ArgumentParser, out_help: str) -> None:
+    parser.add_argument("--out", required=True, type=Path, help=out_help)
+    parser.add_argument("--config", type=Path, default=None,
+                        help="TOML file setting any of these flags (keys as the flag names, '-' or '_'); flags given on the command line win")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="datasetequity",
+        description="Find appearance imbalance in an image dataset and turn it into per-sample loss weights (DatasetEquity).",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("analyze", help="embed, project, cluster and write the likelihood bank",
+                       description="Run every stage on SOURCE and write bank.parquet, bank.json, errors.csv and config.toml under --out. "
+                                   "Images already embedded under --out are not embedded again.")
+    p.add_argument("source", metavar="SOURCE", help="folder of images (searched recursively) or a CSV/JSONL manifest with id,path")
+    _add_common(p, "output folder (bank, embedding store, errors)")
+    _add_embed_flags(p)
+    _add_fit_flags(p)
+
+    p = sub.add_parser("embed", help="only embed SOURCE into the store under --out",
+                       description="Embed every image of SOURCE into the sharded store under --out; a rerun embeds only new or changed images.")
+    p.add_argument("source", metavar="SOURCE", help="folder of images or a CSV/JSONL manifest")
+    _add_common(p, "output folder holding the embedding store")
+    _add_embed_flags(p)
+    p.add_argument("--export", type=Path, default=None, help="also write the embeddings as Parquet (sample_id, path, embedding)")
+
+    p = sub.add_parser("cluster", help="project and cluster stored or precomputed embeddings",
+                       description="Build a likelihood bank from EMBEDDINGS: a Parquet file with sample_id and embedding columns, "
+                                   "an .npy matrix (with --ids), or a folder written by 'embed'.")
+    p.add_argument("embeddings", metavar="EMBEDDINGS", type=Path)
+    p.add_argument("--ids", type=Path, default=None, help="for .npy: text file with one sample id per line (default: row numbers)")
+    _add_common(p, "output folder for the bank")
+    _add_fit_flags(p)
+
+    p = sub.add_parser("weights", help="per-sample Generalized Focal Loss weights from a bank",
+                       description="Write sample_id, likelihood, weight with W = (eta + (1 - L)^gamma) / (eta + 1) (paper eq. 4).")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--eta", type=float, default=1.0, help="weight floor; W >= eta/(eta+1); 0 gives the focal form (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=5.0, help="focusing exponent (default: %(default)s)")
+    p.add_argument("--out", type=Path, required=True, help="CSV (or .parquet) file to write")
+
+    p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
+                       description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
+    p.add_argument("dest", metavar="DIR", type=Path)
+    p.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def _load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    if not path.is_file():
+        raise SystemExit(f"datasetequity: error: config file {str(path)!r} does not exist")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as error:
+        raise SystemExit(f"datasetequity: error: {path} is not valid TOML: {error}")
+    data = data.get("datasetequity", data)
+    valid = {a.dest for a in parser._actions if a.dest not in ("help", "config", "out")}
+    config = {}
+    for key, value in data.items():
+        dest = key.replace("-", "_")
+        if dest not in valid:
+            raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(valid)}")
+        config[dest] = value
+    return config
+
+
+def _subparser(parser, name):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices[name]
+    raise KeyError(name)
+
+
+def _save_config(out: Path, args: argparse.Namespace) -> None:
+    from ._io import write_text_atomic
+
+    lines = [f"# resolved configuration of this run (datasetequity {__version__})"]
+    for key, value in sorted(vars(args).items()):
+        if key in ("command", "config", "out", "quiet", "export") or value is None:
+            continue
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, (int, float)):
+            text = repr(value)
+        else:
+            text = '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+        lines.append(f"{key} = {text}")
+    write_text_atomic(out / "config.toml", "\n".join(lines) + "\n")
+
+
+def _fit_options(args) -> dict:
+    return {k: getattr(args, k) for k in _FIT_KEYS}
+
+
+def _embed_options(args) -> dict:
+    options = {k: getattr(args, k) for k in _EMBED_KEYS}
+    dataset_options = {}
+    if args.dataset:
+        dataset_options["dataset"] = args.dataset
+    if args.allow_outside_root:
+        dataset_options["allow_outside_root"] = True
+    options["dataset_options"] = dataset_options
+    return options
+
+
+def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused=None, out=None, file=sys.stdout) -> None:
+    """The analyze summary: counts, chosen eps, likelihood quantiles, rarest clusters, stage times."""
+    table = bank.to_pandas()
+    counts = bank.counts()
+    params = bank.meta.get("parameters", {})
+    say = lambda text="": print(text, file=file)  # noqa: E731
+    say(f"samples            {counts['samples']}" + (f"  ({errors} skipped, see errors.csv)" if errors else ""))
+    if embedded is not None:
+        say(f"embedded           {embedded} new, {reused} reused from the store")
+    say(f"clusters           {counts['clusters']}")
+    say(f"noise fraction     {counts['noise'] / max(counts['samples'], 1):.1%}  (policy: {params.get('noise_policy')})")
+    if params.get("eps") is not None:
+        say(f"eps                {params['eps']:.4g}  ({params.get('eps_source')})")
+    q = np.quantile(table["likelihood"].to_numpy(), [0.0, 0.05, 0.25, 0.5, 0.75, 1.0])
+    say("likelihood         min {:.3f}  p5 {:.3f}  p25 {:.3f}  median {:.3f}  p75 {:.3f}  max {:.3f}".format(*q))
+    clusters = bank.cluster_table()
+    if len(clusters):
+        say("rarest clusters    " + ", ".join(f"#{int(r.cluster_id)}: {int(r.size)} (L={r.likelihood:.3f})" for r in clusters.head(5).itertuples()))
+    noise = int(table["is_noise"].sum()) if "is_noise" in table else 0
+    if noise:
+        say(f"noise samples      {noise}, likelihood {table.loc[table['is_noise'], 'likelihood'].min():.3f}"
+            f"-{table.loc[table['is_noise'], 'likelihood'].max():.3f}")
+    if timings:
+        say("time per stage     " + ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))
+    if out is not None:
+        say(f"bank               {Path(out) / 'bank.parquet'}")
+
+
+def _run_analyze(args) -> int:
+    from .pipeline import analyze
+
+    result = analyze(args.source, args.out, progress=not args.quiet, **_embed_options(args), **_fit_options(args))
+    _save_config(args.out, args)
+    if result.interrupted:
+        print(f"interrupted: {result.embedded} images embedded and kept under {args.out}; run the same command to resume", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print_summary(result.bank, result.timings, errors=len(result.errors), embedded=result.embedded, reused=result.reused, out=args.out)
+    return 0
+
+
+def _run_embed(args) -> int:
+    from .pipeline import embed_source
+
+    samples, embeddings, result = embed_source(args.source, args.out, progress=not args.quiet, **_embed_options(args))
+    _write_sample_list(args.out, samples, result)
+    _save_config(args.out, args)
+    if args.export:
+        _export_embeddings(args.export, samples, embeddings)
+    if not args.quiet:
+        print(f"embedded {result.embedded} new, {result.reused} reused, {len(result.errors)} skipped (errors.csv) "
+              f"into {args.out / 'store' / result.model_id}")
+    return 130 if result.interrupted else 0
+
+
+def _write_sample_list(out: Path, samples, result) -> None:
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ._io import atomic_path, write_json_atomic
+
+    table = pa.table({"sample_id": [s.sample_id for s in samples], "path": [s.relpath for s in samples]})
+    with atomic_path(out / "samples.parquet") as tmp:
+        pq.write_table(table, tmp)
+    write_json_atomic(out / "embedding.json", {"model_id": result.model_id, "model": result.model_config, "source": result.source})
+
+
+def _export_embeddings(path: Path, samples, embeddings) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ._io import atomic_path
+
+    values = pa.array(np.ascontiguousarray(embeddings, dtype=np.float32).ravel())
+    table = pa.table({
+        "sample_id": [s.sample_id for s in samples],
+        "path": [s.relpath for s in samples],
+        "embedding": pa.FixedSizeListArray.from_arrays(values, embeddings.shape[1]),
+    })
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+
+
+def _embeddings_from_run(folder: Path):
+    import json
+
+    import pyarrow.parquet as pq
+
+    from .store import EmbeddingStore, FingerprintCache
+
+    info_path, list_path = folder / "embedding.json", folder / "samples.parquet"
+    if not (info_path.is_file() and list_path.is_file()):
+        raise SystemExit(f"datasetequity: error: {folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
+    info = json.loads(info_path.read_text(encoding="utf-8"))
+    table = pq.read_table(list_path).to_pydict()
+    source_root = Path(info["source"]["root"])
+    cache = FingerprintCache(folder / "store" / "fingerprints.parquet")
+    store = EmbeddingStore(folder / "store", info["model_id"], info["model"]["dim"])
+    fps = [cache.fingerprint(source_root / p if not Path(p).is_absolute() else p) for p in table["path"]]
+    return table["sample_id"], store.get(fps), table["path"], {"model": {"id": info["model_id"], **info["model"]}, "source": info["source"]}
+
+
+def _run_cluster(args) -> int:
+    from .embedding.precomputed import load_precomputed
+    from .pipeline import fit_bank
+
+    start = time.perf_counter()
+    if args.embeddings.is_dir():
+        ids, embeddings, paths, meta = _embeddings_from_run(args.embeddings)
+    else:
+        ids, embeddings = load_precomputed(args.embeddings, args.ids)
+        paths, meta = None, {"embeddings": {"file": str(args.embeddings)}}
+    timings = {"load": time.perf_counter() - start}
+    bank = fit_bank(ids, embeddings, args.out, paths=paths, meta=meta, timings=timings, **_fit_options(args))
+    _save_config(args.out, args)
+    if not args.quiet:
+        print_summary(bank, timings, out=args.out)
+    return 0
+
+
+def _run_weights(args) -> int:
+    import pandas as pd
+
+    from .bank import LikelihoodBank
+    from .weights import generalized_focal_weight
+
+    bank = LikelihoodBank.load(args.bank)
+    table = bank.to_pandas()[["sample_id", "likelihood"]]
+    table["weight"] = generalized_focal_weight(table["likelihood"].to_numpy(), eta=args.eta, gamma=args.gamma)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    from ._io import atomic_path
+
+    with atomic_path(args.out) as tmp:
+        if args.out.suffix.lower() == ".parquet":
+            table.to_parquet(tmp, index=False)
+        else:
+            table.to_csv(tmp, index=False)
+    print(f"wrote {len(table)} weights (eta={args.eta}, gamma={args.gamma}; range {table['weight'].min():.4f}-{table['weight'].max():.4f}) to {args.out}")
+    return 0
+
+
+def _run_sample(args) -> int:
+    from .sample import make_sample_folder
+
+    dest = make_sample_folder(args.dest, seed=args.seed)
+    count = sum(1 for _ in dest.rglob("*.jpg"))
+    print(f"wrote {count} photos to {dest} (day/, flower/, and the rare night/)")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "config", None):
+        sub = _subparser(parser, args.command)
+        sub.set_defaults(**_load_config(args.config, sub))
+        args = parser.parse_args(argv)
+    runner = {"analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights, "sample": _run_sample}[args.command]
+    try:
+        return runner(args)
+    except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError) as error:
+        message = error.args[0] if isinstance(error, KeyError) and error.args else error
+        print(f"datasetequity: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""Clustering of the projected points: DBSCAN (automatic eps) or HDBSCAN.
+
+Labels follow scikit-learn: clusters are numbered 0..k-1 and noise is -1. What noise
+means for the likelihood is decided later by the noise policy (see ``likelihood.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._validation import check_embeddings, check_positive_int
+
+__all__ = [
+    "CLUSTER_METHODS",
+    "EPS_METHODS",
+    "ClusteringResult",
+    "auto_eps",
+    "cluster_points",
+    "k_distances",
+]
+
+CLUSTER_METHODS = ("dbscan", "hdbscan")
+EPS_METHODS = ("knee", "quantile")
+
+
+@dataclass(frozen=True)
+class ClusteringResult:
+    """Raw cluster labels and what produced them.
+
+    Attributes
+    ----------
+    labels : ndarray of int, shape (n_samples,)
+        Cluster index per sample, -1 for noise.
+    method : str
+        ``"dbscan"`` or ``"hdbscan"``.
+    params : dict
+        The parameters actually used, including a chosen ``eps`` and how it was chosen.
+    """
+
+    labels: np.ndarray
+    method: str
+    params: dict = field(default_factory=dict)
+
+    @property
+    def n_clusters(self) -> int:
+        return int(self.labels.max() + 1) if self.labels.size and self.labels.max() >= 0 else 0
+
+    @property
+    def noise_fraction(self) -> float:
+        return float(np.mean(self.labels < 0)) if self.labels.size else 0.0
+
+
+def k_distances(points: np.ndarray, k: int) -> np.ndarray:
+    """Distance of every point to its k-th nearest neighbour, the point itself counted first.
+
+    With ``k = min_samples`` this is the smallest ``eps`` that makes a point a DBSCAN core
+    point (scikit-learn counts the point itself among its ``min_samples``).
+    """
+    from sklearn.neighbors import NearestNeighbors
+
+    points = check_embeddings(points, "points")
+    k = min(check_positive_int(k, "k"), points.shape[0])
+    distances, _ = NearestNeighbors(n_neighbors=k).fit(points).kneighbors(points)
+    return distances[:, k - 1]
+
+
+def _knee(sorted_values: np.ndarray) -> float:
+    """Kneedle knee of an increasing curve: the point farthest below the chord."""
+    n = sorted_values.size
+    if n < 3 or sorted_values[-1] <= sorted_values[0]:
+        return float(sorted_values[-1])
+    x = np.linspace(0.0, 1.0, n)
+    y = (sorted_values - sorted_values[0]) / (sorted_values[-1] - sorted_values[0])
+    return float(sorted_values[int(np.argmax(x - y))])
+
+
+def auto_eps(points: np.ndarray, min_samples: int, method: str = "quantile", quantile: float = 0.5) -> float:
+    """Choose DBSCAN's ``eps`` from the k-distance curve, k = ``min_samples``.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n_samples, n_dims)
+    min_samples : int
+    method : {"quantile", "knee"}, default="quantile"
+        ``"quantile"`` takes the ``quantile`` of the k-distances: that share of the
+        points become core points. ``"knee"`` takes the knee of the sorted k-distance
+        curve (Kneedle), the textbook heuristic, which on heavy-tailed data tends to
+        pick an eps so large that clusters merge (see docs/method.md).
+    quantile : float, default=0.5
+
+    Returns
+    -------
+    eps : float
+        Always > 0.
+    """
+    if method not in EPS_METHODS:
+        raise ValueError(f"eps method must be one of {EPS_METHODS}, got {method!r}")
+    if not 0.0 < quantile <= 1.0:
+        raise ValueError(f"eps quantile must be in (0, 1], got {quantile!r}")
+    distances = np.sort(k_distances(points, min_samples))
+    eps = _knee(distances) if method == "knee" else float(np.quantile(distances, quantile))
+    if not eps > 0:
+        # Duplicated points give zero distances; any positive eps joins exact duplicates.
+        positive = distances[distances > 0]
+        eps = float(positive.min()) if positive.size else 1e-6
+    return eps
+
+
+def cluster_points(
+    points,
+    *,
+    method: str = "dbscan",
+    eps: float | None = None,
+    min_samples: int = 5,
+    eps_method: str = "quantile",
+    eps_quantile: float = 0.5,
+    min_cluster_size: int | None = None,
+) -> ClusteringResult:
+    """Cluster projected points.
+
+    Parameters
+    ----------
+    points : array-like of shape (n_samples, n_dims)
+    method : {"dbscan", "hdbscan"}, default="dbscan"
+    eps : float, optional
+        DBSCAN neighbourhood radius. When omitted it is chosen by :func:`auto_eps` and
+        the chosen value is recorded in ``params``.
+    min_samples : int, default=5
+        DBSCAN/HDBSCAN ``min_samples`` (the point itself included). Capped at the number
+        of samples, and the cap is recorded.
+    eps_method, eps_quantile :
+        How :func:`auto_eps` chooses eps.
+    min_cluster_size : int, optional
+        HDBSCAN only; defaults to ``max(2, min_samples)``.
+
+    Returns
+    -------
+    ClusteringResult
+
+    Examples
+    --------
+    >>> from sklearn.datasets import make_blobs
+    >>> X, _ = make_blobs(200, centers=3, cluster_std=0.3, random_state=0)
+    >>> cluster_points(X, eps=0.5).n_clusters
+    3
+    """
+    if method not in CLUSTER_METHODS:
+        raise ValueError(f"clustering method must be one of {CLUSTER_METHODS}, got {method!r}")
+    points = check_embeddings(points, "points")
+    min_samples = check_positive_int(min_samples, "min_samples")
+    n = points.shape[0]
+    params: dict = {"min_samples": min_samples}
+    if min_samples > n:
+        params["min_samples_requested"] = min_samples
+        min_samples = n
+        params["min_samples"] = n
+    if n == 1:
+        # No neighbourhood to speak of: one sample is its own cluster.
+        return ClusteringResult(np.zeros(1, dtype=np.int64), method, params)
+
+    if method == "dbscan":
+        from sklearn.cluster import DBSCAN
+
+        if eps is None:
+            eps = auto_eps(points, min_samples, method=eps_method, quantile=eps_quantile)
+            params.update(eps=eps, eps_source=f"auto:{eps_method}", eps_quantile=eps_quantile if eps_method == "quantile" else None)
+        else:
+            if not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
+                raise ValueError(f"eps must be a finite number > 0, got {eps!r}")
+            params.update(eps=float(eps), eps_source="given")
+        labels = DBSCAN(eps=float(eps), min_samples=min_samples).fit_predict(points)
+    else:
+        from sklearn.cluster import HDBSCAN
+
+        min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
+        min_cluster_size = min(min_cluster_size, n) if n >= 2 else 2
+        params.update(min_cluster_size=min_cluster_size)
+        labels = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
+    return ClusteringResult(np.asarray(labels, dtype=np.int64), method, params)

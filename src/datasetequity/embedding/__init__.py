@@ -1,0 +1,18 @@
+"""Embedding backends (registered by name), the batched embedding loop, precomputed input."""
+
+from .base import RESIZE_MODES, EmbeddingBackend, Preprocess
+from .registry import available_embeddings, create_embedding, register_embedding
+from .efficientnet_lite import EfficientNetLite0, efficientnet_lite0_weights
+from .precomputed import load_precomputed
+
+__all__ = [
+    "RESIZE_MODES",
+    "EfficientNetLite0",
+    "EmbeddingBackend",
+    "Preprocess",
+    "available_embeddings",
+    "create_embedding",
+    "efficientnet_lite0_weights",
+    "load_precomputed",
+    "register_embedding",
+]

@@ -1,0 +1,120 @@
+"""What an embedding backend provides, and the preprocessing shared by the CNN backends."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+__all__ = ["EmbeddingBackend", "Preprocess", "RESIZE_MODES"]
+
+RESIZE_MODES = ("squash", "center-crop")
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    """Image -> normalised CHW float32 array. Picklable, so DataLoader workers can run it.
+
+    Attributes
+    ----------
+    size : int
+        Side of the square network input.
+    resize : {"squash", "center-crop"}
+        ``"squash"`` resizes the whole frame to ``size x size`` (nothing is cut off; the
+        authors resized to a square too). ``"center-crop"`` resizes the short side to
+        ``size / 0.875`` and crops the centre, the usual ImageNet evaluation.
+    mean, std : tuple of 3 floats
+        Per-channel normalisation of pixels scaled to [0, 1].
+    draft : bool
+        Let JPEG decoding downscale in the DCT domain to at least the resize target.
+    """
+
+    size: int = 224
+    resize: str = "squash"
+    mean: tuple = (0.5, 0.5, 0.5)
+    std: tuple = (0.5, 0.5, 0.5)
+    draft: bool = True
+
+    def __post_init__(self):
+        if self.resize not in RESIZE_MODES:
+            raise ValueError(f"resize must be one of {RESIZE_MODES}, got {self.resize!r}")
+        if not (isinstance(self.size, int) and self.size >= 8):
+            raise ValueError(f"input size must be an integer >= 8, got {self.size!r}")
+
+    def draft_size(self, width: int, height: int) -> tuple[int, int] | None:
+        if not self.draft:
+            return None
+        if self.resize == "squash":
+            return (self.size, self.size)
+        short = round(self.size / 0.875)
+        scale = short / min(width, height)
+        return (max(1, round(width * scale)), max(1, round(height * scale)))
+
+    def __call__(self, image) -> np.ndarray:
+        from PIL import Image
+
+        if self.resize == "squash":
+            image = image.resize((self.size, self.size), Image.BILINEAR)
+        else:
+            short = round(self.size / 0.875)
+            w, h = image.size
+            scale = short / min(w, h)
+            image = image.resize((max(self.size, round(w * scale)), max(self.size, round(h * scale))), Image.BILINEAR)
+            w, h = image.size
+            left, top = (w - self.size) // 2, (h - self.size) // 2
+            image = image.crop((left, top, left + self.size, top + self.size))
+        array = np.asarray(image, dtype=np.float32) * (1.0 / 255.0)
+        array = (array - np.asarray(self.mean, np.float32)) / np.asarray(self.std, np.float32)
+        return np.ascontiguousarray(array.transpose(2, 0, 1))
+
+
+class EmbeddingBackend:
+    """A pretrained network that maps preprocessed images to fixed-size vectors.
+
+    Subclasses set ``name`` and ``dim``, build the network lazily in ``_build`` (so a run
+    that finds every embedding stored never loads weights) and implement ``_forward``.
+    """
+
+    name = "backend"
+    dim = 0
+
+    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu"):
+        self.preprocess = preprocess or Preprocess()
+        self.device = device
+        self._network = None
+
+    def config(self) -> dict:
+        """Everything that changes the numbers an image maps to."""
+        return {"model": self.name, "dim": self.dim, "preprocess": asdict(self.preprocess)}
+
+    @property
+    def model_id(self) -> str:
+        """Stable id of model + preprocessing; stored embeddings are only reused under the same id."""
+        digest = hashlib.blake2b(json.dumps(self.config(), sort_keys=True).encode(), digest_size=4).hexdigest()
+        return f"{self.name}-{digest}"
+
+    @property
+    def network(self):
+        if self._network is None:
+            self._network = self._build()
+        return self._network
+
+    def _build(self):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _forward(self, batch):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def embed(self, batch) -> np.ndarray:
+        """Embed a batch (torch tensor or array, N x 3 x H x W) -> float32 array (N, dim)."""
+        import torch
+
+        if not isinstance(batch, torch.Tensor):
+            batch = torch.from_numpy(np.asarray(batch, dtype=np.float32))
+        network = self.network
+        with torch.inference_mode():
+            batch = batch.to(self.device).contiguous(memory_format=torch.channels_last)
+            features = self._forward(batch)
+        return features.float().cpu().numpy()

@@ -1,0 +1,68 @@
+"""Precomputed embeddings: a Parquet file (sample_id + embedding list) or an .npy with ids."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .._validation import check_embeddings, check_sample_ids
+
+__all__ = ["load_precomputed"]
+
+
+def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[list[str], np.ndarray]:
+    """Read precomputed embeddings.
+
+    Parameters
+    ----------
+    path : path
+        ``.parquet`` with a ``sample_id`` column and an ``embedding`` list column, or
+        ``.npy`` holding an (n_samples, n_features) matrix.
+    ids : path or sequence of str, optional
+        For ``.npy``: a text file with one id per line, or the ids themselves. Without
+        them the ids are the row numbers.
+    allow_pickle : bool, default=False
+        Passed to ``numpy.load``; an object array needs it, and pickles can run code.
+
+    Returns
+    -------
+    sample_ids : list of str
+    embeddings : ndarray of shape (n_samples, n_features)
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"embeddings file {str(path)!r} does not exist")
+    suffix = path.suffix.lower()
+    if suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(path)
+        for column in ("sample_id", "embedding"):
+            if column not in table.column_names:
+                raise ValueError(f"{path}: expected columns 'sample_id' and 'embedding', got {table.column_names}")
+        sample_ids = [str(s) for s in table.column("sample_id").to_pylist()]
+        column = table.column("embedding").combine_chunks()
+        lengths = np.asarray(column.value_lengths() if hasattr(column, "value_lengths") else [len(v) for v in column.to_pylist()])
+        if len(column) and (lengths != lengths[0]).any():
+            row = int(np.flatnonzero(lengths != lengths[0])[0])
+            raise ValueError(f"{path}: embeddings differ in length: {sample_ids[0]!r} has {lengths[0]}, {sample_ids[row]!r} has {lengths[row]}")
+        if column.null_count:
+            raise ValueError(f"{path}: {column.null_count} embedding(s) are null")
+        matrix = column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), -1) if len(column) else np.empty((0, 0))
+    elif suffix == ".npy":
+        matrix = np.load(path, allow_pickle=allow_pickle)
+        if ids is None:
+            sample_ids = [str(i) for i in range(len(matrix))]
+        elif isinstance(ids, (str, Path)):
+            ids_path = Path(ids)
+            if not ids_path.is_file():
+                raise FileNotFoundError(f"ids file {str(ids_path)!r} does not exist")
+            sample_ids = [line.strip() for line in ids_path.read_text(encoding="utf-8").splitlines() if line.strip()]
+        else:
+            sample_ids = [str(s) for s in ids]
+    else:
+        raise ValueError(f"{path}: expected a .parquet or .npy file of embeddings, got {suffix or 'no extension'!r}")
+    matrix = check_embeddings(matrix, f"embeddings in {path.name}", ids=sample_ids if len(sample_ids) == len(matrix) else None)
+    sample_ids = check_sample_ids(sample_ids, matrix.shape[0])
+    return sample_ids, matrix

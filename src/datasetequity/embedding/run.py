@@ -1,0 +1,129 @@
+"""Batched embedding of samples through a DataLoader, straight into the store."""
+
+from __future__ import annotations
+
+import os
+import signal
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..decode import DEFAULT_MAX_PIXELS, DecodeError, decode_image
+
+__all__ = ["EmbedReport", "embed_samples"]
+
+
+@dataclass
+class EmbedReport:
+    """What an embedding pass did: how many embedded, which failed and why."""
+
+    embedded: int = 0
+    errors: list = field(default_factory=list)  # (sample_id, path, reason)
+    interrupted: bool = False
+
+
+class _DecodeDataset:
+    """Decodes and preprocesses one sample per item; a bad image yields its error instead."""
+
+    def __init__(self, items, preprocess, max_pixels):
+        self.items = items  # (sample_id, path, fingerprint)
+        self.preprocess = preprocess
+        self.max_pixels = max_pixels
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, index):
+        sample_id, path, _ = self.items[index]
+        try:
+            from PIL import Image
+
+            draft = None
+            if self.preprocess.draft:
+                with Image.open(path) as probe:
+                    draft = self.preprocess.draft_size(*probe.size)
+            image = decode_image(path, max_pixels=self.max_pixels, draft_size=draft)
+            return index, self.preprocess(image), None
+        except DecodeError as error:
+            return index, None, str(error)
+        except Exception as error:  # any other failure of one file must not end the run
+            return index, None, f"{path}: {type(error).__name__}: {error}"
+
+
+def _collate(items):
+    import torch
+
+    good = [(i, a) for i, a, e in items if e is None]
+    bad = [(i, e) for i, a, e in items if e is not None]
+    batch = torch.from_numpy(np.stack([a for _, a in good])) if good else None
+    return [i for i, _ in good], batch, bad
+
+
+def embed_samples(
+    items,
+    backend,
+    store,
+    *,
+    batch_size: int = 32,
+    workers: int | None = None,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    progress: bool = True,
+) -> EmbedReport:
+    """Embed ``items`` (sample_id, path, fingerprint) with ``backend`` into ``store``.
+
+    Shards are written as they fill; on SIGINT/SIGTERM the current batch finishes, what
+    is queued is flushed, and the pass returns with ``interrupted=True``.
+    """
+    from torch.utils.data import DataLoader
+    from tqdm.auto import tqdm
+
+    report = EmbedReport()
+    if not items:
+        return report
+    if workers is None:
+        workers = 0 if len(items) < 4 * batch_size else min(4, os.cpu_count() or 1)
+    dataset = _DecodeDataset(items, backend.preprocess, max_pixels)
+    loader = DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=False,
+        num_workers=workers,
+        collate_fn=_collate,
+        persistent_workers=False,
+        prefetch_factor=2 if workers > 0 else None,
+    )
+    stop = {"requested": False}
+
+    def request_stop(signum, frame):
+        stop["requested"] = True
+
+    previous = {}
+    if _in_main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, request_stop)
+    bar = tqdm(total=len(items), desc=f"embed ({backend.name})", unit="img", disable=not progress)
+    try:
+        for indices, batch, bad in loader:
+            for index, reason in bad:
+                sample_id, path, _ = items[index]
+                report.errors.append((sample_id, str(path), reason))
+            if batch is not None:
+                vectors = backend.embed(batch)
+                store.add([items[i][0] for i in indices], [items[i][2] for i in indices], vectors)
+                report.embedded += len(indices)
+            bar.update(len(indices) + len(bad))
+            if stop["requested"]:
+                report.interrupted = True
+                break
+    finally:
+        store.flush()
+        bar.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return report
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

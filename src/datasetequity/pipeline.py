@@ -1,0 +1,398 @@
+"""The stages wired together: ``DatasetEquity`` (embeddings -> bank) and ``analyze`` (source -> bank)."""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import os
+import platform
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import __version__
+from ._io import atomic_path, write_text_atomic
+from ._validation import check_embeddings, check_positive_int, check_sample_ids
+from .bank import LikelihoodBank
+from .clustering import CLUSTER_METHODS, EPS_METHODS, cluster_points
+from .likelihood import NOISE_POLICIES, cluster_likelihood
+from .projection import PROJECTIONS, TSNE_BACKENDS, project
+from .weights import generalized_focal_weight
+
+__all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
+
+
+class DatasetEquity:
+    """Embeddings -> projection -> clustering -> cluster-size likelihood.
+
+    Parameters
+    ----------
+    projection : {"tsne3d", "tsne2d", "pca", "none"}, default="tsne3d"
+        PCA then t-SNE with PCA initialisation to 3-D is the paper's setting.
+    pca_components : int, default=50
+    perplexity : float, default=30.0
+    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+    cluster : {"dbscan", "hdbscan"}, default="dbscan"
+    eps : float, optional
+        DBSCAN radius in projected units. When omitted it is chosen from the
+        k-distance curve (``eps_method``); the chosen value is in ``eps_``.
+    eps_method : {"quantile", "knee"}, default="quantile"
+    eps_quantile : float, default=0.5
+    min_samples : int, default=5
+    min_cluster_size : int, optional
+        HDBSCAN only.
+    noise_policy : {"singleton", "group", "nearest"}, default="singleton"
+        What a noise sample's cluster is; see :func:`cluster_likelihood`.
+    seed : int, default=0
+        Seeds every random step: the same inputs and seed give the same result.
+    n_jobs : int, optional
+        Threads for t-SNE (all cores by default).
+
+    Attributes
+    ----------
+    coordinates_ : ndarray (n_samples, n_dims)
+        Projected points.
+    labels_ : ndarray of int (n_samples,)
+        Raw cluster labels, -1 for noise.
+    cluster_id_ : ndarray of int (n_samples,)
+        Labels after the noise policy.
+    cluster_size_ : ndarray of int (n_samples,)
+    largest_cluster_size_ : int
+    likelihood_ : ndarray of float (n_samples,)
+        |C_i| / max_j |C_j| (eq. 3), in (0, 1]; 1 = most common appearance.
+    probability_ : ndarray of float (n_samples,)
+        |C_i| / N (eq. 1).
+    eps_ : float or None
+        The DBSCAN eps used.
+    params_ : dict
+        Every parameter used, for the bank's record.
+
+    Examples
+    --------
+    >>> from sklearn.datasets import make_blobs
+    >>> X, _ = make_blobs([60, 20, 5], n_features=8, cluster_std=0.5, random_state=0)
+    >>> model = DatasetEquity(projection="none", eps=2.0, min_samples=3).fit(X)
+    >>> sorted(set(model.likelihood_.round(3)))
+    [0.083, 0.333, 1.0]
+    """
+
+    def __init__(
+        self,
+        *,
+        projection: str = "tsne3d",
+        pca_components: int = 50,
+        perplexity: float = 30.0,
+        tsne_backend: str = "opentsne",
+        cluster: str = "dbscan",
+        eps: float | None = None,
+        eps_method: str = "quantile",
+        eps_quantile: float = 0.5,
+        min_samples: int = 5,
+        min_cluster_size: int | None = None,
+        noise_policy: str = "singleton",
+        seed: int = 0,
+        n_jobs: int | None = None,
+    ):
+        self.projection = projection
+        self.pca_components = pca_components
+        self.perplexity = perplexity
+        self.tsne_backend = tsne_backend
+        self.cluster = cluster
+        self.eps = eps
+        self.eps_method = eps_method
+        self.eps_quantile = eps_quantile
+        self.min_samples = min_samples
+        self.min_cluster_size = min_cluster_size
+        self.noise_policy = noise_policy
+        self.seed = seed
+        self.n_jobs = n_jobs
+
+    def _check_params(self) -> None:
+        choices = {
+            "projection": (self.projection, PROJECTIONS),
+            "tsne_backend": (self.tsne_backend, TSNE_BACKENDS),
+            "cluster": (self.cluster, CLUSTER_METHODS),
+            "eps_method": (self.eps_method, EPS_METHODS),
+            "noise_policy": (self.noise_policy, NOISE_POLICIES),
+        }
+        for name, (value, allowed) in choices.items():
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        check_positive_int(self.min_samples, "min_samples")
+        check_positive_int(self.seed, "seed", minimum=0)
+        if not (isinstance(self.perplexity, (int, float)) and self.perplexity > 0):
+            raise ValueError(f"perplexity must be a number > 0, got {self.perplexity!r}")
+
+    def fit(self, embeddings, sample_ids=None) -> "DatasetEquity":
+        """Fit on ``embeddings`` (n_samples, n_features); returns ``self``."""
+        self._check_params()
+        embeddings = check_embeddings(embeddings, ids=list(sample_ids) if sample_ids is not None else None)
+        if sample_ids is not None:
+            check_sample_ids(sample_ids, embeddings.shape[0])
+        self.timings_ = {}
+        start = time.perf_counter()
+        coordinates, projection_params = project(
+            embeddings,
+            self.projection,
+            pca_components=self.pca_components,
+            perplexity=self.perplexity,
+            seed=self.seed,
+            n_jobs=self.n_jobs,
+            tsne_backend=self.tsne_backend,
+        )
+        self.timings_["project"] = time.perf_counter() - start
+        start = time.perf_counter()
+        clustering = cluster_points(
+            coordinates,
+            method=self.cluster,
+            eps=self.eps,
+            min_samples=self.min_samples,
+            eps_method=self.eps_method,
+            eps_quantile=self.eps_quantile,
+            min_cluster_size=self.min_cluster_size,
+        )
+        result = cluster_likelihood(clustering.labels, self.noise_policy, coordinates)
+        self.timings_["cluster"] = time.perf_counter() - start
+        self.coordinates_ = coordinates
+        self.labels_ = clustering.labels
+        self.cluster_id_ = result.cluster_id
+        self.is_noise_ = result.is_noise
+        self.cluster_size_ = result.cluster_size
+        self.largest_cluster_size_ = result.largest_cluster_size
+        self.likelihood_ = result.likelihood
+        self.probability_ = result.probability
+        self.eps_ = clustering.params.get("eps")
+        self.n_clusters_ = clustering.n_clusters
+        self.noise_fraction_ = clustering.noise_fraction
+        self.params_ = {
+            **projection_params,
+            "cluster": self.cluster,
+            **clustering.params,
+            "noise_policy": self.noise_policy,
+            "seed": self.seed,
+        }
+        return self
+
+    def weights(self, eta: float = 1.0, gamma: float = 5.0) -> np.ndarray:
+        """Generalized Focal Loss weight (eq. 4) of every fitted sample."""
+        return generalized_focal_weight(self.likelihood_, eta=eta, gamma=gamma)
+
+    def to_bank(self, sample_ids=None, *, paths=None, metadata: pd.DataFrame | None = None, meta: dict | None = None) -> LikelihoodBank:
+        """The fitted result as a :class:`LikelihoodBank`."""
+        n = self.likelihood_.shape[0]
+        ids = check_sample_ids(sample_ids if sample_ids is not None else [str(i) for i in range(n)], n)
+        table = pd.DataFrame(
+            {
+                "sample_id": ids,
+                "path": pd.Series(list(paths) if paths is not None else [None] * n, dtype="object"),
+                "cluster_id": self.cluster_id_,
+                "cluster_size": self.cluster_size_,
+                "largest_cluster_size": np.full(n, self.largest_cluster_size_, dtype=np.int64),
+                "likelihood": self.likelihood_,
+                "probability": self.probability_,
+            }
+        )
+        for axis, name in enumerate("xyz"):
+            table[name] = self.coordinates_[:, axis].astype(np.float64) if self.coordinates_.shape[1] > axis else np.nan
+        table["is_noise"] = self.is_noise_
+        if metadata is not None:
+            for column in metadata.columns:
+                if column not in table.columns:
+                    table[column] = metadata[column].to_numpy()
+        record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_}}
+        record.update(meta or {})
+        return LikelihoodBank(table, record)
+
+
+def package_versions() -> dict:
+    from importlib import metadata
+
+    versions = {"python": platform.python_version(), "datasetequity": __version__}
+    for name in ("numpy", "scikit-learn", "openTSNE", "pyarrow", "pandas", "pillow", "torch"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+@dataclass
+class AnalysisResult:
+    """What ``analyze`` returns: the bank plus what happened on the way."""
+
+    bank: LikelihoodBank | None
+    out: Path
+    embedded: int = 0
+    reused: int = 0
+    errors: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    interrupted: bool = False
+
+
+def _write_errors(out: Path, errors) -> None:
+    with atomic_path(out / "errors.csv") as tmp:
+        with open(tmp, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["sample_id", "path", "stage", "reason"])
+            writer.writerows(errors)
+
+
+def embed_source(
+    source,
+    out,
+    *,
+    model: str = "efficientnet-lite0",
+    device: str = "cpu",
+    batch_size: int = 32,
+    workers: int | None = None,
+    resize: str = "squash",
+    image_size: int = 224,
+    draft: bool = True,
+    weights=None,
+    store_dtype: str = "float32",
+    shard_size: int = 1024,
+    max_pixels: int | None = None,
+    progress: bool = True,
+    dataset_options: dict | None = None,
+):
+    """Embed every sample of ``source`` into the store under ``out``; embed only what is missing.
+
+    Returns ``(samples, embeddings, result)``: the samples that have an embedding, their
+    embeddings (float32, in sample order) and an :class:`AnalysisResult` without a bank.
+    """
+    from .decode import DEFAULT_MAX_PIXELS
+    from .embedding import Preprocess, create_embedding
+    from .embedding.run import embed_samples
+    from .sources import resolve_source
+    from .store import EmbeddingStore, FingerprintCache
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    source = resolve_source(source, **(dataset_options or {}))
+    check_positive_int(batch_size, "batch_size")
+    result = AnalysisResult(bank=None, out=out)
+
+    start = time.perf_counter()
+    samples = source.samples()
+    if not samples:
+        raise ValueError(f"no images found in {source.root} (looked for {', '.join(getattr(source, 'extensions', ()))})")
+    cache = FingerprintCache(out / "store" / "fingerprints.parquet")
+    fingerprints: dict[str, str] = {}
+    for sample in samples:
+        try:
+            fingerprints[sample.sample_id] = cache.fingerprint(sample.path)
+        except OSError as error:
+            reason = error.strerror or str(error)
+            if isinstance(error, FileNotFoundError):
+                reason = "file not found (broken symbolic link?)"
+            result.errors.append((sample.sample_id, sample.relpath, "read", f"{sample.path}: {reason}"))
+    cache.save()
+    result.timings["ingest"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    backend_options = {"preprocess": Preprocess(size=image_size, resize=resize, draft=draft), "device": device}
+    if weights:
+        backend_options["weights"] = weights
+    backend = create_embedding(model, **backend_options)
+    store = EmbeddingStore(out / "store", backend.model_id, backend.dim, config=backend.config(), dtype=store_dtype, shard_size=shard_size)
+    todo, queued = [], set()
+    for sample in samples:
+        fp = fingerprints.get(sample.sample_id)
+        if fp is not None and fp not in store and fp not in queued:
+            todo.append((sample.sample_id, sample.path, fp))
+            queued.add(fp)
+    report = embed_samples(
+        todo, backend, store, batch_size=batch_size, workers=workers,
+        max_pixels=max_pixels or DEFAULT_MAX_PIXELS, progress=progress,
+    )
+    failed = {sample_id for sample_id, _, _ in report.errors}
+    by_id = {s.sample_id: s for s in samples}
+    result.errors.extend((sid, by_id[sid].relpath, "decode", reason) for sid, _, reason in report.errors)
+    result.embedded, result.interrupted = report.embedded, report.interrupted
+    result.timings["embed"] = time.perf_counter() - start
+
+    bad_fps = {fingerprints[sid] for sid in failed}
+    kept = [s for s in samples if s.sample_id in fingerprints and fingerprints[s.sample_id] in store and fingerprints[s.sample_id] not in bad_fps]
+    result.reused = len(kept) - report.embedded
+    _write_errors(out, result.errors)
+    start = time.perf_counter()
+    embeddings = store.get([fingerprints[s.sample_id] for s in kept]) if kept else np.empty((0, backend.dim), np.float32)
+    result.timings["load"] = time.perf_counter() - start
+    result.model_config = backend.config()
+    result.model_id = backend.model_id
+    result.source = source.describe()
+    return kept, embeddings, result
+
+
+def analyze(
+    source,
+    out,
+    *,
+    model: str = "efficientnet-lite0",
+    device: str = "cpu",
+    batch_size: int = 32,
+    workers: int | None = None,
+    resize: str = "squash",
+    image_size: int = 224,
+    draft: bool = True,
+    weights=None,
+    store_dtype: str = "float32",
+    shard_size: int = 1024,
+    max_pixels: int | None = None,
+    progress: bool = True,
+    dataset_options: dict | None = None,
+    **fit_options,
+) -> AnalysisResult:
+    """Run every stage on ``source`` and save the bank under ``out``.
+
+    ``source`` is a folder of images, a CSV/JSONL manifest or a :class:`Source`.
+    ``fit_options`` go to :class:`DatasetEquity` (projection, cluster, eps, min_samples,
+    noise_policy, seed, ...). Images already embedded under ``out`` are not embedded
+    again. Returns an :class:`AnalysisResult`; ``result.bank`` is the
+    :class:`LikelihoodBank` also written to ``out/bank.parquet`` and ``out/bank.json``.
+    """
+    samples, embeddings, result = embed_source(
+        source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
+        image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
+        max_pixels=max_pixels, progress=progress, dataset_options=dataset_options,
+    )
+    if result.interrupted:
+        return result
+    if not samples:
+        raise ValueError(f"no image could be embedded; see {result.out / 'errors.csv'} for the reasons")
+    metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else None
+    meta = {"model": {"id": result.model_id, **result.model_config}, "source": result.source}
+    result.bank = fit_bank(
+        [s.sample_id for s in samples], embeddings, result.out, paths=[s.relpath for s in samples],
+        metadata=metadata, meta=meta, errors=len(result.errors), timings=result.timings, **fit_options,
+    )
+    return result
+
+
+def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors: int = 0, timings=None, **fit_options) -> LikelihoodBank:
+    """Fit :class:`DatasetEquity` on embeddings and save the bank under ``out``."""
+    model = DatasetEquity(**fit_options)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.fit(embeddings, sample_ids)
+    for warning in caught:
+        if issubclass(warning.category, UserWarning):
+            warnings.warn(warning.message, warning.category, stacklevel=2)
+    if timings is not None:
+        timings.update(model.timings_)
+    record = dict(meta or {})
+    record.update(
+        {
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "versions": package_versions(),
+            "skipped_inputs": errors,
+            "warnings": [str(w.message) for w in caught if issubclass(w.category, UserWarning)],
+        }
+    )
+    bank = model.to_bank(sample_ids, paths=paths, metadata=metadata, meta=record)
+    bank.save(out)
+    return bank

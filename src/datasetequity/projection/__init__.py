@@ -1,0 +1,78 @@
+"""Projection of embeddings before clustering: PCA, then t-SNE (3-D by default)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._validation import check_embeddings, check_positive_int
+from .pca import pca
+from .tsne import TSNE_BACKENDS, default_perplexity, tsne
+
+__all__ = ["PROJECTIONS", "TSNE_BACKENDS", "default_perplexity", "pca", "project", "tsne"]
+
+PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
+
+
+def project(
+    embeddings,
+    method: str = "tsne3d",
+    *,
+    pca_components: int = 50,
+    perplexity: float = 30.0,
+    seed: int = 0,
+    n_jobs: int | None = None,
+    tsne_backend: str = "opentsne",
+) -> tuple[np.ndarray, dict]:
+    """Project embeddings for clustering.
+
+    Parameters
+    ----------
+    embeddings : array-like of shape (n_samples, n_features)
+    method : {"tsne3d", "tsne2d", "pca", "none"}, default="tsne3d"
+        ``"tsne3d"``/``"tsne2d"``: PCA to ``pca_components`` then t-SNE with PCA
+        initialisation to 3 or 2 dimensions (the paper's setting is 3-D). ``"pca"``: the
+        first 3 principal components. ``"none"``: the embeddings as they are.
+    pca_components : int, default=50
+        Capped by the number of samples and features.
+    perplexity : float, default=30.0
+        Capped at ``(n_samples - 1) / 3``.
+    seed : int, default=0
+    n_jobs : int, optional
+        Threads for t-SNE; all cores by default.
+    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+
+    Returns
+    -------
+    points : ndarray of float32, shape (n_samples, n_dims)
+    params : dict
+        What was used, for the bank's record.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> project(np.eye(6), "pca")[0].shape
+    (6, 3)
+    """
+    if method not in PROJECTIONS:
+        raise ValueError(f"projection must be one of {PROJECTIONS}, got {method!r}")
+    embeddings = check_embeddings(embeddings)
+    pca_components = check_positive_int(pca_components, "pca_components")
+    params: dict = {"projection": method}
+    if method == "none":
+        return embeddings.astype(np.float32, copy=False), params
+    if method == "pca":
+        reduced = pca(embeddings, 3, seed)
+        params["pca_components"] = reduced.shape[1]
+        return reduced, params
+    reduced = pca(embeddings, pca_components, seed)
+    params["pca_components"] = reduced.shape[1]
+    coords, used = tsne(
+        reduced,
+        3 if method == "tsne3d" else 2,
+        perplexity=perplexity,
+        seed=seed,
+        n_jobs=n_jobs,
+        backend=tsne_backend,
+    )
+    params.update(used)
+    return coords, params

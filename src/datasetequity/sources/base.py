@@ -1,0 +1,54 @@
+"""What every source yields: samples with a stable id, a file to read, and metadata."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["IMAGE_EXTENSIONS", "Sample", "Source"]
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training image.
+
+    Attributes
+    ----------
+    sample_id : str
+        Stable id the training code already uses (a path stem, a dataset token).
+    path : pathlib.Path
+        The file to read.
+    relpath : str
+        ``path`` as recorded in the bank: relative to the source root when inside it.
+    metadata : dict
+        Whatever the source knows about the sample (split, scene, weather, ...).
+    """
+
+    sample_id: str
+    path: Path
+    relpath: str
+    metadata: dict = field(default_factory=dict, compare=False, hash=False)
+
+
+class Source:
+    """A list of samples from somewhere. Subclasses set ``name`` and implement ``samples``."""
+
+    name = "source"
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    def samples(self) -> list[Sample]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        """What to record about this source in ``bank.json``."""
+        return {"name": self.name, "root": str(self.root)}
+
+    def _relpath(self, path: Path) -> str:
+        try:
+            return path.relative_to(self.root).as_posix()
+        except ValueError:
+            return str(path)

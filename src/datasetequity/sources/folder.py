@@ -1,0 +1,49 @@
+"""A folder of images, searched recursively; sample id = relative path without extension."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .base import IMAGE_EXTENSIONS, Sample, Source
+from .registry import register_source
+
+__all__ = ["FolderSource"]
+
+
+@register_source("folder")
+class FolderSource(Source):
+    """Every image under ``root`` (jpg, jpeg, png, bmp, webp, tif, tiff; any case).
+
+    Hidden files and folders are skipped. Symbolic links to files are followed; links to
+    folders are not (so a link loop cannot trap the walk). Samples come sorted by id.
+    Two files whose ids collide (``a/x.jpg`` and ``a/x.png``) are refused.
+    """
+
+    name = "folder"
+
+    def __init__(self, root, extensions=IMAGE_EXTENSIONS):
+        super().__init__(root)
+        self.extensions = tuple(e.lower() for e in extensions)
+        if not self.root.exists():
+            raise FileNotFoundError(f"image folder {str(self.root)!r} does not exist")
+        if not self.root.is_dir():
+            raise NotADirectoryError(f"expected a folder of images, got the file {str(self.root)!r}")
+
+    def samples(self) -> list[Sample]:
+        found: dict[str, Sample] = {}
+        for directory, subdirs, files in os.walk(self.root, followlinks=False):
+            subdirs[:] = [d for d in subdirs if not d.startswith(".")]
+            for name in files:
+                if name.startswith(".") or os.path.splitext(name)[1].lower() not in self.extensions:
+                    continue
+                path = Path(directory, name)
+                relpath = path.relative_to(self.root).as_posix()
+                sample_id = relpath[: -len(os.path.splitext(name)[1])]
+                if sample_id in found:
+                    raise ValueError(
+                        f"two images share the sample id {sample_id!r}: {found[sample_id].relpath!r} and {relpath!r}; "
+                        "rename one or use a manifest with explicit ids"
+                    )
+                found[sample_id] = Sample(sample_id, path, relpath, {})
+        return [found[k] for k in sorted(found)]

@@ -1,0 +1,83 @@
+"""A manifest (CSV or JSON Lines) listing ``id`` and ``path`` for each sample."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from .base import Sample, Source
+from .registry import register_source
+
+__all__ = ["ManifestSource"]
+
+_ID_COLUMNS = ("id", "sample_id")
+
+
+@register_source("manifest")
+class ManifestSource(Source):
+    """Samples listed in a CSV (header row) or JSONL file with ``id`` (or ``sample_id``) and ``path``.
+
+    Relative paths are resolved against the manifest's folder. A path that resolves
+    outside that folder is refused unless ``allow_outside_root=True``. Other columns are
+    kept as metadata. Duplicate ids are refused, naming the line.
+    """
+
+    name = "manifest"
+
+    def __init__(self, manifest, allow_outside_root: bool = False):
+        manifest = Path(manifest)
+        if not manifest.is_file():
+            raise FileNotFoundError(f"manifest {str(manifest)!r} does not exist")
+        super().__init__(manifest.parent)
+        self.manifest = manifest
+        self.allow_outside_root = allow_outside_root
+
+    def describe(self) -> dict:
+        return {"name": self.name, "root": str(self.root), "manifest": str(self.manifest)}
+
+    def _records(self):
+        suffix = self.manifest.suffix.lower()
+        with open(self.manifest, encoding="utf-8", newline="") as handle:
+            if suffix == ".csv":
+                reader = csv.DictReader(handle)
+                for line, row in enumerate(reader, start=2):
+                    yield line, row
+            else:
+                for line, text in enumerate(handle, start=1):
+                    if not text.strip():
+                        continue
+                    try:
+                        row = json.loads(text)
+                    except json.JSONDecodeError as error:
+                        raise ValueError(f"{self.manifest}:{line}: not a JSON object: {error}") from None
+                    if not isinstance(row, dict):
+                        raise ValueError(f"{self.manifest}:{line}: expected a JSON object, got {type(row).__name__}")
+                    yield line, row
+
+    def samples(self) -> list[Sample]:
+        root = self.root.resolve()
+        seen: dict[str, int] = {}
+        samples = []
+        for line, row in self._records():
+            key = next((c for c in _ID_COLUMNS if c in row), None)
+            if key is None or "path" not in row:
+                raise ValueError(f"{self.manifest}:{line}: expected columns 'id' and 'path', got {sorted(row)}")
+            sample_id, raw_path = str(row[key]).strip(), str(row["path"]).strip()
+            if not sample_id or not raw_path:
+                raise ValueError(f"{self.manifest}:{line}: empty id or path")
+            if sample_id in seen:
+                raise ValueError(f"{self.manifest}:{line}: duplicate sample id {sample_id!r} (first on line {seen[sample_id]})")
+            seen[sample_id] = line
+            path = Path(raw_path)
+            if not path.is_absolute():
+                path = self.root / path
+            resolved = Path(*path.parts).resolve(strict=False)
+            if not self.allow_outside_root and not resolved.is_relative_to(root):
+                raise ValueError(
+                    f"{self.manifest}:{line}: path {raw_path!r} is outside the manifest's folder {str(root)!r}; "
+                    "pass allow_outside_root=True (--allow-outside-root) to allow it"
+                )
+            metadata = {k: v for k, v in row.items() if k not in (key, "path")}
+            samples.append(Sample(sample_id, path, self._relpath(path), metadata))
+        return samples

@@ -1,0 +1,51 @@
+"""Sources registered by name, so dataset adapters plug into ``--dataset NAME``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from .base import Source
+
+__all__ = ["available_sources", "create_source", "register_source", "resolve_source"]
+
+_REGISTRY: dict[str, Callable[..., Source]] = {}
+
+
+def register_source(name: str):
+    """Class decorator: make a :class:`Source` available as ``create_source(name, ...)``."""
+
+    def decorate(factory):
+        _REGISTRY[name] = factory
+        return factory
+
+    return decorate
+
+
+def available_sources() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def create_source(name: str, root, **options) -> Source:
+    """Instantiate the source registered as ``name`` for ``root``."""
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown dataset {name!r}; expected one of {available_sources()}") from None
+    return factory(root, **options)
+
+
+def resolve_source(location, dataset: str | None = None, **options) -> Source:
+    """Pick the source for a CLI argument: ``dataset`` if given, else folder or manifest."""
+    if isinstance(location, Source):
+        return location
+    if dataset:
+        return create_source(dataset, location, **options)
+    path = Path(location)
+    if path.is_dir():
+        return create_source("folder", path, **options)
+    if path.is_file() and path.suffix.lower() in (".csv", ".jsonl", ".json"):
+        return create_source("manifest", path, **options)
+    if not path.exists():
+        raise FileNotFoundError(f"source {str(path)!r} does not exist: expected a folder of images or a CSV/JSONL manifest")
+    raise ValueError(f"source {str(path)!r} is neither a folder nor a .csv/.jsonl manifest; pass --dataset NAME")

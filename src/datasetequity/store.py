@@ -1,0 +1,225 @@
+"""Sharded, resumable embedding store, keyed by content fingerprint and model id.
+
+Layout under the run's output folder::
+
+    store/fingerprints.parquet          path, size, mtime_ns -> fingerprint (saves re-hashing)
+    store/<model_id>/store.json         model config, dim, dtype, format version
+    store/<model_id>/shard-*.parquet    sample_id, fingerprint, embedding (fixed-size list)
+
+Each shard is written to a temporary file, fsynced and renamed, so a killed run leaves
+only whole shards; the next run reuses them and embeds what is missing. An embedding is
+found by the image's content fingerprint, so an unchanged image is never embedded twice
+by the same model, whatever its path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_path, write_json_atomic
+
+__all__ = ["STORE_FORMAT_VERSION", "EmbeddingStore", "FingerprintCache", "file_fingerprint"]
+
+STORE_FORMAT_VERSION = 1
+_DTYPES = ("float32", "float16")
+
+
+def file_fingerprint(path) -> str:
+    """BLAKE2b-128 of the file's bytes, as hex."""
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class FingerprintCache:
+    """Remembers each file's fingerprint with its size and mtime, as git's index does.
+
+    A file whose path, size and modification time are unchanged is not read again.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._entries: dict[str, tuple[int, int, str]] = {}
+        self._dirty = False
+        if self.path.is_file():
+            import pyarrow.parquet as pq
+
+            try:
+                table = pq.read_table(self.path).to_pydict()
+                self._entries = {
+                    p: (s, m, f) for p, s, m, f in zip(table["path"], table["size"], table["mtime_ns"], table["fingerprint"])
+                }
+            except Exception:
+                # A damaged cache only costs re-hashing.
+                self._entries = {}
+
+    def fingerprint(self, path) -> str:
+        """Fingerprint of ``path``; raises OSError if the file cannot be read."""
+        key = os.fsdecode(os.path.abspath(path))
+        stat = os.stat(path)
+        cached = self._entries.get(key)
+        if cached and cached[0] == stat.st_size and cached[1] == stat.st_mtime_ns:
+            return cached[2]
+        value = file_fingerprint(path)
+        self._entries[key] = (stat.st_size, stat.st_mtime_ns, value)
+        self._dirty = True
+        return value
+
+    def save(self) -> None:
+        if not self._dirty:
+            return
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        paths = list(self._entries)
+        table = pa.table(
+            {
+                "path": paths,
+                "size": pa.array([self._entries[p][0] for p in paths], pa.int64()),
+                "mtime_ns": pa.array([self._entries[p][1] for p in paths], pa.int64()),
+                "fingerprint": [self._entries[p][2] for p in paths],
+            }
+        )
+        with atomic_path(self.path) as tmp:
+            pq.write_table(table, tmp)
+        self._dirty = False
+
+
+class EmbeddingStore:
+    """Embeddings of one model, in shards under ``root / model_id``.
+
+    Parameters
+    ----------
+    root : path
+        The store folder (``<out>/store``).
+    model_id : str
+        Id of model + preprocessing (``EmbeddingBackend.model_id``).
+    dim : int
+        Embedding size.
+    config : dict, optional
+        The model's config, recorded in ``store.json`` and checked on reopening.
+    dtype : {"float32", "float16"}, default="float32"
+        Storage type; float16 halves the disk and memory at ~1e-3 relative error.
+    shard_size : int, default=1024
+        Embeddings per shard: the most work a kill can lose.
+    """
+
+    def __init__(self, root, model_id: str, dim: int, *, config: dict | None = None, dtype: str = "float32", shard_size: int = 1024):
+        if dtype not in _DTYPES:
+            raise ValueError(f"store dtype must be one of {_DTYPES}, got {dtype!r}")
+        if shard_size < 1:
+            raise ValueError(f"shard_size must be >= 1, got {shard_size}")
+        self.folder = Path(root) / model_id
+        self.model_id, self.dim, self.dtype, self.shard_size = model_id, int(dim), dtype, int(shard_size)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        meta_path = self.folder / "store.json"
+        if meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as error:
+                raise ValueError(f"{meta_path} is damaged ({error}); delete {self.folder} to rebuild the store") from None
+            if meta.get("format_version", 0) > STORE_FORMAT_VERSION:
+                raise ValueError(f"{meta_path} has store format {meta['format_version']}; this datasetequity reads up to {STORE_FORMAT_VERSION}")
+            if meta.get("model_id") != model_id or int(meta.get("dim", -1)) != self.dim:
+                raise ValueError(
+                    f"{meta_path} belongs to model {meta.get('model_id')!r} (dim {meta.get('dim')}), "
+                    f"not {model_id!r} (dim {self.dim})"
+                )
+            self.dtype = meta.get("dtype", self.dtype)
+        else:
+            write_json_atomic(
+                meta_path,
+                {"format_version": STORE_FORMAT_VERSION, "model_id": model_id, "dim": self.dim, "dtype": dtype, "config": config or {}},
+            )
+        self._index: dict[str, tuple[Path, int]] | None = None
+        self._pending_ids: list[str] = []
+        self._pending_fps: list[str] = []
+        self._pending_rows: list[np.ndarray] = []
+
+    # -- reading ------------------------------------------------------------------------
+    def shards(self) -> list[Path]:
+        return sorted(self.folder.glob("shard-*.parquet"))
+
+    def _load_index(self) -> dict[str, tuple[Path, int]]:
+        if self._index is None:
+            import pyarrow.parquet as pq
+
+            index: dict[str, tuple[Path, int]] = {}
+            for shard in self.shards():
+                try:
+                    fingerprints = pq.read_table(shard, columns=["fingerprint"]).column(0).to_pylist()
+                except Exception as error:
+                    raise ValueError(f"embedding shard {shard} is damaged ({error}); delete it and rerun to re-embed its images") from None
+                for row, fp in enumerate(fingerprints):
+                    index.setdefault(fp, (shard, row))
+            self._index = index
+        return self._index
+
+    def __contains__(self, fingerprint: str) -> bool:
+        return fingerprint in self._load_index()
+
+    def __len__(self) -> int:
+        return len(self._load_index())
+
+    def get(self, fingerprints) -> np.ndarray:
+        """Embeddings (float32, shape (n, dim)) in the order of ``fingerprints``; KeyError if one is missing."""
+        import pyarrow.parquet as pq
+
+        index = self._load_index()
+        out = np.empty((len(fingerprints), self.dim), dtype=np.float32)
+        by_shard: dict[Path, list[tuple[int, int]]] = {}
+        for position, fp in enumerate(fingerprints):
+            try:
+                shard, row = index[fp]
+            except KeyError:
+                raise KeyError(f"no stored embedding for fingerprint {fp!r} under model {self.model_id!r}") from None
+            by_shard.setdefault(shard, []).append((position, row))
+        for shard, wanted in by_shard.items():
+            column = pq.read_table(shard, columns=["embedding"]).column(0).combine_chunks()
+            matrix = column.values.to_numpy(zero_copy_only=False).reshape(-1, self.dim)
+            positions, rows = zip(*wanted)
+            out[list(positions)] = matrix[list(rows)]
+        return out
+
+    # -- writing ------------------------------------------------------------------------
+    def add(self, sample_ids, fingerprints, embeddings: np.ndarray) -> None:
+        """Queue embeddings; a shard is written each time ``shard_size`` are queued."""
+        embeddings = np.asarray(embeddings)
+        if embeddings.ndim != 2 or embeddings.shape[1] != self.dim:
+            raise ValueError(f"Expected embeddings of shape (n, {self.dim}), got {embeddings.shape}")
+        self._pending_ids.extend(sample_ids)
+        self._pending_fps.extend(fingerprints)
+        self._pending_rows.extend(embeddings)
+        while len(self._pending_ids) >= self.shard_size:
+            self._write(self.shard_size)
+
+    def flush(self) -> None:
+        """Write whatever is queued as a (possibly short) shard."""
+        if self._pending_ids:
+            self._write(len(self._pending_ids))
+
+    def _write(self, count: int) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        ids, fps = self._pending_ids[:count], self._pending_fps[:count]
+        matrix = np.stack(self._pending_rows[:count]).astype(self.dtype)
+        del self._pending_ids[:count], self._pending_fps[:count], self._pending_rows[:count]
+        value_type = pa.float16() if self.dtype == "float16" else pa.float32()
+        embedding = pa.FixedSizeListArray.from_arrays(pa.array(matrix.ravel(), type=value_type), self.dim)
+        table = pa.table({"sample_id": pa.array(ids, pa.string()), "fingerprint": pa.array(fps, pa.string()), "embedding": embedding})
+        # Time-ordered name plus a random part: two writers never collide.
+        shard = self.folder / f"shard-{len(self.shards()):06d}-{uuid.uuid4().hex[:8]}.parquet"
+        with atomic_path(shard) as tmp:
+            pq.write_table(table, tmp)
+        if self._index is not None:
+            for row, fp in enumerate(fps):
+                self._index.setdefault(fp, (shard, row))
