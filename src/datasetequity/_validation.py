@@ -40,7 +40,7 @@ def check_probability_array(p: np.ndarray, name: str = "p", ids=None) -> None:
     bad = ~((p >= 0) & (p <= 1))  # NaN compares False both ways, so it counts as bad
     if np.any(bad):
         where = int(np.flatnonzero(bad.ravel())[0])
-        value = p.ravel()[where]
+        value = float(p.ravel()[where])
         label = f"sample {ids[where]!r}" if ids is not None else f"index {where}"
         raise ValueError(f"{name} must be in [0, 1], got {value!r} for {label}")
 

@@ -68,7 +68,11 @@ class LikelihoodBank:
         likelihood = table["likelihood"].to_numpy(dtype=np.float64)
         check_probability_array(likelihood, "likelihood", ids.tolist())
         self._table = table.reset_index(drop=True)
-        self._table["sample_id"] = ids.to_numpy()
+        # One dtype for the id and path columns, whether built here or read back from Parquet.
+        self._table["sample_id"] = pd.Series(ids.to_numpy(dtype=object), dtype=object)
+        self._table["path"] = pd.Series(
+            [None if pd.isna(p) else str(p) for p in self._table["path"]], dtype=object
+        )
         self.meta = dict(meta or {})
         self._index: dict[str, int] | None = None
 
@@ -103,7 +107,7 @@ class LikelihoodBank:
             table["largest_cluster_size"] = result.largest_cluster_size
             table["likelihood"] = result.likelihood
             table["probability"] = result.probability
-            table["is_noise"] = result.is_noise
+            is_noise = result.is_noise
         else:
             likelihood = np.asarray(likelihood, dtype=np.float64)
             check_probability_array(likelihood, "likelihood", ids)
@@ -112,10 +116,11 @@ class LikelihoodBank:
             table["largest_cluster_size"] = pd.array([pd.NA] * n, dtype="Int64")
             table["likelihood"] = likelihood
             table["probability"] = np.nan
-            table["is_noise"] = False
+            is_noise = np.zeros(n, dtype=bool)
         coords = np.full((n, 3), np.nan) if coordinates is None else np.asarray(coordinates, dtype=np.float64)
         for axis, name in enumerate("xyz"):
             table[name] = coords[:, axis] if coords.ndim == 2 and coords.shape[1] > axis else np.nan
+        table["is_noise"] = is_noise
         if metadata is not None:
             for column in metadata.columns:
                 if column not in table.columns:

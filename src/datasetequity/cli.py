@@ -39,7 +39,7 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
                    help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")
     g.add_argument("--eps-method", choices=EPS_METHODS, default="quantile",
                    help="how to choose eps when --eps is omitted: a quantile of the k-distances, or their knee (default: %(default)s)")
-    g.add_argument("--eps-quantile", type=float, default=0.5, help="k-distance quantile for --eps-method quantile (default: %(default)s)")
+    g.add_argument("--eps-quantile", type=float, default=0.9, help="k-distance quantile for --eps-method quantile (default: %(default)s)")
     g.add_argument("--min-samples", type=int, default=5, help="DBSCAN/HDBSCAN min_samples, the point itself included (default: %(default)s)")
     g.add_argument("--min-cluster-size", type=int, default=None, help="HDBSCAN min_cluster_size (default: max(2, min-samples))")
     g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
@@ -121,8 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
                        description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
-    p.add_argument("dest", metavar="DIR", type=Path)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("dest", metavar="DIR", type=Path, help="folder to write the photos into")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random crops (default: %(default)s)")
     return parser
 
 
@@ -187,8 +187,9 @@ def _embed_options(args) -> dict:
     return options
 
 
-def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused=None, out=None, file=sys.stdout) -> None:
+def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused=None, out=None, file=None) -> None:
     """The analyze summary: counts, chosen eps, likelihood quantiles, rarest clusters, stage times."""
+    file = file or sys.stdout
     table = bank.to_pandas()
     counts = bank.counts()
     params = bank.meta.get("parameters", {})

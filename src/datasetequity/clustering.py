@@ -76,7 +76,7 @@ def _knee(sorted_values: np.ndarray) -> float:
     return float(sorted_values[int(np.argmax(x - y))])
 
 
-def auto_eps(points: np.ndarray, min_samples: int, method: str = "quantile", quantile: float = 0.5) -> float:
+def auto_eps(points: np.ndarray, min_samples: int, method: str = "quantile", quantile: float = 0.9) -> float:
     """Choose DBSCAN's ``eps`` from the k-distance curve, k = ``min_samples``.
 
     Parameters
@@ -86,9 +86,11 @@ def auto_eps(points: np.ndarray, min_samples: int, method: str = "quantile", qua
     method : {"quantile", "knee"}, default="quantile"
         ``"quantile"`` takes the ``quantile`` of the k-distances: that share of the
         points become core points. ``"knee"`` takes the knee of the sorted k-distance
-        curve (Kneedle), the textbook heuristic, which on heavy-tailed data tends to
-        pick an eps so large that clusters merge (see docs/method.md).
-    quantile : float, default=0.5
+        curve (Kneedle), the textbook heuristic. On 3-D t-SNE output the 0.9 quantile
+        matched or beat the knee on planted clusters and on real photos
+        (``benchmarks/results/defaults.md``); lower quantiles split t-SNE clusters into
+        many pieces. See docs/method.md.
+    quantile : float, default=0.9
 
     Returns
     -------
@@ -115,7 +117,7 @@ def cluster_points(
     eps: float | None = None,
     min_samples: int = 5,
     eps_method: str = "quantile",
-    eps_quantile: float = 0.5,
+    eps_quantile: float = 0.9,
     min_cluster_size: int | None = None,
 ) -> ClusteringResult:
     """Cluster projected points.
@@ -165,7 +167,9 @@ def cluster_points(
 
         if eps is None:
             eps = auto_eps(points, min_samples, method=eps_method, quantile=eps_quantile)
-            params.update(eps=eps, eps_source=f"auto:{eps_method}", eps_quantile=eps_quantile if eps_method == "quantile" else None)
+            params.update(eps=eps, eps_source=f"auto:{eps_method}")
+            if eps_method == "quantile":
+                params["eps_quantile"] = eps_quantile
         else:
             if not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
                 raise ValueError(f"eps must be a finite number > 0, got {eps!r}")

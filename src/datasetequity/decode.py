@@ -63,9 +63,10 @@ def decode_image(source, *, max_pixels: int = DEFAULT_MAX_PIXELS, draft_size: tu
     max_pixels : int, default=178_956_970
         Refuse images with more pixels than this (decompression-bomb guard), before
         decoding them.
-    draft_size : (width, height), optional
+    draft_size : (width, height) or callable, optional
         For JPEGs, let the decoder downscale by a power of two in the DCT domain while
-        keeping at least this size (much faster for large photos).
+        keeping at least this size (much faster for large photos). A callable gets the
+        image's ``(width, height)`` and returns the size.
     name : str, optional
         What to call the image in error messages (defaults to the path).
 
@@ -122,7 +123,9 @@ def decode_image(source, *, max_pixels: int = DEFAULT_MAX_PIXELS, draft_size: tu
             if width == 0 or height == 0:
                 raise DecodeError(f"{label}: image has zero size {width}x{height}")
             if draft_size is not None and image.format == "JPEG":
-                image.draft("RGB", tuple(int(v) for v in draft_size))
+                wanted = draft_size(width, height) if callable(draft_size) else draft_size
+                if wanted is not None:
+                    image.draft("RGB", tuple(int(v) for v in wanted))
             try:
                 image.load()
                 image = ImageOps.exif_transpose(image)

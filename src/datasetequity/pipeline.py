@@ -41,7 +41,7 @@ class DatasetEquity:
         DBSCAN radius in projected units. When omitted it is chosen from the
         k-distance curve (``eps_method``); the chosen value is in ``eps_``.
     eps_method : {"quantile", "knee"}, default="quantile"
-    eps_quantile : float, default=0.5
+    eps_quantile : float, default=0.9
     min_samples : int, default=5
     min_cluster_size : int, optional
         HDBSCAN only.
@@ -75,8 +75,8 @@ class DatasetEquity:
     --------
     >>> from sklearn.datasets import make_blobs
     >>> X, _ = make_blobs([60, 20, 5], n_features=8, cluster_std=0.5, random_state=0)
-    >>> model = DatasetEquity(projection="none", eps=2.0, min_samples=3).fit(X)
-    >>> sorted(set(model.likelihood_.round(3)))
+    >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3).fit(X)
+    >>> sorted(set(model.likelihood_.round(3).tolist()))
     [0.083, 0.333, 1.0]
     """
 
@@ -90,7 +90,7 @@ class DatasetEquity:
         cluster: str = "dbscan",
         eps: float | None = None,
         eps_method: str = "quantile",
-        eps_quantile: float = 0.5,
+        eps_quantile: float = 0.9,
         min_samples: int = 5,
         min_cluster_size: int | None = None,
         noise_policy: str = "singleton",

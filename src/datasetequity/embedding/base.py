@@ -11,6 +11,7 @@ import numpy as np
 __all__ = ["EmbeddingBackend", "Preprocess", "RESIZE_MODES"]
 
 RESIZE_MODES = ("squash", "center-crop")
+_FILTERS = {"bicubic": "BICUBIC", "bilinear": "BILINEAR"}
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,11 @@ class Preprocess:
     mean, std : tuple of 3 floats
         Per-channel normalisation of pixels scaled to [0, 1].
     draft : bool
-        Let JPEG decoding downscale in the DCT domain to at least the resize target.
+        Let JPEG decoding downscale in the DCT domain, to no less than twice the resize
+        target: with a 2x margin the embeddings match full decoding (cosine >= 0.999 in
+        the tests), with none they do not (0.987 for a 1600x900 photo).
+    interpolation : {"bicubic", "bilinear"}
+        Resampling filter of the resize (antialiased).
     """
 
     size: int = 224
@@ -36,8 +41,11 @@ class Preprocess:
     mean: tuple = (0.5, 0.5, 0.5)
     std: tuple = (0.5, 0.5, 0.5)
     draft: bool = True
+    interpolation: str = "bicubic"
 
     def __post_init__(self):
+        if self.interpolation not in _FILTERS:
+            raise ValueError(f"interpolation must be one of {tuple(_FILTERS)}, got {self.interpolation!r}")
         if self.resize not in RESIZE_MODES:
             raise ValueError(f"resize must be one of {RESIZE_MODES}, got {self.resize!r}")
         if not (isinstance(self.size, int) and self.size >= 8):
@@ -47,21 +55,21 @@ class Preprocess:
         if not self.draft:
             return None
         if self.resize == "squash":
-            return (self.size, self.size)
-        short = round(self.size / 0.875)
-        scale = short / min(width, height)
+            return (2 * self.size, 2 * self.size)
+        scale = 2 * round(self.size / 0.875) / min(width, height)
         return (max(1, round(width * scale)), max(1, round(height * scale)))
 
     def __call__(self, image) -> np.ndarray:
         from PIL import Image
 
+        resample = getattr(Image, _FILTERS[self.interpolation])
         if self.resize == "squash":
-            image = image.resize((self.size, self.size), Image.BILINEAR)
+            image = image.resize((self.size, self.size), resample)
         else:
             short = round(self.size / 0.875)
             w, h = image.size
             scale = short / min(w, h)
-            image = image.resize((max(self.size, round(w * scale)), max(self.size, round(h * scale))), Image.BILINEAR)
+            image = image.resize((max(self.size, round(w * scale)), max(self.size, round(h * scale))), resample)
             w, h = image.size
             left, top = (w - self.size) // 2, (h - self.size) // 2
             image = image.crop((left, top, left + self.size, top + self.size))

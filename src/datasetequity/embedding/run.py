@@ -36,13 +36,7 @@ class _DecodeDataset:
     def __getitem__(self, index):
         sample_id, path, _ = self.items[index]
         try:
-            from PIL import Image
-
-            draft = None
-            if self.preprocess.draft:
-                with Image.open(path) as probe:
-                    draft = self.preprocess.draft_size(*probe.size)
-            image = decode_image(path, max_pixels=self.max_pixels, draft_size=draft)
+            image = decode_image(path, max_pixels=self.max_pixels, draft_size=self.preprocess.draft_size)
             return index, self.preprocess(image), None
         except DecodeError as error:
             return index, None, str(error)

@@ -1,0 +1,132 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from datasetequity import LikelihoodBank, generalized_focal_weight
+from datasetequity.cli import build_parser, main
+
+
+def test_analyze_end_to_end_on_real_photos(sample_folder, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["analyze", str(sample_folder), "--out", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+    assert main(["analyze", str(sample_folder), "--out", str(out), "--seed", "0"]) == 0
+    printed = capsys.readouterr().out
+    for field in ("samples            45", "embedded           0 new, 45 reused", "clusters", "noise fraction",
+                  "eps ", "likelihood         min", "rarest clusters", "time per stage", "bank"):
+        assert field in printed
+    bank = LikelihoodBank.load(out)
+    assert len(bank) == 45
+    config = (out / "config.toml").read_text()
+    assert 'projection = "tsne3d"' in config and "seed = 0" in config
+
+
+def test_console_script_runs(sample_folder, tmp_path):
+    """The installed entry point, in a subprocess, as a user would call it."""
+    result = subprocess.run(
+        [sys.executable, "-m", "datasetequity.cli", "analyze", str(sample_folder / "flower"), "--out", str(tmp_path / "r"),
+         "--projection", "pca", "--cluster", "hdbscan", "--noise-policy", "group", "--quiet"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    meta = json.loads((tmp_path / "r" / "bank.json").read_text())
+    assert meta["parameters"]["projection"] == "pca" and meta["parameters"]["cluster"] == "hdbscan"
+    assert meta["parameters"]["noise_policy"] == "group"
+
+
+def test_config_file_sets_flags_and_command_line_wins(sample_folder, tmp_path):
+    config = tmp_path / "equity.toml"
+    config.write_text('[datasetequity]\nprojection = "tsne2d"\neps = 3.0\nmin-samples = 3\nseed = 4\n')
+    out = tmp_path / "run"
+    assert main(["analyze", str(sample_folder), "--out", str(out), "--config", str(config), "--seed", "9", "--quiet"]) == 0
+    params = LikelihoodBank.load(out).meta["parameters"]
+    assert params["projection"] == "tsne2d" and params["eps"] == 3.0 and params["min_samples"] == 3
+    assert params["seed"] == 9
+    assert LikelihoodBank.load(out).to_pandas()["z"].isna().all()
+    resolved = (out / "config.toml").read_text()
+    assert "eps = 3.0" in resolved and "seed = 9" in resolved
+    bad = tmp_path / "bad.toml"
+    bad.write_text("epsilon = 2\n")
+    with pytest.raises(SystemExit, match="unknown key 'epsilon'"):
+        main(["analyze", str(sample_folder), "--out", str(out), "--config", str(bad)])
+
+
+def test_cluster_precomputed_parquet_and_npy(tmp_path, capsys):
+    from sklearn.datasets import make_blobs
+
+    X, _ = make_blobs([80, 30, 6], n_features=16, random_state=0)
+    ids = [f"frame_{i:04d}" for i in range(len(X))]
+    values = pa.array(X.astype(np.float32).ravel())
+    pq.write_table(pa.table({"sample_id": ids, "embedding": pa.ListArray.from_arrays(np.arange(0, X.size + 1, 16, dtype=np.int32), values)}),
+                   tmp_path / "emb.parquet")
+    assert main(["cluster", str(tmp_path / "emb.parquet"), "--out", str(tmp_path / "a"), "--seed", "1"]) == 0
+    assert "samples            116" in capsys.readouterr().out
+    np.save(tmp_path / "emb.npy", X)
+    (tmp_path / "ids.txt").write_text("\n".join(ids) + "\n")
+    assert main(["cluster", str(tmp_path / "emb.npy"), "--ids", str(tmp_path / "ids.txt"), "--out", str(tmp_path / "b"), "--seed", "1", "--quiet"]) == 0
+    a, b = LikelihoodBank.load(tmp_path / "a").to_pandas(), LikelihoodBank.load(tmp_path / "b").to_pandas()
+    assert a["sample_id"].tolist() == ids
+    np.testing.assert_allclose(a["likelihood"], b["likelihood"])
+
+
+def test_embed_then_cluster_from_the_store(sample_folder, tmp_path):
+    out = tmp_path / "emb"
+    export = tmp_path / "embeddings.parquet"
+    assert main(["embed", str(sample_folder), "--out", str(out), "--export", str(export), "--quiet"]) == 0
+    table = pq.read_table(export)
+    assert table.num_rows == 45 and table.schema.field("embedding").type.list_size == 1280
+    assert main(["cluster", str(out), "--out", str(tmp_path / "bank"), "--quiet"]) == 0
+    bank = LikelihoodBank.load(tmp_path / "bank")
+    assert len(bank) == 45 and bank.meta["model"]["model"] == "efficientnet-lite0"
+    assert bank.to_pandas()["path"].iloc[0].endswith(".jpg")
+
+
+def test_weights_command(analyzed, tmp_path, capsys):
+    out = tmp_path / "w.csv"
+    assert main(["weights", str(analyzed.out), "--eta", "0.5", "--gamma", "2", "--out", str(out)]) == 0
+    table = pd.read_csv(out)
+    assert list(table.columns) == ["sample_id", "likelihood", "weight"] and len(table) == 45
+    np.testing.assert_allclose(table["weight"], generalized_focal_weight(table["likelihood"].to_numpy(), eta=0.5, gamma=2))
+    assert "wrote 45 weights" in capsys.readouterr().out
+    assert main(["weights", str(analyzed.out), "--out", str(tmp_path / "w.parquet")]) == 0
+    assert len(pd.read_parquet(tmp_path / "w.parquet")) == 45
+
+
+def test_sample_command(tmp_path, capsys):
+    assert main(["sample", str(tmp_path / "s")]) == 0
+    assert "wrote 45 photos" in capsys.readouterr().out
+    assert len(list((tmp_path / "s" / "night").glob("*.jpg"))) == 3
+
+
+def test_errors_are_one_clear_line(tmp_path, capsys):
+    assert main(["analyze", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
+    assert "datasetequity: error: source" in capsys.readouterr().err
+    assert main(["weights", str(tmp_path), "--out", str(tmp_path / "w.csv")]) == 2
+    assert "no likelihood bank" in capsys.readouterr().err
+    np.save(tmp_path / "bad.npy", np.array([[1.0, np.nan], [0.0, 1.0]]))
+    assert main(["cluster", str(tmp_path / "bad.npy"), "--out", str(tmp_path / "o")]) == 2
+    assert "must be finite" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["analyze", str(tmp_path), "--out", str(tmp_path), "--noise-policy", "drop"])
+
+
+def test_help_documents_every_flag():
+    parser = build_parser()
+    from datasetequity.cli import _subparser
+
+    for command in ("analyze", "embed", "cluster", "weights", "sample"):
+        sub = _subparser(parser, command)
+        for action in sub._actions:
+            if action.option_strings and action.dest != "help":
+                assert action.help, f"{command} {action.option_strings} has no help"
+        text = sub.format_help()
+        if command == "analyze":
+            for flag in ("--seed", "--eps", "--min-samples", "--projection", "--cluster", "--noise-policy", "--batch-size",
+                         "--device", "--config", "--workers"):
+                assert flag in text

@@ -1,0 +1,127 @@
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+from sklearn.datasets import make_blobs
+
+from datasetequity import DatasetEquity, LikelihoodBank, analyze
+from datasetequity.bank import BANK_COLUMNS
+from datasetequity.embedding.efficientnet_lite import EfficientNetLite0
+
+from conftest import write_photos
+
+
+def test_analyze_writes_a_complete_bank(analyzed, sample_folder):
+    bank = LikelihoodBank.load(analyzed.out)
+    table = bank.to_pandas()
+    assert list(table.columns[: len(BANK_COLUMNS)]) == list(BANK_COLUMNS)
+    assert len(table) == 45 and analyzed.embedded == 45 and analyzed.errors == []
+    assert table["sample_id"].tolist() == sorted(table["sample_id"])
+    assert table["path"].iloc[0] == table["sample_id"].iloc[0] + ".jpg"
+    assert (table["likelihood"] > 0).all() and table["likelihood"].max() == 1.0
+    assert table[["x", "y", "z"]].notna().all().all()
+    meta = bank.meta
+    assert meta["parameters"]["projection"] == "tsne3d" and meta["parameters"]["eps_source"].startswith("auto")
+    assert meta["model"]["model"] == "efficientnet-lite0" and meta["source"]["name"] == "folder"
+    assert meta["versions"]["datasetequity"] and meta["created"]
+    assert meta["counts"]["samples"] == 45
+    for name in ("bank.parquet", "bank.json", "errors.csv"):
+        assert (analyzed.out / name).is_file()
+
+
+def test_planted_night_photos_are_found_rare(analyzed):
+    from sklearn.metrics import roc_auc_score
+
+    table = analyzed.bank.to_pandas()
+    night = table["sample_id"].str.startswith("night/").to_numpy()
+    # With the default settings (seed 0) two of the three night photos are the rarest
+    # samples of the bank; the third joins the day cluster (benchmarks/results/defaults.md).
+    rarest = table.nsmallest(2, "likelihood")["sample_id"]
+    assert rarest.str.startswith("night/").all()
+    assert roc_auc_score(night, 1 - table["likelihood"]) >= 0.75
+
+
+def test_rerun_on_unchanged_folder_does_no_embedding_work(analyzed, sample_folder, monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("the network was built although every embedding is stored")
+
+    monkeypatch.setattr(EfficientNetLite0, "_build", refuse)
+    again = analyze(sample_folder, analyzed.out, progress=False, seed=0)
+    assert again.embedded == 0 and again.reused == 45
+    pd.testing.assert_frame_equal(again.bank.to_pandas(), analyzed.bank.to_pandas())
+
+
+def test_grown_folder_embeds_only_new_images(sample_folder, tmp_path, china, flower):
+    folder = tmp_path / "data"
+    shutil.copytree(sample_folder, folder)
+    out = tmp_path / "run"
+    first = analyze(folder, out, progress=False)
+    assert first.embedded == 45
+    write_photos(folder / "added", flower, 4, seed=5)
+    second = analyze(folder, out, progress=False)
+    assert second.embedded == 4 and second.reused == 45 and len(second.bank) == 49
+    (folder / "day" / "temple_00.jpg").unlink()
+    (folder / "day" / "temple_01.jpg").write_bytes((folder / "flower" / "flower_00.jpg").read_bytes())
+    third = analyze(folder, out, progress=False)
+    # The changed file has the content of a stored one: reused, nothing embedded.
+    assert third.embedded == 0 and len(third.bank) == 48
+
+
+def test_same_seed_same_bank_and_other_seed_differs(sample_folder, analyzed, tmp_path):
+    again = analyze(sample_folder, tmp_path / "again", progress=False, seed=0)
+    pd.testing.assert_frame_equal(again.bank.to_pandas(), analyzed.bank.to_pandas())
+    other = analyze(sample_folder, analyzed.out, progress=False, seed=1, projection="tsne3d")
+    assert not np.allclose(other.bank.to_pandas()["x"], analyzed.bank.to_pandas()["x"])
+    analyze(sample_folder, analyzed.out, progress=False, seed=0)  # leave the shared run as it was
+
+
+def test_bad_images_are_skipped_and_recorded(sample_folder, tmp_path):
+    folder = tmp_path / "data"
+    shutil.copytree(sample_folder / "flower", folder / "flower")
+    (folder / "broken.jpg").write_bytes(b"\xff\xd8\xff garbage")
+    (folder / "empty.png").write_bytes(b"")
+    result = analyze(folder, tmp_path / "run", progress=False)
+    assert len(result.bank) == 12
+    errors = pd.read_csv(tmp_path / "run" / "errors.csv")
+    assert sorted(errors["sample_id"]) == ["broken", "empty"]
+    assert errors.set_index("sample_id").loc["empty", "reason"].endswith("empty file (0 bytes)")
+    assert result.bank.meta["skipped_inputs"] == 2
+
+
+def test_estimator_on_blobs_matches_stagewise_functions():
+    from datasetequity import cluster_likelihood, cluster_points, project
+
+    X, y = make_blobs([150, 40, 10], n_features=32, random_state=1)
+    model = DatasetEquity(seed=2).fit(X)
+    points, _ = project(X, "tsne3d", seed=2)
+    labels = cluster_points(points).labels
+    expected = cluster_likelihood(labels, "singleton")
+    np.testing.assert_array_equal(model.labels_, labels)
+    np.testing.assert_allclose(model.likelihood_, expected.likelihood)
+    assert model.coordinates_.shape == (200, 3) and model.eps_ == pytest.approx(model.params_["eps"])
+    bank = model.to_bank([f"s{i}" for i in range(200)])
+    np.testing.assert_allclose(bank.weights([f"s{i}" for i in range(200)]), model.weights())
+
+
+def test_estimator_bad_arguments():
+    X = np.random.default_rng(0).normal(size=(20, 4))
+    for kwargs, match in [
+        ({"projection": "umap"}, "projection must be one of"),
+        ({"cluster": "kmeans"}, "cluster must be one of"),
+        ({"noise_policy": "drop"}, "noise_policy must be one of"),
+        ({"min_samples": 0}, "min_samples must be >= 1"),
+        ({"perplexity": -1}, "perplexity must be a number > 0"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            DatasetEquity(**kwargs).fit(X)
+    with pytest.raises(ValueError, match="Expected 20 sample ids"):
+        DatasetEquity().fit(X, ["a"])
+
+
+def test_analyze_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        analyze(tmp_path / "nowhere", tmp_path / "out", progress=False)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no images found"):
+        analyze(tmp_path / "empty", tmp_path / "out", progress=False)
