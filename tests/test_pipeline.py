@@ -125,3 +125,17 @@ def test_analyze_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no images found"):
         analyze(tmp_path / "empty", tmp_path / "out", progress=False)
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(0, 2**16), st.integers(8, 40), st.sampled_from(["tsne3d", "tsne2d", "pca"]))
+def test_property_same_seed_same_bank(seed, n, projection):
+    X = np.random.default_rng(seed).normal(size=(n, 12))
+    first = DatasetEquity(projection=projection, seed=seed).fit(X).to_bank().to_pandas()
+    second = DatasetEquity(projection=projection, seed=seed).fit(X).to_bank().to_pandas()
+    pd.testing.assert_frame_equal(first, second)
+    assert (first["likelihood"] > 0).all() and first["likelihood"].max() == 1.0

@@ -303,7 +303,10 @@ def _run_cluster(args) -> int:
         ids, embeddings = load_precomputed(args.embeddings, args.ids)
         paths, meta = None, {"embeddings": {"file": str(args.embeddings)}}
     timings = {"load": time.perf_counter() - start}
-    bank = fit_bank(ids, embeddings, args.out, paths=paths, meta=meta, timings=timings, **_fit_options(args))
+    from ._lock import RunLock
+
+    with RunLock(args.out):
+        bank = fit_bank(ids, embeddings, args.out, paths=paths, meta=meta, timings=timings, **_fit_options(args))
     _save_config(args.out, args)
     if not args.quiet:
         print_summary(bank, timings, out=args.out)
@@ -341,6 +344,8 @@ def _run_sample(args) -> int:
 
 
 def main(argv=None) -> int:
+    from ._lock import RunLockedError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "config", None):
@@ -350,7 +355,7 @@ def main(argv=None) -> int:
     runner = {"analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights, "sample": _run_sample}[args.command]
     try:
         return runner(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError) as error:
+    except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"datasetequity: error: {message}", file=sys.stderr)
         return 2

@@ -234,11 +234,13 @@ class AnalysisResult:
 
 
 def _write_errors(out: Path, errors) -> None:
+    from .sources.base import printable_name
+
     with atomic_path(out / "errors.csv") as tmp:
         with open(tmp, "w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow(["sample_id", "path", "stage", "reason"])
-            writer.writerows(errors)
+            writer.writerows([printable_name(str(field)) for field in row] for row in errors)
 
 
 def embed_source(
@@ -263,7 +265,18 @@ def embed_source(
 
     Returns ``(samples, embeddings, result)``: the samples that have an embedding, their
     embeddings (float32, in sample order) and an :class:`AnalysisResult` without a bank.
+    Holds the output folder's lock while it runs.
     """
+    from ._lock import RunLock
+
+    with RunLock(out):
+        return _embed_source(**{k: v for k, v in locals().items() if k != "RunLock"})
+
+
+def _embed_source(
+    source, out, *, model, device, batch_size, workers, resize, image_size, draft, weights,
+    store_dtype, shard_size, max_pixels, progress, dataset_options,
+):
     from .decode import DEFAULT_MAX_PIXELS
     from .embedding import Preprocess, create_embedding
     from .embedding.run import embed_samples
@@ -355,22 +368,25 @@ def analyze(
     again. Returns an :class:`AnalysisResult`; ``result.bank`` is the
     :class:`LikelihoodBank` also written to ``out/bank.parquet`` and ``out/bank.json``.
     """
-    samples, embeddings, result = embed_source(
-        source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
-        image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
-        max_pixels=max_pixels, progress=progress, dataset_options=dataset_options,
-    )
-    if result.interrupted:
+    from ._lock import RunLock
+
+    with RunLock(out):
+        samples, embeddings, result = _embed_source(
+            source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
+            image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
+            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options,
+        )
+        if result.interrupted:
+            return result
+        if not samples:
+            raise ValueError(f"no image could be embedded; see {result.out / 'errors.csv'} for the reasons")
+        metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else None
+        meta = {"model": {"id": result.model_id, **result.model_config}, "source": result.source}
+        result.bank = fit_bank(
+            [s.sample_id for s in samples], embeddings, result.out, paths=[s.relpath for s in samples],
+            metadata=metadata, meta=meta, errors=len(result.errors), timings=result.timings, **fit_options,
+        )
         return result
-    if not samples:
-        raise ValueError(f"no image could be embedded; see {result.out / 'errors.csv'} for the reasons")
-    metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else None
-    meta = {"model": {"id": result.model_id, **result.model_config}, "source": result.source}
-    result.bank = fit_bank(
-        [s.sample_id for s in samples], embeddings, result.out, paths=[s.relpath for s in samples],
-        metadata=metadata, meta=meta, errors=len(result.errors), timings=result.timings, **fit_options,
-    )
-    return result
 
 
 def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors: int = 0, timings=None, **fit_options) -> LikelihoodBank:

@@ -63,8 +63,13 @@ class FingerprintCache:
 
     def fingerprint(self, path) -> str:
         """Fingerprint of ``path``; raises OSError if the file cannot be read."""
-        key = os.fsdecode(os.path.abspath(path))
+        import stat as stat_kind
+
+        key = os.path.abspath(os.fsdecode(path))
         stat = os.stat(path)
+        if not stat_kind.S_ISREG(stat.st_mode):
+            # A FIFO or device would block or never end; a folder is not an image.
+            raise OSError(f"not a regular file ({'directory' if stat_kind.S_ISDIR(stat.st_mode) else 'special file'})")
         cached = self._entries.get(key)
         if cached and cached[0] == stat.st_size and cached[1] == stat.st_mtime_ns:
             return cached[2]
@@ -82,7 +87,7 @@ class FingerprintCache:
         paths = list(self._entries)
         table = pa.table(
             {
-                "path": paths,
+                "path": [p.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace") for p in paths],
                 "size": pa.array([self._entries[p][0] for p in paths], pa.int64()),
                 "mtime_ns": pa.array([self._entries[p][1] for p in paths], pa.int64()),
                 "fingerprint": [self._entries[p][2] for p in paths],

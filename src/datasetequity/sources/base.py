@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["IMAGE_EXTENSIONS", "Sample", "Source"]
+__all__ = ["IMAGE_EXTENSIONS", "Sample", "Source", "printable_name"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
+
+
+def printable_name(name: str) -> str:
+    """A file name as valid UTF-8: undecodable bytes become ``\\xNN`` escapes.
+
+    Python hands non-UTF-8 file names over with lone surrogates, which no Parquet, JSON or
+    CSV writer accepts; the escaped form is stable, so it can serve as a sample id.
+    """
+    try:
+        name.encode("utf-8")
+        return name
+    except UnicodeEncodeError:
+        return os.fsencode(name).decode("utf-8", "backslashreplace")
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,6 @@ class Source:
 
     def _relpath(self, path: Path) -> str:
         try:
-            return path.relative_to(self.root).as_posix()
+            return printable_name(path.relative_to(self.root).as_posix())
         except ValueError:
-            return str(path)
+            return printable_name(str(path))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .base import IMAGE_EXTENSIONS, Sample, Source
+from .base import IMAGE_EXTENSIONS, Sample, Source, printable_name
 from .registry import register_source
 
 __all__ = ["FolderSource"]
@@ -38,7 +38,7 @@ class FolderSource(Source):
                 if name.startswith(".") or os.path.splitext(name)[1].lower() not in self.extensions:
                     continue
                 path = Path(directory, name)
-                relpath = path.relative_to(self.root).as_posix()
+                relpath = printable_name(path.relative_to(self.root).as_posix())
                 sample_id = relpath[: -len(os.path.splitext(name)[1])]
                 if sample_id in found:
                     raise ValueError(
