@@ -270,7 +270,11 @@ def embed_source(
     from ._lock import RunLock
 
     with RunLock(out):
-        return _embed_source(**{k: v for k, v in locals().items() if k != "RunLock"})
+        return _embed_source(
+            source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
+            image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
+            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options,
+        )
 
 
 def _embed_source(

@@ -59,7 +59,7 @@ class Source:
 
     def describe(self) -> dict:
         """What to record about this source in ``bank.json``."""
-        return {"name": self.name, "root": str(self.root)}
+        return {"name": self.name, "root": str(self.root.resolve())}
 
     def _relpath(self, path: Path) -> str:
         try:

@@ -34,7 +34,7 @@ class ManifestSource(Source):
         self.allow_outside_root = allow_outside_root
 
     def describe(self) -> dict:
-        return {"name": self.name, "root": str(self.root), "manifest": str(self.manifest)}
+        return {"name": self.name, "root": str(self.root.resolve()), "manifest": str(self.manifest.resolve())}
 
     def _records(self):
         suffix = self.manifest.suffix.lower()
