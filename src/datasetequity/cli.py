@@ -19,7 +19,7 @@ _FIT_KEYS = (
 )
 _EMBED_KEYS = (
     "model", "device", "batch_size", "workers", "resize", "image_size", "draft", "weights",
-    "store_dtype", "shard_size", "max_pixels",
+    "store_dtype", "shard_size", "max_pixels", "view_combine",
 )
 
 
@@ -59,6 +59,15 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
                    help="how to read SOURCE (default: folder for a directory, manifest for a .csv/.jsonl file)")
     g.add_argument("--allow-outside-root", action="store_true", default=False,
                    help="let manifest paths point outside the manifest's folder")
+    g.add_argument("--split", default=None,
+                   help="dataset split: kitti train|val|trainval|test; nuscenes train|val|test|mini_train|mini_val|all; "
+                        "waymo training|validation|testing; bdd100k train|val|test (default: the training split)")
+    g.add_argument("--split-file", default=None, help="kitti: a file of frame ids; nuscenes: a file of scene names (one per line)")
+    g.add_argument("--version", dest="dataset_version", default=None, help="nuscenes table version, e.g. v1.0-trainval, v1.0-mini (default: v1.0-trainval)")
+    g.add_argument("--cameras", default=None,
+                   help="comma-separated cameras: nuscenes CAM_FRONT,CAM_BACK,... (default CAM_FRONT); waymo FRONT,SIDE_LEFT,... (default FRONT)")
+    g.add_argument("--view-combine", choices=("mean", "concat"), default="mean",
+                   help="how a sample's several camera embeddings become one: their mean, or concatenation (default: %(default)s)")
     g.add_argument("--model", choices=available_embeddings(), default="efficientnet-lite0", help="embedding backend (default: %(default)s)")
     g.add_argument("--weights", default=None, help="checkpoint to load instead of the backend's bundled weights")
     g.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ... (default: %(default)s)")
@@ -118,6 +127,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=float, default=1.0, help="weight floor; W >= eta/(eta+1); 0 gives the focal form (default: %(default)s)")
     p.add_argument("--gamma", type=float, default=5.0, help="focusing exponent (default: %(default)s)")
     p.add_argument("--out", type=Path, required=True, help="CSV (or .parquet) file to write")
+
+    from .export import EXPORT_FORMATS
+
+    p = sub.add_parser("export", help="write a bank in the form training code reads (dd3d, bevformer, csv, json, parquet)",
+                       description="dd3d: the {id: {cluster_id, cluster_size, largest_cluster_size}} pickle DD3D reads "
+                                   "(kitti_training_cluster_info.pkl); bevformer: a copy of an mmdetection3d/BEVFormer info pkl "
+                                   "whose infos carry cluster_info; csv, json, parquet: the bank table.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--format", dest="fmt", choices=EXPORT_FORMATS, required=True, help="output format")
+    p.add_argument("--out", type=Path, required=True, help="file to write")
+    p.add_argument("--infos", type=Path, default=None, help="bevformer: the info pkl to annotate (a pickle: needs --trust-pickle)")
+    p.add_argument("--trust-pickle", action="store_true", help="allow reading a pickle (pickles can run code when loaded)")
+
+    p = sub.add_parser("import-pkl", help="turn the authors' cluster-info pickle into a bank, for comparison",
+                       description="Read {id: {cluster_id, cluster_size, largest_cluster_size}} (the DatasetEquity authors' format) "
+                                   "into bank.parquet/bank.json. Needs --trust-pickle: pickles can run code when loaded.")
+    p.add_argument("pickle", metavar="PKL", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="folder for the bank")
+    p.add_argument("--trust-pickle", action="store_true", help="allow reading the pickle")
+
+    p = sub.add_parser("explain", help="attribute shares per likelihood band: what is in the rare clusters?",
+                       description="A table of the share of each value of a metadata column (timeofday, weather, location, ...) "
+                                   "per likelihood band, rarest first; for numeric columns, the mean per band.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--by", required=True, help="metadata column of the bank")
+    p.add_argument("--bands", default="0.1,0.25,0.5", help="band edges in (0, 1), comma-separated (default: %(default)s)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table as CSV")
 
     p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
                        description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
@@ -183,6 +219,11 @@ def _embed_options(args) -> dict:
         dataset_options["dataset"] = args.dataset
     if args.allow_outside_root:
         dataset_options["allow_outside_root"] = True
+    for flag, key in (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras")):
+        if getattr(args, flag) is not None:
+            if not args.dataset:
+                raise ValueError(f"--{flag.replace('_', '-').replace('dataset-', '')} needs --dataset")
+            dataset_options[key] = getattr(args, flag)
     options["dataset_options"] = dataset_options
     return options
 
@@ -334,6 +375,47 @@ def _run_weights(args) -> int:
     return 0
 
 
+def _run_export(args) -> int:
+    from .bank import LikelihoodBank
+    from .export import export_bank
+
+    summary = export_bank(LikelihoodBank.load(args.bank), args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle)
+    details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))
+    print(f"wrote {args.fmt} export to {args.out} ({details})")
+    return 0
+
+
+def _run_import(args) -> int:
+    from .export import import_authors_pickle
+
+    bank = import_authors_pickle(args.pickle, trust_pickle=args.trust_pickle)
+    bank.save(args.out)
+    counts = bank.counts()
+    print(f"imported {counts['samples']} samples in {counts['clusters']} clusters into {args.out / 'bank.parquet'}")
+    return 0
+
+
+def _run_explain(args) -> int:
+    import pandas as pd
+
+    from .bank import LikelihoodBank
+    from .explain import explain
+
+    try:
+        edges = [float(e) for e in args.bands.split(",") if e.strip()]
+    except ValueError:
+        raise ValueError(f"--bands must be comma-separated numbers, got {args.bands!r}") from None
+    table = explain(LikelihoodBank.load(args.bank), args.by, edges)
+    with pd.option_context("display.max_columns", 50, "display.width", 160, "display.float_format", "{:.3f}".format):
+        print(table.to_string())
+    if args.out:
+        from ._io import atomic_path
+
+        with atomic_path(args.out) as tmp:
+            table.to_csv(tmp)
+    return 0
+
+
 def _run_sample(args) -> int:
     from .sample import make_sample_folder
 
@@ -352,7 +434,10 @@ def main(argv=None) -> int:
         sub = _subparser(parser, args.command)
         sub.set_defaults(**_load_config(args.config, sub))
         args = parser.parse_args(argv)
-    runner = {"analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights, "sample": _run_sample}[args.command]
+    runner = {
+        "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,
+        "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "sample": _run_sample,
+    }[args.command]
     try:
         return runner(args)
     except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError) as error:

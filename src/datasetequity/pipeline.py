@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import datetime as _dt
+import hashlib
 import os
 import platform
 import time
@@ -260,6 +261,7 @@ def embed_source(
     max_pixels: int | None = None,
     progress: bool = True,
     dataset_options: dict | None = None,
+    view_combine: str = "mean",
 ):
     """Embed every sample of ``source`` into the store under ``out``; embed only what is missing.
 
@@ -273,14 +275,16 @@ def embed_source(
         return _embed_source(
             source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
             image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
-            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options,
+            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
         )
 
 
 def _embed_source(
     source, out, *, model, device, batch_size, workers, resize, image_size, draft, weights,
-    store_dtype, shard_size, max_pixels, progress, dataset_options,
+    store_dtype, shard_size, max_pixels, progress, dataset_options, view_combine,
 ):
+    if view_combine not in VIEW_COMBINE:
+        raise ValueError(f"view_combine must be one of {VIEW_COMBINE}, got {view_combine!r}")
     from .decode import DEFAULT_MAX_PIXELS
     from .embedding import Preprocess, create_embedding
     from .embedding.run import embed_samples
@@ -298,15 +302,37 @@ def _embed_source(
     if not samples:
         raise ValueError(f"no images found in {source.root} (looked for {', '.join(getattr(source, 'extensions', ()))})")
     cache = FingerprintCache(out / "store" / "fingerprints.parquet")
-    fingerprints: dict[str, str] = {}
+    file_fps: dict[str, str | None] = {}
+
+    def fingerprint(path, member) -> str:
+        key = str(path)
+        if key not in file_fps:
+            try:
+                file_fps[key] = cache.fingerprint(path)
+            except OSError as error:
+                reason = "file not found (broken symbolic link?)" if isinstance(error, FileNotFoundError) else (error.strerror or str(error))
+                file_fps[key] = None
+                raise _ReadError(f"{path}: {reason}") from None
+        if file_fps[key] is None:
+            raise _ReadError(f"{path}: unreadable (see its first error)")
+        if member is None:
+            return file_fps[key]
+        # An image inside a file: the file's content plus the position names it exactly.
+        position = f"{file_fps[key]}:{member.row_group}:{member.row}:{member.column}"
+        return hashlib.blake2b(position.encode(), digest_size=16).hexdigest()
+
+    image_fps: dict[str, list[str]] = {}  # sample id -> fingerprint of each of its images
+    locator: dict[str, tuple] = {}
     for sample in samples:
         try:
-            fingerprints[sample.sample_id] = cache.fingerprint(sample.path)
-        except OSError as error:
-            reason = error.strerror or str(error)
-            if isinstance(error, FileNotFoundError):
-                reason = "file not found (broken symbolic link?)"
-            result.errors.append((sample.sample_id, sample.relpath, "read", f"{sample.path}: {reason}"))
+            fps = []
+            for path, member in sample.images():
+                fp = fingerprint(path, member)
+                locator.setdefault(fp, (path, member))
+                fps.append(fp)
+            image_fps[sample.sample_id] = fps
+        except _ReadError as error:
+            result.errors.append((sample.sample_id, sample.relpath, "read", str(error)))
     cache.save()
     result.timings["ingest"] = time.perf_counter() - start
 
@@ -316,33 +342,63 @@ def _embed_source(
         backend_options["weights"] = weights
     backend = create_embedding(model, **backend_options)
     store = EmbeddingStore(out / "store", backend.model_id, backend.dim, config=backend.config(), dtype=store_dtype, shard_size=shard_size)
-    todo, queued = [], set()
-    for sample in samples:
-        fp = fingerprints.get(sample.sample_id)
-        if fp is not None and fp not in store and fp not in queued:
-            todo.append((sample.sample_id, sample.path, fp))
-            queued.add(fp)
+    todo = [(_printable_locator(path, member), (path, member), fp) for fp, (path, member) in locator.items() if fp not in store]
+    # File and row-group order keeps Parquet reads sequential (see embedding.run._ParquetBytes).
+    todo.sort(key=lambda item: (str(item[1][0]), item[1][1].row_group if item[1][1] else 0, item[1][1].row if item[1][1] else 0))
     report = embed_samples(
         todo, backend, store, batch_size=batch_size, workers=workers,
         max_pixels=max_pixels or DEFAULT_MAX_PIXELS, progress=progress,
     )
-    failed = {sample_id for sample_id, _, _ in report.errors}
-    by_id = {s.sample_id: s for s in samples}
-    result.errors.extend((sid, by_id[sid].relpath, "decode", reason) for sid, _, reason in report.errors)
+    bad = dict(report.errors)
     result.embedded, result.interrupted = report.embedded, report.interrupted
     result.timings["embed"] = time.perf_counter() - start
 
-    bad_fps = {fingerprints[sid] for sid in failed}
-    kept = [s for s in samples if s.sample_id in fingerprints and fingerprints[s.sample_id] in store and fingerprints[s.sample_id] not in bad_fps]
-    result.reused = len(kept) - report.embedded
+    kept = []
+    for sample in samples:
+        fps = image_fps.get(sample.sample_id)
+        if fps is None:
+            continue
+        reasons = [bad[fp] for fp in fps if fp in bad]
+        if reasons:
+            result.errors.append((sample.sample_id, sample.relpath, "decode", "; ".join(reasons)))
+        elif all(fp in store for fp in fps):
+            kept.append(sample)
+    result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
     _write_errors(out, result.errors)
     start = time.perf_counter()
-    embeddings = store.get([fingerprints[s.sample_id] for s in kept]) if kept else np.empty((0, backend.dim), np.float32)
+    embeddings = _combine_views([image_fps[s.sample_id] for s in kept], store, backend.dim, view_combine)
     result.timings["load"] = time.perf_counter() - start
-    result.model_config = backend.config()
+    result.model_config = dict(backend.config(), view_combine=view_combine) if any(s.views for s in samples) else backend.config()
     result.model_id = backend.model_id
     result.source = source.describe()
     return kept, embeddings, result
+
+
+class _ReadError(OSError):
+    pass
+
+
+def _printable_locator(path, member) -> str:
+    from .sources.base import printable_name
+
+    text = printable_name(str(path))
+    return text if member is None else f"{text} [row group {member.row_group}, row {member.row}]"
+
+
+VIEW_COMBINE = ("mean", "concat")
+
+
+def _combine_views(fingerprints: list[list[str]], store, dim: int, how: str) -> np.ndarray:
+    """One embedding per sample from its images': the mean, or their concatenation."""
+    if not fingerprints:
+        return np.empty((0, dim), np.float32)
+    views = len(fingerprints[0])
+    if views == 1:
+        return store.get([fps[0] for fps in fingerprints])
+    per_view = [store.get([fps[v] for fps in fingerprints]) for v in range(views)]
+    if how == "mean":
+        return np.mean(per_view, axis=0, dtype=np.float64).astype(np.float32)
+    return np.concatenate(per_view, axis=1)
 
 
 def analyze(
@@ -362,11 +418,15 @@ def analyze(
     max_pixels: int | None = None,
     progress: bool = True,
     dataset_options: dict | None = None,
+    view_combine: str = "mean",
     **fit_options,
 ) -> AnalysisResult:
     """Run every stage on ``source`` and save the bank under ``out``.
 
-    ``source`` is a folder of images, a CSV/JSONL manifest or a :class:`Source`.
+    ``source`` is a folder of images, a CSV/JSONL manifest or a :class:`Source`;
+    ``dataset_options`` pick and configure a registered source (``{"dataset": "kitti",
+    "split": "train"}``). A sample with several images (nuScenes cameras) gets the mean
+    of their embeddings, or with ``view_combine="concat"`` their concatenation.
     ``fit_options`` go to :class:`DatasetEquity` (projection, cluster, eps, min_samples,
     noise_policy, seed, ...). Images already embedded under ``out`` are not embedded
     again. Returns an :class:`AnalysisResult`; ``result.bank`` is the
@@ -378,7 +438,7 @@ def analyze(
         samples, embeddings, result = _embed_source(
             source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
             image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
-            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options,
+            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
         )
         if result.interrupted:
             return result

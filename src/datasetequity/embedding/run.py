@@ -18,25 +18,52 @@ class EmbedReport:
     """What an embedding pass did: how many embedded, which failed and why."""
 
     embedded: int = 0
-    errors: list = field(default_factory=list)  # (sample_id, path, reason)
+    errors: list = field(default_factory=list)  # (fingerprint, reason)
     interrupted: bool = False
 
 
+class _ParquetBytes:
+    """Reads image bytes out of Parquet row groups, keeping the last row group per worker.
+
+    Items arrive in file and row-group order, so each worker reads a row group once for
+    the run of items it holds, and never a whole file.
+    """
+
+    def __init__(self):
+        self._key = None
+        self._values = None
+
+    def read(self, path, member) -> bytes:
+        import pyarrow.parquet as pq
+
+        key = (str(path), member.row_group, member.column)
+        if key != self._key:
+            with pq.ParquetFile(path) as handle:
+                self._values = handle.read_row_group(member.row_group, columns=[member.column]).column(0)
+            self._key = key
+        value = self._values[member.row].as_py()
+        if value is None:
+            raise DecodeError(f"{path} row group {member.row_group} row {member.row}: the image value is null")
+        return value
+
+
 class _DecodeDataset:
-    """Decodes and preprocesses one sample per item; a bad image yields its error instead."""
+    """Decodes and preprocesses one image per item; a bad image yields its error instead."""
 
     def __init__(self, items, preprocess, max_pixels):
-        self.items = items  # (sample_id, path, fingerprint)
+        self.items = items  # (name, (path, member or None), fingerprint)
         self.preprocess = preprocess
         self.max_pixels = max_pixels
+        self._parquet = _ParquetBytes()
 
     def __len__(self):
         return len(self.items)
 
     def __getitem__(self, index):
-        sample_id, path, _ = self.items[index]
+        name, (path, member), _ = self.items[index]
         try:
-            image = decode_image(path, max_pixels=self.max_pixels, draft_size=self.preprocess.draft_size)
+            source = path if member is None else self._parquet.read(path, member)
+            image = decode_image(source, max_pixels=self.max_pixels, draft_size=self.preprocess.draft_size, name=name)
             return index, self.preprocess(image), None
         except DecodeError as error:
             return index, None, str(error)
@@ -63,7 +90,7 @@ def embed_samples(
     max_pixels: int = DEFAULT_MAX_PIXELS,
     progress: bool = True,
 ) -> EmbedReport:
-    """Embed ``items`` (sample_id, path, fingerprint) with ``backend`` into ``store``.
+    """Embed ``items`` (name, (path, member), fingerprint) with ``backend`` into ``store``.
 
     Shards are written as they fill; on SIGINT/SIGTERM the current batch finishes, what
     is queued is flushed, and the pass returns with ``interrupted=True``.
@@ -99,8 +126,7 @@ def embed_samples(
     try:
         for indices, batch, bad in loader:
             for index, reason in bad:
-                sample_id, path, _ = items[index]
-                report.errors.append((sample_id, str(path), reason))
+                report.errors.append((items[index][2], reason))
             if batch is not None:
                 vectors = backend.embed(batch)
                 store.add([items[i][0] for i in indices], [items[i][2] for i in indices], vectors)

@@ -1,18 +1,28 @@
 """Where samples come from: folders, manifests, and dataset adapters, registered by name."""
 
-from .base import IMAGE_EXTENSIONS, Sample, Source
+from .base import IMAGE_EXTENSIONS, ParquetImage, Sample, Source
 from .registry import available_sources, create_source, register_source, resolve_source
 from .folder import FolderSource
 from .manifest import ManifestSource
+from .kitti import KittiSource
+from .nuscenes import NuScenesSource, devkit_splits
+from .waymo import WaymoSource
+from .bdd100k import BDD100KSource
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "BDD100KSource",
     "FolderSource",
+    "KittiSource",
     "ManifestSource",
+    "NuScenesSource",
+    "ParquetImage",
     "Sample",
     "Source",
+    "WaymoSource",
     "available_sources",
     "create_source",
+    "devkit_splits",
     "register_source",
     "resolve_source",
 ]

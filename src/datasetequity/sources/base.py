@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["IMAGE_EXTENSIONS", "Sample", "Source", "printable_name"]
+__all__ = ["IMAGE_EXTENSIONS", "ParquetImage", "Sample", "Source", "printable_name", "read_split_file"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 
@@ -38,12 +38,42 @@ class Sample:
         ``path`` as recorded in the bank: relative to the source root when inside it.
     metadata : dict
         Whatever the source knows about the sample (split, scene, weather, ...).
+    member : ParquetImage, optional
+        Set when the image is not a file of its own but a value inside ``path`` (Waymo v2
+        keeps JPEG bytes in Parquet rows).
+    views : tuple of Path
+        Further images of the same sample (other cameras); their embeddings are combined
+        with the first's (see ``view_combine`` in :func:`datasetequity.analyze`).
     """
 
     sample_id: str
     path: Path
     relpath: str
     metadata: dict = field(default_factory=dict, compare=False, hash=False)
+    member: "ParquetImage | None" = None
+    views: tuple = ()
+
+    def images(self) -> list:
+        """Every image of the sample: ``(path, member)`` pairs, the main image first."""
+        return [(self.path, self.member)] + [(view, None) for view in self.views]
+
+
+@dataclass(frozen=True)
+class ParquetImage:
+    """Where an image's bytes sit inside a Parquet file: row group, row in it, column."""
+
+    row_group: int
+    row: int
+    column: str
+
+
+def read_split_file(path, what: str = "split") -> list[str]:
+    """Ids (or names) from a text file, one per line; blank lines and ``#`` comments skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file {str(path)!r} does not exist")
+    lines = (line.split("#", 1)[0].strip() for line in path.read_text(encoding="utf-8").splitlines())
+    return [line for line in lines if line]
 
 
 class Source:

@@ -1,0 +1,78 @@
+"""BDD100K: ``images/100k/<split>/*.jpg`` with weather, scene and time of day from the labels."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+from .base import Sample, Source
+from .registry import register_source
+
+__all__ = ["BDD100KSource"]
+
+_SPLITS = ("train", "val", "test")
+_CATEGORIES = ("car", "pedestrian", "rider", "truck", "bus", "train", "motorcycle", "bicycle", "traffic light", "traffic sign")
+
+
+@register_source("bdd100k")
+class BDD100KSource(Source):
+    """BDD100K images of one split; id = the file stem (``0000f77c-6257be58``).
+
+    When ``labels/det_20/det_<split>.json`` (or the 2018
+    ``labels/bdd100k_labels_images_<split>.json``) exists, the bank gains ``weather``,
+    ``scene``, ``timeofday`` and object counts (``n_car``, ``n_pedestrian``, ...).
+    """
+
+    name = "bdd100k"
+
+    def __init__(self, root, split: str = "train", **_ignored):
+        super().__init__(root)
+        if split not in _SPLITS:
+            raise ValueError(f"BDD100K split must be one of {_SPLITS}, got {split!r}")
+        self.split = split
+        self.images = self.root / "images" / "100k" / split
+        if not self.images.is_dir():
+            raise FileNotFoundError(f"not a BDD100K root: expected the folder {self.images}")
+
+    def labels_file(self) -> Path | None:
+        for path in (self.root / "labels" / "det_20" / f"det_{self.split}.json",
+                     self.root / "labels" / f"bdd100k_labels_images_{self.split}.json"):
+            if path.is_file():
+                return path
+        return None
+
+    def describe(self) -> dict:
+        labels = self.labels_file()
+        return super().describe() | {"split": self.split, "labels": str(labels) if labels else None}
+
+    def _attributes(self) -> dict[str, dict]:
+        path = self.labels_file()
+        if path is None:
+            return {}
+        try:
+            frames = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path} is not valid JSON: {error}") from None
+        if not isinstance(frames, list):
+            raise ValueError(f"{path}: expected a list of frames, got {type(frames).__name__}")
+        out = {}
+        for frame in frames:
+            stem = Path(frame["name"]).stem
+            attributes = frame.get("attributes") or {}
+            counts = Counter(label.get("category") for label in frame.get("labels") or [])
+            out[stem] = {
+                "weather": attributes.get("weather"),
+                "scene": attributes.get("scene"),
+                "timeofday": attributes.get("timeofday"),
+                **{f"n_{c.replace(' ', '_')}": counts.get(c, 0) for c in _CATEGORIES},
+            }
+        return out
+
+    def samples(self) -> list[Sample]:
+        attributes = self._attributes()
+        samples = []
+        for path in sorted(p for p in self.images.iterdir() if p.suffix.lower() == ".jpg"):
+            metadata = {"split": self.split, **attributes.get(path.stem, {})}
+            samples.append(Sample(path.stem, path, self._relpath(path), metadata))
+        return samples

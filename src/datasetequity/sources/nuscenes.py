@@ -1,0 +1,164 @@
+"""nuScenes: key-frame camera images, read straight from the JSON tables (no devkit needed).
+
+The sample id is the 32-hex sample token, as BEVFormer / mmdetection3d infos carry it. With
+several cameras a sample has several images; ``camera_images`` lists them and the pipeline
+combines their embeddings (mean or concatenation).
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+from pathlib import Path
+
+from .base import Sample, Source, read_split_file
+from .registry import register_source
+
+__all__ = ["CAMERAS", "NuScenesSource", "devkit_splits"]
+
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+# The two mini splits, as listed in shared/DATASETS.md.
+MINI_SPLITS = {
+    "mini_train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094", "scene-1100"],
+    "mini_val": ["scene-0103", "scene-0916"],
+}
+_DEVKIT_SPLITS = ("train", "val", "test", "train_detect", "train_track")
+_WEATHER_WORDS = {"rain": "rain", "night": "night"}
+
+
+def devkit_splits(path=None) -> dict[str, list[str]]:
+    """Scene-name lists of the official splits, read from an installed nuscenes-devkit.
+
+    The devkit's ``nuscenes/utils/splits.py`` is parsed, never imported or run (the
+    devkit pins numpy < 2 and pulls OpenCV; ``pip install --no-deps nuscenes-devkit`` is
+    enough for this). ``path`` points at another copy of that file.
+    """
+    if path is None:
+        spec = importlib.util.find_spec("nuscenes")
+        if spec is None or not spec.submodule_search_locations:
+            raise FileNotFoundError(
+                "the nuScenes train/val/test scene lists come from nuscenes-devkit: "
+                "pip install --no-deps nuscenes-devkit, or pass a scene list with --split-file"
+            )
+        path = Path(list(spec.submodule_search_locations)[0]) / "utils" / "splits.py"
+    tree = ast.parse(Path(path).read_text(encoding="utf-8"))
+    lists: dict[str, list[str]] = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            try:
+                value = ast.literal_eval(node.value)
+            except ValueError:
+                continue
+            if isinstance(value, list) and all(isinstance(v, str) for v in value):
+                lists[node.targets[0].id] = value
+    if "train_detect" in lists and "train_track" in lists:
+        lists["train"] = sorted(set(lists["train_detect"] + lists["train_track"]))
+    missing = [s for s in ("train", "val", "test") if s not in lists]
+    if missing:
+        raise ValueError(f"{path}: no scene list for {missing}; not a nuscenes-devkit splits.py?")
+    return lists
+
+
+def _table(folder: Path, name: str) -> list:
+    path = folder / f"{name}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"nuScenes table {name}.json not found: expected {path}")
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from None
+    if not isinstance(rows, list):
+        raise ValueError(f"{path}: expected a list of records, got {type(rows).__name__}")
+    return rows
+
+
+@register_source("nuscenes")
+class NuScenesSource(Source):
+    """Key frames of a nuScenes split, one sample per sample token.
+
+    Parameters
+    ----------
+    root : path
+        The folder holding ``samples/`` and ``v1.0-*/``.
+    version : str, default="v1.0-trainval"
+    split : str, default="train"
+        ``train``, ``val``, ``test`` (scene lists from nuscenes-devkit, see
+        :func:`devkit_splits`), ``mini_train``, ``mini_val``, or ``all`` (every scene in
+        the version's ``scene.json``).
+    split_file : path, optional
+        A text file of scene names, one per line, instead of a named split.
+    cameras : sequence of str, default=("CAM_FRONT",)
+
+    The bank gains ``scene``, ``location`` (from ``log.json``), ``description`` and the
+    flags ``night`` / ``rain`` read from the scene description's words.
+    """
+
+    name = "nuscenes"
+
+    def __init__(self, root, version: str = "v1.0-trainval", split: str = "train", split_file=None,
+                 cameras=("CAM_FRONT",), **_ignored):
+        super().__init__(root)
+        if isinstance(cameras, str):
+            cameras = [c.strip() for c in cameras.split(",") if c.strip()]
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown or not cameras:
+            raise ValueError(f"unknown nuScenes camera(s) {unknown or cameras}; expected some of {CAMERAS}")
+        self.version, self.split, self.split_file, self.cameras = version, split, split_file, tuple(cameras)
+        self.tables = self.root / version
+        if not self.tables.is_dir():
+            raise FileNotFoundError(f"nuScenes version {version!r} not found: expected the folder {self.tables}")
+
+    def describe(self) -> dict:
+        return super().describe() | {"version": self.version, "split": self.split, "cameras": list(self.cameras),
+                                     "split_file": str(self.split_file) if self.split_file else None}
+
+    def _scene_names(self, scenes: list) -> set[str]:
+        if self.split_file is not None:
+            return set(read_split_file(self.split_file, "nuScenes scene list"))
+        if self.split == "all":
+            return {s["name"] for s in scenes}
+        if self.split in MINI_SPLITS:
+            return set(MINI_SPLITS[self.split])
+        if self.split in _DEVKIT_SPLITS:
+            return set(devkit_splits()[self.split])
+        raise ValueError(f"unknown nuScenes split {self.split!r}; expected train, val, test, mini_train, mini_val or all")
+
+    def samples(self) -> list[Sample]:
+        sensors = {s["token"]: s for s in _table(self.tables, "sensor")}
+        calibrated = {c["token"]: sensors[c["sensor_token"]]["channel"] for c in _table(self.tables, "calibrated_sensor")}
+        scenes = _table(self.tables, "scene")
+        logs = {log["token"]: log for log in _table(self.tables, "log")}
+        wanted = self._scene_names(scenes)
+        missing = wanted - {s["name"] for s in scenes}
+        if missing and self.split_file is None and len(missing) == len(wanted):
+            raise ValueError(f"none of the {len(wanted)} scenes of split {self.split!r} is in {self.tables / 'scene.json'}; wrong --version?")
+        scene_of = {s["token"]: s for s in scenes if s["name"] in wanted}
+        keyframes = [s for s in _table(self.tables, "sample") if s["scene_token"] in scene_of]
+        images: dict[str, dict[str, str]] = {}
+        keep = {s["token"] for s in keyframes}
+        for record in _table(self.tables, "sample_data"):
+            if not record.get("is_key_frame") or record["sample_token"] not in keep:
+                continue
+            channel = calibrated.get(record["calibrated_sensor_token"])
+            if channel in self.cameras:
+                images.setdefault(record["sample_token"], {})[channel] = record["filename"]
+        samples = []
+        for sample in sorted(keyframes, key=lambda s: (scene_of[s["scene_token"]]["name"], s["timestamp"])):
+            files = images.get(sample["token"], {})
+            absent = [c for c in self.cameras if c not in files]
+            scene = scene_of[sample["scene_token"]]
+            description = scene.get("description", "")
+            metadata = {
+                "scene": scene["name"],
+                "location": logs.get(scene.get("log_token"), {}).get("location"),
+                "description": description,
+                **{flag: word in description.lower() for word, flag in _WEATHER_WORDS.items()},
+                "timestamp": sample["timestamp"],
+            }
+            if absent:
+                # Kept, so the pipeline reports the missing image rather than dropping it silently.
+                files = {**files, **{c: f"samples/{c}/<missing key frame for {sample['token']}>" for c in absent}}
+            paths = [self.root / files[c] for c in self.cameras]
+            samples.append(Sample(sample["token"], paths[0], files[self.cameras[0]], metadata, views=tuple(paths[1:])))
+        return samples

@@ -1,0 +1,170 @@
+"""Tiny fakes of the real datasets' on-disk layouts (shared/DATASETS.md), built from real photos."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+
+def _crop(image: np.ndarray, size, rng, dark=False) -> Image.Image:
+    h, w = image.shape[:2]
+    ch, cw = int(h * 0.6), int(w * 0.6)
+    top, left = rng.integers(0, h - ch), rng.integers(0, w - cw)
+    crop = Image.fromarray(image[top : top + ch, left : left + cw]).resize(size, Image.BILINEAR)
+    if dark:
+        crop = Image.fromarray((np.asarray(crop, np.float32) * 0.25).astype(np.uint8))
+    return crop
+
+
+def _jpeg(image: Image.Image) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, "JPEG", quality=85)
+    return buffer.getvalue()
+
+
+KITTI_SPLITS = {"train": ["000000", "000002", "000004", "000005"], "val": ["000001", "000003", "000006", "000007"]}
+
+
+def make_kitti(root: Path, photos, seed=0) -> Path:
+    rng = np.random.default_rng(seed)
+    kitti = root / "KITTI3D"
+    splits = {**KITTI_SPLITS, "trainval": sorted(KITTI_SPLITS["train"] + KITTI_SPLITS["val"]), "test": ["000000", "000001", "000002"]}
+    for folder in ("ImageSets", "mv3d_kitti_splits"):
+        (kitti / folder).mkdir(parents=True)
+        for name, ids in splits.items():
+            (kitti / folder / f"{name}.txt").write_text("\n".join(ids) + "\n")
+    sizes = [(1242, 375), (1241, 376), (1226, 370)]
+    for part, ids in (("training", splits["trainval"]), ("testing", splits["test"])):
+        for sub in ("image_2", "calib", "velodyne") + (("label_2",) if part == "training" else ()):
+            (kitti / part / sub).mkdir(parents=True, exist_ok=True)
+        for k, frame in enumerate(ids):
+            _crop(photos[k % len(photos)], sizes[k % 3], rng).save(kitti / part / "image_2" / f"{frame}.png")
+            calib = [f"P{i}: " + " ".join(["0.0"] * 12) for i in range(4)]
+            calib += ["R0_rect: " + " ".join(["1.0"] * 9), "Tr_velo_to_cam: " + " ".join(["0.0"] * 12), "Tr_imu_to_velo: " + " ".join(["0.0"] * 12)]
+            (kitti / part / "calib" / f"{frame}.txt").write_text("\n".join(calib) + "\n")
+            rng.normal(size=(16, 4)).astype(np.float32).tofile(kitti / part / "velodyne" / f"{frame}.bin")
+            if part == "training":
+                lines = ["Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59"] * (k % 3 + 1)
+                lines += ["Pedestrian 0.00 0 0.21 423.17 173.67 433.17 224.03 1.60 0.38 0.30 -5.87 1.63 23.11 -0.03"] * (k % 2)
+                lines += ["DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10"]
+                (kitti / part / "label_2" / f"{frame}.txt").write_text("\n".join(lines) + "\n")
+    return kitti
+
+
+NUSCENES_TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+                   "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+
+
+def _token(rng) -> str:
+    return "".join(rng.choice(list("0123456789abcdef"), 32))
+
+
+def make_nuscenes(root: Path, photos, version="v1.0-mini", seed=0) -> Path:
+    """Three scenes of three key frames; CAM_FRONT and CAM_BACK; one sweep per camera."""
+    rng = np.random.default_rng(seed)
+    ns = root / "nuscenes"
+    tables = {name: [] for name in NUSCENES_TABLES}
+    sensors = {}
+    for channel in ("CAM_FRONT", "CAM_BACK", "LIDAR_TOP"):
+        sensor = {"token": _token(rng), "channel": channel, "modality": "lidar" if channel.startswith("LIDAR") else "camera"}
+        calib = {"token": _token(rng), "sensor_token": sensor["token"], "translation": [0, 0, 0], "rotation": [1, 0, 0, 0], "camera_intrinsic": []}
+        tables["sensor"].append(sensor)
+        tables["calibrated_sensor"].append(calib)
+        sensors[channel] = calib["token"]
+    scenes = [("scene-0061", "Parked truck, construction, intersection", "singapore-onenorth"),
+              ("scene-0103", "Night, peds, rain", "boston-seaport"),
+              ("scene-0553", "Wait at intersection, bicycle", "singapore-hollandvillage")]
+    timestamp = 1532402927612460
+    for s_index, (name, description, location) in enumerate(scenes):
+        log = {"token": _token(rng), "logfile": f"n015-2018-07-24-11-22-45+0800", "vehicle": "n015", "date_captured": "2018-07-24", "location": location}
+        tables["log"].append(log)
+        sample_tokens = [_token(rng) for _ in range(3)]
+        scene = {"token": _token(rng), "name": name, "description": description, "log_token": log["token"], "nbr_samples": 3,
+                 "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1]}
+        tables["scene"].append(scene)
+        for k, token in enumerate(sample_tokens):
+            timestamp += 500_000
+            tables["sample"].append({"token": token, "timestamp": timestamp, "scene_token": scene["token"],
+                                     "prev": sample_tokens[k - 1] if k else "", "next": sample_tokens[k + 1] if k < 2 else ""})
+            for channel in ("CAM_FRONT", "CAM_BACK"):
+                for key_frame in (True, False):
+                    folder = "samples" if key_frame else "sweeps"
+                    ts = timestamp + (0 if key_frame else 250_000)
+                    filename = f"{folder}/{channel}/n015-2018-07-24-11-22-45+0800__{channel}__{ts}.jpg"
+                    (ns / filename).parent.mkdir(parents=True, exist_ok=True)
+                    image = _crop(photos[(s_index + k) % len(photos)], (1600, 900), rng, dark=s_index == 1)
+                    (ns / filename).write_bytes(_jpeg(image))
+                    tables["sample_data"].append({
+                        "token": _token(rng), "sample_token": token, "ego_pose_token": _token(rng),
+                        "calibrated_sensor_token": sensors[channel], "filename": filename, "fileformat": "jpg",
+                        "width": 1600, "height": 900, "timestamp": ts, "is_key_frame": key_frame, "prev": "", "next": "",
+                    })
+    (ns / version).mkdir(parents=True)
+    for name, rows in tables.items():
+        (ns / version / f"{name}.json").write_text(json.dumps(rows))
+    return ns
+
+
+def make_waymo(root: Path, photos, seed=0) -> Path:
+    """Two segments, 3 frames x cameras FRONT(1) and SIDE_LEFT(4), row groups of 2 rows."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(seed)
+    waymo = root / "waymo"
+    for split in ("training", "validation"):
+        (waymo / split / "camera_image").mkdir(parents=True)
+        (waymo / split / "stats").mkdir(parents=True)
+        for s in range(2 if split == "training" else 1):
+            segment = f"{10017090168044687777 + s}_6380_000_6400_000"
+            rows = {"key.segment_context_name": [], "key.frame_timestamp_micros": [], "key.camera_name": [],
+                    "[CameraImageComponent].image": [], "[CameraImageComponent].pose.transform": [],
+                    "[CameraImageComponent].velocity.linear_velocity.x": []}
+            for f in range(3):
+                for camera in (1, 4):
+                    rows["key.segment_context_name"].append(segment)
+                    rows["key.frame_timestamp_micros"].append(1550083467346370 + f * 100_000)
+                    rows["key.camera_name"].append(camera)
+                    size = (1920, 1280) if camera == 1 else (1920, 886)
+                    rows["[CameraImageComponent].image"].append(_jpeg(_crop(photos[(s + f) % len(photos)], size, rng, dark=s == 1)))
+                    rows["[CameraImageComponent].pose.transform"].append(list(rng.normal(size=16)))
+                    rows["[CameraImageComponent].velocity.linear_velocity.x"].append(float(rng.normal()))
+            table = pa.table({**rows, "key.frame_timestamp_micros": pa.array(rows["key.frame_timestamp_micros"], pa.int64()),
+                              "key.camera_name": pa.array(rows["key.camera_name"], pa.int8()),
+                              "[CameraImageComponent].image": pa.array(rows["[CameraImageComponent].image"], pa.binary())})
+            pq.write_table(table, waymo / split / "camera_image" / f"{segment}.parquet", row_group_size=2)
+            stats = pa.table({
+                "key.segment_context_name": [segment] * 3,
+                "key.frame_timestamp_micros": pa.array([1550083467346370 + f * 100_000 for f in range(3)], pa.int64()),
+                "[StatsComponent].time_of_day": ["Night" if s == 1 else "Day"] * 3,
+                "[StatsComponent].location": ["location_sf"] * 3,
+                "[StatsComponent].weather": ["sunny"] * 3,
+            })
+            pq.write_table(stats, waymo / split / "stats" / f"{segment}.parquet")
+    return waymo
+
+
+def make_bdd100k(root: Path, photos, seed=0) -> Path:
+    rng = np.random.default_rng(seed)
+    bdd = root / "bdd100k"
+    frames = {"train": [], "val": []}
+    for split, count in (("train", 6), ("val", 2)):
+        (bdd / "images" / "100k" / split).mkdir(parents=True)
+        for k in range(count):
+            name = f"{rng.integers(0, 2**32):08x}-{rng.integers(0, 2**32):08x}.jpg"
+            night = split == "train" and k == 0
+            _crop(photos[k % len(photos)], (1280, 720), rng, dark=night).save(bdd / "images" / "100k" / split / name, quality=85)
+            labels = None if k == 1 else [{"id": str(i), "category": "car" if i % 2 == 0 else "pedestrian",
+                                           "box2d": {"x1": 0, "y1": 0, "x2": 10, "y2": 10}} for i in range(k + 1)]
+            frames[split].append({"name": name, "timestamp": 10000,
+                                  "attributes": {"weather": "snowy" if night else "clear", "scene": "city street",
+                                                 "timeofday": "night" if night else "daytime"},
+                                  "labels": labels})
+    (bdd / "labels" / "det_20").mkdir(parents=True)
+    for split, rows in frames.items():
+        (bdd / "labels" / "det_20" / f"det_{split}.json").write_text(json.dumps(rows))
+    return bdd, frames
