@@ -83,6 +83,21 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--max-pixels", type=int, default=None, help="refuse images with more pixels (default: 178,956,970, as Pillow)")
 
 
+def _add_report_flags(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("report")
+    g.add_argument("--eta", type=float, default=1.0, help="η of the highlighted weight curve (default: %(default)s)")
+    g.add_argument("--gamma", type=float, default=5.0, help="γ of the highlighted weight curve (default: %(default)s)")
+    g.add_argument("--max-points", type=int, default=20_000, help="most points drawn in the scatter; the rarest are always kept (default: %(default)s)")
+    g.add_argument("--thumbnails", type=int, default=400, help="most scatter points with a hover thumbnail (default: %(default)s)")
+
+
+def _report_options(args) -> dict:
+    from .report import ReportLimits
+
+    return {"eta": args.eta, "gamma": args.gamma,
+            "limits": ReportLimits(max_points=args.max_points, max_hover_thumbnails=args.thumbnails)}
+
+
 def _add_common(parser: argparse.ArgumentParser, out_help: str) -> None:
     parser.add_argument("--out", required=True, type=Path, help=out_help)
     parser.add_argument("--config", type=Path, default=None,
@@ -102,9 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run every stage on SOURCE and write bank.parquet, bank.json, errors.csv and config.toml under --out. "
                                    "Images already embedded under --out are not embedded again.")
     p.add_argument("source", metavar="SOURCE", help="folder of images (searched recursively) or a CSV/JSONL manifest with id,path")
-    _add_common(p, "output folder (bank, embedding store, errors)")
+    _add_common(p, "output folder (bank, embedding store, errors, report.html)")
     _add_embed_flags(p)
     _add_fit_flags(p)
+    p.add_argument("--no-report", dest="report", action="store_false", default=True, help="do not write report.html")
+    _add_report_flags(p)
 
     p = sub.add_parser("embed", help="only embed SOURCE into the store under --out",
                        description="Embed every image of SOURCE into the sharded store under --out; a rerun embeds only new or changed images.")
@@ -155,6 +172,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bands", default="0.1,0.25,0.5", help="band edges in (0, 1), comma-separated (default: %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as CSV")
 
+    p = sub.add_parser("report", help="write the self-contained HTML report of a bank",
+                       description="One HTML file that opens offline: summary, interactive 2-D/3-D scatter, likelihood histogram, "
+                                   "cluster sizes, GFL weight curves, galleries of the rarest and largest clusters, attribute "
+                                   "breakdowns, skipped inputs. Size bounded by --max-points and --thumbnails.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--out", type=Path, default=None, help="HTML file to write (default: report.html beside the bank)")
+    _add_report_flags(p)
+
+    p = sub.add_parser("figures", help="write static PNG/PDF figures of a bank (matplotlib)",
+                       description="projection, likelihood_histogram, cluster_sizes, weight_curves and gallery, as PNG and PDF.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--out", type=Path, required=True, help="folder for the figures")
+    p.add_argument("--eta", type=float, default=1.0, help="η of the highlighted weight curve (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=5.0, help="γ of the highlighted weight curve (default: %(default)s)")
+
     p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
                        description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
     p.add_argument("dest", metavar="DIR", type=Path, help="folder to write the photos into")
@@ -196,7 +228,7 @@ def _save_config(out: Path, args: argparse.Namespace) -> None:
 
     lines = [f"# resolved configuration of this run (datasetequity {__version__})"]
     for key, value in sorted(vars(args).items()):
-        if key in ("command", "config", "out", "quiet", "export") or value is None:
+        if key in ("command", "config", "out", "quiet", "export", "report", "eta", "gamma", "max_points", "thumbnails") or value is None:
             continue
         if isinstance(value, bool):
             text = "true" if value else "false"
@@ -265,6 +297,12 @@ def _run_analyze(args) -> int:
     if result.interrupted:
         print(f"interrupted: {result.embedded} images embedded and kept under {args.out}; run the same command to resume", file=sys.stderr)
         return 130
+    if args.report:
+        from .report import write_report
+
+        start = time.perf_counter()
+        write_report(result.bank, args.out / "report.html", folder=args.out, **_report_options(args))
+        result.timings["report"] = time.perf_counter() - start
     if not args.quiet:
         print_summary(result.bank, result.timings, errors=len(result.errors), embedded=result.embedded, reused=result.reused, out=args.out)
     return 0
@@ -416,6 +454,27 @@ def _run_explain(args) -> int:
     return 0
 
 
+def _run_report(args) -> int:
+    from .bank import LikelihoodBank
+    from .report import write_report
+
+    bank = LikelihoodBank.load(args.bank)
+    folder = args.bank if args.bank.is_dir() else args.bank.parent
+    out = write_report(bank, args.out or folder / "report.html", folder=folder, **_report_options(args))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+def _run_figures(args) -> int:
+    from .bank import LikelihoodBank
+    from .report import write_figures
+
+    folder = args.bank if args.bank.is_dir() else args.bank.parent
+    files = write_figures(LikelihoodBank.load(args.bank), args.out, folder=folder, eta=args.eta, gamma=args.gamma)
+    print(f"wrote {len(files)} figures to {args.out}")
+    return 0
+
+
 def _run_sample(args) -> int:
     from .sample import make_sample_folder
 
@@ -436,7 +495,8 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
     runner = {
         "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,
-        "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "sample": _run_sample,
+        "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "report": _run_report,
+        "figures": _run_figures, "sample": _run_sample,
     }[args.command]
     try:
         return runner(args)

@@ -1,0 +1,13 @@
+"""Reports: a self-contained HTML page and static figures of a bank."""
+
+from ._data import ReportLimits, report_data
+from .html import render_report, write_report
+
+__all__ = ["ReportLimits", "render_report", "report_data", "write_report", "write_figures"]
+
+
+def write_figures(bank, out, **options):
+    """Static PNG and PDF figures (needs matplotlib: ``pip install 'datasetequity[report]'``)."""
+    from .figures import write_figures as _write
+
+    return _write(bank, out, **options)

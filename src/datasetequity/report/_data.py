@@ -1,0 +1,186 @@
+"""What the report and the figures show, computed once from a bank: plain Python data."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..bank import LikelihoodBank
+from ..weights import generalized_focal_weight
+
+__all__ = ["ReportLimits", "load_thumbnail", "report_data"]
+
+_CORE = {"sample_id", "path", "cluster_id", "cluster_size", "largest_cluster_size", "likelihood", "probability", "x", "y", "z", "is_noise"}
+STANDARD_CURVES = [(0.0, 2.0), (0.5, 2.0), (1.0, 5.0), (3.0, 5.0)]
+
+
+class ReportLimits:
+    """Bounds that keep a report's size in check (see docs/report.md).
+
+    max_points : points drawn in the scatter (the rarest are always kept)
+    max_hover_thumbnails : scatter points that show a thumbnail on hover, 64 px
+    gallery_clusters, gallery_images : rarest/largest clusters shown, images per row, 112 px
+    """
+
+    def __init__(self, max_points=20_000, max_hover_thumbnails=400, gallery_clusters=5, gallery_images=8):
+        self.max_points, self.max_hover_thumbnails = max_points, max_hover_thumbnails
+        self.gallery_clusters, self.gallery_images = gallery_clusters, gallery_images
+
+
+def _image_root(bank: LikelihoodBank) -> Path | None:
+    root = (bank.meta.get("source") or {}).get("root")
+    return Path(root) if root else None
+
+
+def load_thumbnail(root: Path | None, relpath, size: int):
+    """A JPEG thumbnail (bytes) of the bank row's image, or None if it cannot be read."""
+    from ..decode import DecodeError, decode_image
+
+    if relpath is None or (isinstance(relpath, float) and np.isnan(relpath)):
+        return None
+    relpath = str(relpath)
+    try:
+        if "#" in relpath:  # an image inside a Parquet file: "file.parquet#row_group:row"
+            import pyarrow.parquet as pq
+
+            name, position = relpath.rsplit("#", 1)
+            group, row = (int(v) for v in position.split(":"))
+            path = Path(name) if Path(name).is_absolute() or root is None else root / name
+            with pq.ParquetFile(path) as handle:
+                column = next(c for c in handle.schema_arrow.names if c.endswith("].image"))
+                data = handle.read_row_group(group, columns=[column]).column(0)[row].as_py()
+            image = decode_image(data, draft_size=(size, size))
+        else:
+            path = Path(relpath) if Path(relpath).is_absolute() or root is None else root / relpath
+            image = decode_image(path, draft_size=(size, size))
+    except (DecodeError, OSError, ValueError, StopIteration, IndexError):
+        return None
+    image.thumbnail((size, size))
+    buffer = io.BytesIO()
+    image.save(buffer, "JPEG", quality=72)
+    return buffer.getvalue()
+
+
+def _data_uri(data: bytes | None) -> str | None:
+    return None if data is None else "data:image/jpeg;base64," + base64.b64encode(data).decode()
+
+
+def _read_errors(folder: Path | None) -> list[dict]:
+    if folder is None or not (folder / "errors.csv").is_file():
+        return []
+    with open(folder / "errors.csv", encoding="utf-8", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _attribute_tables(bank: LikelihoodBank) -> list[dict]:
+    from ..explain import explain
+
+    table = bank.to_pandas()
+    out = []
+    for column in table.columns:
+        if column in _CORE:
+            continue
+        values = table[column]
+        if values.map(lambda v: isinstance(v, (list, dict, np.ndarray))).any():
+            continue
+        distinct = values.astype("string").nunique(dropna=False)
+        if not 2 <= distinct <= 12:
+            continue
+        shares = explain(bank, column)
+        out.append({
+            "column": column,
+            "bands": shares.index.tolist(),
+            "values": [c for c in shares.columns if c != "samples"],
+            "samples": shares["samples"].astype(int).tolist(),
+            "shares": shares.drop(columns="samples").fillna(0).round(4).values.tolist(),
+        })
+    return out
+
+
+def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: ReportLimits | None = None,
+                eta: float = 1.0, gamma: float = 5.0, seed: int = 0, thumbnails: bool = True) -> dict:
+    """Everything a report shows, as JSON-ready Python data."""
+    limits = limits or ReportLimits()
+    table = bank.to_pandas()
+    n = len(table)
+    root = _image_root(bank)
+    counts = bank.counts()
+    params = bank.meta.get("parameters", {})
+
+    # Scatter: keep the rarest points always, then a seeded random share of the rest.
+    order = np.argsort(table["likelihood"].to_numpy(), kind="stable")
+    if n > limits.max_points:
+        rare = order[: limits.max_points // 2]
+        rest = np.setdiff1d(np.arange(n), rare)
+        keep = np.sort(np.concatenate([rare, np.random.default_rng(seed).choice(rest, limits.max_points - rare.size, replace=False)]))
+    else:
+        keep = np.arange(n)
+    has_z = table["z"].notna().all()
+    xyz = table[["x", "y", "z"]].to_numpy(dtype=float)
+    if not np.isfinite(xyz[:, :2]).all():
+        xyz = np.zeros((n, 3))
+        has_z = False
+    hover = set(order[: limits.max_hover_thumbnails // 2].tolist())
+    hover |= set(np.random.default_rng(seed + 1).choice(keep, min(keep.size, limits.max_hover_thumbnails - len(hover)), replace=False).tolist())
+    thumbs: list[str] = []
+    points = []
+    for i in keep.tolist():
+        thumb = -1
+        if thumbnails and i in hover:
+            uri = _data_uri(load_thumbnail(root, table["path"].iloc[i], 64))
+            if uri:
+                thumb = len(thumbs)
+                thumbs.append(uri)
+        points.append([round(float(xyz[i, 0]), 3), round(float(xyz[i, 1]), 3), round(float(xyz[i, 2]), 3) if has_z else None,
+                       int(table["cluster_id"].iloc[i]), round(float(table["likelihood"].iloc[i]), 5), str(table["sample_id"].iloc[i]), thumb])
+
+    # Galleries: rarest and largest clusters, and the noise samples.
+    clusters = bank.cluster_table()
+    def gallery(rows, label):
+        out = []
+        for cluster_id, size, likelihood in rows:
+            members = table[table["cluster_id"] == cluster_id] if cluster_id is not None else table[table.get("is_noise", False) == True]  # noqa: E712
+            images = []
+            for row in members.head(limits.gallery_images).itertuples():
+                images.append({"id": str(row.sample_id), "likelihood": float(row.likelihood),
+                               "src": _data_uri(load_thumbnail(root, row.path, 112)) if thumbnails else None})
+            out.append({"cluster": cluster_id, "size": int(size), "likelihood": float(likelihood), "label": label, "images": images})
+        return out
+    rare_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.head(limits.gallery_clusters).itertuples()]
+    big_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.tail(min(3, len(clusters))).iloc[::-1].itertuples()]
+    noise = table[table["is_noise"]] if "is_noise" in table else table.iloc[:0]
+    galleries = {"rarest": gallery(rare_rows, "rarest"), "largest": gallery(big_rows, "largest")}
+    if len(noise):
+        galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
+
+    edges = np.linspace(0, 1, 21)
+    hist, _ = np.histogram(table["likelihood"], bins=edges)
+    sizes = clusters["size"].to_numpy() if len(clusters) else np.array([], dtype=int)
+    size_edges = np.unique(np.geomspace(1, max(int(sizes.max()) if sizes.size else 1, 2) + 1, 16).astype(int))
+    size_hist, _ = np.histogram(sizes, bins=size_edges)
+    curves = [(eta, gamma)] + [c for c in STANDARD_CURVES if c != (eta, gamma)]
+    p = np.linspace(0, 1, 101)
+    errors = _read_errors(folder)
+    return {
+        "title": f"datasetequity report: {counts['samples']} samples",
+        "summary": {
+            "samples": counts["samples"], "clusters": counts["clusters"], "noise": counts["noise"],
+            "noise_fraction": counts["noise"] / max(counts["samples"], 1), "eps": params.get("eps"), "eps_source": params.get("eps_source"),
+            "skipped": len(errors) if errors else bank.meta.get("skipped_inputs", 0),
+            "created": bank.meta.get("created"), "model": (bank.meta.get("model") or {}).get("id"),
+            "source": bank.meta.get("source"), "parameters": params, "warnings": bank.meta.get("warnings", []),
+        },
+        "scatter": {"points": points, "thumbnails": thumbs, "shown": int(keep.size), "total": n, "three_d": bool(has_z)},
+        "likelihood_histogram": {"edges": edges.round(3).tolist(), "counts": hist.tolist()},
+        "cluster_sizes": {"edges": size_edges.tolist(), "counts": size_hist.tolist(), "sizes": sizes.tolist()[:2000]},
+        "weights": {"chosen": [eta, gamma], "curves": [{"eta": e, "gamma": g, "p": p.round(3).tolist(),
+                                                        "w": generalized_focal_weight(p, eta=e, gamma=g).round(5).tolist()} for e, g in curves]},
+        "galleries": galleries,
+        "attributes": _attribute_tables(bank),
+        "errors": {"total": len(errors), "rows": errors[:200]},
+    }
