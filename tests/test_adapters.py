@@ -179,7 +179,7 @@ def test_waymo_analyze_reads_row_groups(waymo, tmp_path, monkeypatch):
     monkeypatch.setattr(pq.ParquetFile, "read_row_group", counting)
     out = tmp_path / "run"
     assert main(["analyze", str(waymo), "--dataset", "waymo", "--cameras", "FRONT,SIDE_LEFT", "--out", str(out),
-                 "--workers", "0", "--quiet"]) == 0
+                 "--workers", "0", "--quiet", "--no-report"]) == 0
     bank = LikelihoodBank.load(out)
     assert len(bank) == 12 and set(bank.to_pandas()["time_of_day"]) == {"Day", "Night"}
     image_reads = [r for r in reads if "[CameraImageComponent].image" in r[1]]
