@@ -68,14 +68,17 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
                    help="comma-separated cameras: nuscenes CAM_FRONT,CAM_BACK,... (default CAM_FRONT); waymo FRONT,SIDE_LEFT,... (default FRONT)")
     g.add_argument("--view-combine", choices=("mean", "concat"), default="mean",
                    help="how a sample's several camera embeddings become one: their mean, or concatenation (default: %(default)s)")
-    g.add_argument("--model", choices=available_embeddings(), default="efficientnet-lite0", help="embedding backend (default: %(default)s)")
+    g.add_argument("--model", default="efficientnet-lite0",
+                   help=f"embedding backend, one of {', '.join(available_embeddings())} (default: %(default)s); "
+                        "all but efficientnet-lite0 need an extra, see docs/backends.md")
+    g.add_argument("--preset", default=None, help="resnet101 preprocessing preset: imagenet (default) or authors (384x384, Normalize(0.5, 0.5))")
     g.add_argument("--weights", default=None, help="checkpoint to load instead of the backend's bundled weights")
     g.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ... (default: %(default)s)")
     g.add_argument("--batch-size", type=int, default=32, help="images per inference batch (default: %(default)s)")
     g.add_argument("--workers", type=int, default=None, help="DataLoader decode workers (default: 0 for small inputs, else up to 4)")
     g.add_argument("--resize", choices=RESIZE_MODES, default="squash",
-                   help="squash: whole frame to a square; center-crop: ImageNet-style crop (default: %(default)s)")
-    g.add_argument("--image-size", type=int, default=224, help="network input side in pixels (default: %(default)s)")
+                   help="efficientnet-lite0 input: squash the whole frame to a square, or center-crop as ImageNet (default: %(default)s)")
+    g.add_argument("--image-size", type=int, default=224, help="efficientnet-lite0 input side in pixels (default: %(default)s)")
     g.add_argument("--no-draft", dest="draft", action="store_false", default=True,
                    help="decode JPEGs at full size instead of letting the decoder downscale in the DCT domain")
     g.add_argument("--store-dtype", choices=_DTYPES, default="float32", help="embedding storage type (default: %(default)s)")
@@ -172,6 +175,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bands", default="0.1,0.25,0.5", help="band edges in (0, 1), comma-separated (default: %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as CSV")
 
+    p = sub.add_parser("score", help="score new images against a bank without refitting",
+                       description="Embed SOURCE with the bank's own model and preprocessing, place each image by its nearest "
+                                   "training embeddings (cluster, likelihood, weight; openTSNE transform for the coordinates), and "
+                                   "flag images farther from the training data than the training samples' own nearest neighbours.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder written by analyze (it holds the embedding store)")
+    p.add_argument("source", metavar="SOURCE", help="folder of images, a manifest, or a dataset root with --dataset")
+    p.add_argument("--out", type=Path, required=True, help="Parquet file for the scores")
+    p.add_argument("--k", type=int, default=5, help="training neighbours that vote on the cluster (default: %(default)s)")
+    p.add_argument("--novelty-quantile", type=float, default=0.99,
+                   help="novel = nearest training distance above this quantile of the training samples' own (default: %(default)s)")
+    p.add_argument("--eta", type=float, default=1.0, help="GFL η for the weight column (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=5.0, help="GFL γ for the weight column (default: %(default)s)")
+    p.add_argument("--model", default=None, help="refuse to run unless this is the bank's model")
+    p.add_argument("--batch-size", type=int, default=32, help="images per inference batch (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=None, help="DataLoader decode workers")
+    p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    p.add_argument("--dataset", default=None, help="read SOURCE with this adapter (see analyze --help)")
+    p.add_argument("--split", default=None, help="dataset split")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+
+    p = sub.add_parser("quality", help="how well embedding neighbourhoods agree with a metadata column",
+                       description="kNN agreement: the mean share of each sample's k nearest neighbours (in embedding space) that "
+                                   "share its value of --by, against the share expected by chance. Compare backends with it.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder written by analyze")
+    p.add_argument("--by", required=True, help="metadata column (timeofday, weather, location, ...)")
+    p.add_argument("--k", type=int, default=10, help="neighbours per sample (default: %(default)s)")
+
     p = sub.add_parser("report", help="write the self-contained HTML report of a bank",
                        description="One HTML file that opens offline: summary, interactive 2-D/3-D scatter, likelihood histogram, "
                                    "cluster sizes, GFL weight curves, galleries of the rarest and largest clusters, attribute "
@@ -246,6 +276,7 @@ def _fit_options(args) -> dict:
 
 def _embed_options(args) -> dict:
     options = {k: getattr(args, k) for k in _EMBED_KEYS}
+    options["model_options"] = {"preset": args.preset} if args.preset else {}
     dataset_options = {}
     if args.dataset:
         dataset_options["dataset"] = args.dataset
@@ -454,6 +485,36 @@ def _run_explain(args) -> int:
     return 0
 
 
+def _run_score(args) -> int:
+    from .score import score
+
+    options = {"dataset": args.dataset} if args.dataset else {}
+    if args.split:
+        options["split"] = args.split
+    table = score(args.bank, args.source, args.out, k=args.k, novelty_quantile=args.novelty_quantile, eta=args.eta, gamma=args.gamma,
+                  batch_size=args.batch_size, workers=args.workers, device=args.device, progress=not args.quiet,
+                  dataset_options=options, model=args.model)
+    if not args.quiet:
+        q = np.quantile(table["likelihood"], [0.0, 0.5, 1.0])
+        print(f"scored {len(table)} images: {int(table['novel'].sum())} novel (nearest training distance > "
+              f"{table.attrs['novelty_threshold']:.4g}); likelihood min {q[0]:.3f} median {q[1]:.3f} max {q[2]:.3f}; wrote {args.out}")
+    return 0
+
+
+def _run_quality(args) -> int:
+    from .bank import LikelihoodBank
+    from .score import bank_embeddings, knn_agreement
+
+    bank = LikelihoodBank.load(args.bank)
+    table = bank.to_pandas()
+    if args.by not in table:
+        raise KeyError(f"the bank has no column {args.by!r}")
+    result = knn_agreement(bank_embeddings(bank, args.bank), table[args.by], k=args.k)
+    print(f"{bank.meta.get('model', {}).get('id')}: {args.by} agreement of {result['k']} nearest neighbours "
+          f"{result['agreement']:.3f} vs chance {result['chance']:.3f} (lift {result['lift']:.2f}x)")
+    return 0
+
+
 def _run_report(args) -> int:
     from .bank import LikelihoodBank
     from .report import write_report
@@ -496,6 +557,7 @@ def main(argv=None) -> int:
     runner = {
         "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,
         "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "report": _run_report,
+        "score": _run_score, "quality": _run_quality,
         "figures": _run_figures, "sample": _run_sample,
     }[args.command]
     try:

@@ -234,10 +234,10 @@ class AnalysisResult:
     interrupted: bool = False
 
 
-def _write_errors(out: Path, errors) -> None:
+def _write_errors(path: Path, errors) -> None:
     from .sources.base import printable_name
 
-    with atomic_path(out / "errors.csv") as tmp:
+    with atomic_path(path) as tmp:
         with open(tmp, "w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow(["sample_id", "path", "stage", "reason"])
@@ -262,6 +262,8 @@ def embed_source(
     progress: bool = True,
     dataset_options: dict | None = None,
     view_combine: str = "mean",
+    errors_file: str = "errors.csv",
+    model_options: dict | None = None,
 ):
     """Embed every sample of ``source`` into the store under ``out``; embed only what is missing.
 
@@ -276,12 +278,13 @@ def embed_source(
             source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
             image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
             max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
+            errors_file=errors_file, model_options=model_options,
         )
 
 
 def _embed_source(
     source, out, *, model, device, batch_size, workers, resize, image_size, draft, weights,
-    store_dtype, shard_size, max_pixels, progress, dataset_options, view_combine,
+    store_dtype, shard_size, max_pixels, progress, dataset_options, view_combine, errors_file="errors.csv", model_options=None,
 ):
     if view_combine not in VIEW_COMBINE:
         raise ValueError(f"view_combine must be one of {VIEW_COMBINE}, got {view_combine!r}")
@@ -337,11 +340,14 @@ def _embed_source(
     result.timings["ingest"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    backend_options = {"preprocess": Preprocess(size=image_size, resize=resize, draft=draft), "device": device}
+    backend_options = dict(model_options or {}, device=device)
+    if model == "efficientnet-lite0":
+        # The resize flags shape the default backend's input; other backends bring their own presets.
+        backend_options.setdefault("preprocess", Preprocess(size=image_size, resize=resize, draft=draft))
     if weights:
         backend_options["weights"] = weights
     backend = create_embedding(model, **backend_options)
-    store = EmbeddingStore(out / "store", backend.model_id, backend.dim, config=backend.config(), dtype=store_dtype, shard_size=shard_size)
+    store = EmbeddingStore(out / "store", backend.model_id, backend.resolve_dim(), config=backend.config(), dtype=store_dtype, shard_size=shard_size)
     todo = [(_printable_locator(path, member), (path, member), fp) for fp, (path, member) in locator.items() if fp not in store]
     # File and row-group order keeps Parquet reads sequential (see embedding.run._ParquetBytes).
     todo.sort(key=lambda item: (str(item[1][0]), item[1][1].row_group if item[1][1] else 0, item[1][1].row if item[1][1] else 0))
@@ -364,13 +370,14 @@ def _embed_source(
         elif all(fp in store for fp in fps):
             kept.append(sample)
     result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
-    _write_errors(out, result.errors)
+    _write_errors(out / errors_file, result.errors)
     start = time.perf_counter()
     embeddings = _combine_views([image_fps[s.sample_id] for s in kept], store, backend.dim, view_combine)
     result.timings["load"] = time.perf_counter() - start
     result.model_config = dict(backend.config(), view_combine=view_combine) if any(s.views for s in samples) else backend.config()
     result.model_id = backend.model_id
     result.source = source.describe()
+    result.image_fingerprints = {s.sample_id: image_fps[s.sample_id] for s in kept}
     return kept, embeddings, result
 
 
@@ -419,6 +426,7 @@ def analyze(
     progress: bool = True,
     dataset_options: dict | None = None,
     view_combine: str = "mean",
+    model_options: dict | None = None,
     **fit_options,
 ) -> AnalysisResult:
     """Run every stage on ``source`` and save the bank under ``out``.
@@ -439,12 +447,15 @@ def analyze(
             source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
             image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
             max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
+            model_options=model_options,
         )
         if result.interrupted:
             return result
         if not samples:
             raise ValueError(f"no image could be embedded; see {result.out / 'errors.csv'} for the reasons")
-        metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else None
+        metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else pd.DataFrame(index=range(len(samples)))
+        # Which stored embeddings the bank was fitted on: scoring new images needs them.
+        metadata["fingerprint"] = [" ".join(result.image_fingerprints[s.sample_id]) for s in samples]
         meta = {"model": {"id": result.model_id, **result.model_config}, "source": result.source}
         result.bank = fit_bank(
             [s.sample_id for s in samples], embeddings, result.out, paths=[s.relpath for s in samples],

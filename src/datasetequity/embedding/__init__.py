@@ -4,11 +4,17 @@ from .base import RESIZE_MODES, EmbeddingBackend, Preprocess
 from .registry import available_embeddings, create_embedding, register_embedding
 from .efficientnet_lite import EfficientNetLite0, efficientnet_lite0_weights
 from .precomputed import load_precomputed
+from .resnet import ResNet101
+from .clip import OpenCLIP
+from .timm import TimmBackend
 
 __all__ = [
     "RESIZE_MODES",
     "EfficientNetLite0",
     "EmbeddingBackend",
+    "OpenCLIP",
+    "ResNet101",
+    "TimmBackend",
     "Preprocess",
     "available_embeddings",
     "create_embedding",

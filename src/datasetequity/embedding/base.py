@@ -25,7 +25,7 @@ class Preprocess:
     resize : {"squash", "center-crop"}
         ``"squash"`` resizes the whole frame to ``size x size`` (nothing is cut off; the
         authors resized to a square too). ``"center-crop"`` resizes the short side to
-        ``size / 0.875`` and crops the centre, the usual ImageNet evaluation.
+        ``size / crop_fraction`` and crops the centre, the usual ImageNet evaluation.
     mean, std : tuple of 3 floats
         Per-channel normalisation of pixels scaled to [0, 1].
     draft : bool
@@ -34,6 +34,9 @@ class Preprocess:
         the tests), with none they do not (0.987 for a 1600x900 photo).
     interpolation : {"bicubic", "bilinear"}
         Resampling filter of the resize (antialiased).
+    crop_fraction : float
+        For ``"center-crop"``: the crop's share of the resized short side (0.875 for the
+        ImageNet evaluation, 1.0 for CLIP, which resizes the short side to ``size``).
     """
 
     size: int = 224
@@ -42,6 +45,7 @@ class Preprocess:
     std: tuple = (0.5, 0.5, 0.5)
     draft: bool = True
     interpolation: str = "bicubic"
+    crop_fraction: float = 0.875
 
     def __post_init__(self):
         if self.interpolation not in _FILTERS:
@@ -50,13 +54,15 @@ class Preprocess:
             raise ValueError(f"resize must be one of {RESIZE_MODES}, got {self.resize!r}")
         if not (isinstance(self.size, int) and self.size >= 8):
             raise ValueError(f"input size must be an integer >= 8, got {self.size!r}")
+        if not 0 < self.crop_fraction <= 1:
+            raise ValueError(f"crop_fraction must be in (0, 1], got {self.crop_fraction!r}")
 
     def draft_size(self, width: int, height: int) -> tuple[int, int] | None:
         if not self.draft:
             return None
         if self.resize == "squash":
             return (2 * self.size, 2 * self.size)
-        scale = 2 * round(self.size / 0.875) / min(width, height)
+        scale = 2 * round(self.size / self.crop_fraction) / min(width, height)
         return (max(1, round(width * scale)), max(1, round(height * scale)))
 
     def __call__(self, image) -> np.ndarray:
@@ -66,7 +72,7 @@ class Preprocess:
         if self.resize == "squash":
             image = image.resize((self.size, self.size), resample)
         else:
-            short = round(self.size / 0.875)
+            short = round(self.size / self.crop_fraction)
             w, h = image.size
             scale = short / min(w, h)
             image = image.resize((max(self.size, round(w * scale)), max(self.size, round(h * scale))), resample)
@@ -102,6 +108,12 @@ class EmbeddingBackend:
         """Stable id of model + preprocessing; stored embeddings are only reused under the same id."""
         digest = hashlib.blake2b(json.dumps(self.config(), sort_keys=True).encode(), digest_size=4).hexdigest()
         return f"{self.name}-{digest}"
+
+    def resolve_dim(self) -> int:
+        """The embedding size; backends that learn it from their network build it first."""
+        if not self.dim:
+            self.network
+        return int(self.dim)
 
     @property
     def network(self):

@@ -15,7 +15,8 @@ from ..weights import generalized_focal_weight
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
 
-_CORE = {"sample_id", "path", "cluster_id", "cluster_size", "largest_cluster_size", "likelihood", "probability", "x", "y", "z", "is_noise"}
+_CORE = {"sample_id", "path", "cluster_id", "cluster_size", "largest_cluster_size", "likelihood", "probability", "x", "y", "z",
+         "is_noise", "fingerprint"}
 STANDARD_CURVES = [(0.0, 2.0), (0.5, 2.0), (1.0, 5.0), (3.0, 5.0)]
 
 

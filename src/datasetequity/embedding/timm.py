@@ -1,0 +1,71 @@
+"""Any timm model (``timm:<name>``) and DINOv2 (``dinov2-small|base|large``), extra ``timm``."""
+
+from __future__ import annotations
+
+from .._optional import require
+from .base import EmbeddingBackend, Preprocess
+from .registry import register_embedding, register_embedding_prefix
+
+__all__ = ["DINOV2", "TimmBackend"]
+
+DINOV2 = {"dinov2-small": "vit_small_patch14_dinov2.lvd142m", "dinov2-base": "vit_base_patch14_dinov2.lvd142m",
+          "dinov2-large": "vit_large_patch14_dinov2.lvd142m"}
+_KNOWN_DIMS = {"vit_small_patch14_dinov2.lvd142m": 384, "vit_base_patch14_dinov2.lvd142m": 768, "vit_large_patch14_dinov2.lvd142m": 1024}
+
+
+class TimmBackend(EmbeddingBackend):
+    """A timm model with its classifier removed (``num_classes=0``): pooled features.
+
+    Preprocessing follows the model's own ``pretrained_cfg`` (input size, mean, std,
+    crop fraction, interpolation) unless given. ``weights`` is a checkpoint path,
+    "pretrained" (timm's hub download, first use only) or "random".
+    """
+
+    def __init__(self, model_name: str, *, preprocess: Preprocess | None = None, device: str = "cpu", weights="pretrained"):
+        self.model_name, self.weights = model_name, str(weights)
+        self.name = f"timm:{model_name}"
+        self.dim = _KNOWN_DIMS.get(model_name)  # otherwise read from the model when it is built
+        super().__init__(preprocess=preprocess or self._default_preprocess(), device=device)
+
+    def _default_preprocess(self) -> Preprocess:
+        timm = require("timm", "timm")
+        cfg = timm.models.get_pretrained_cfg(self.model_name)
+        cfg = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg or {})
+        size = int((cfg.get("input_size") or (3, 224, 224))[-1])
+        interpolation = cfg.get("interpolation", "bicubic")
+        return Preprocess(size=size, resize="center-crop", mean=tuple(cfg.get("mean", (0.485, 0.456, 0.406))),
+                          std=tuple(cfg.get("std", (0.229, 0.224, 0.225))), crop_fraction=float(cfg.get("crop_pct", 0.875)),
+                          interpolation=interpolation if interpolation in ("bicubic", "bilinear") else "bicubic")
+
+    def config(self) -> dict:
+        return super().config() | {"weights": self.weights}
+
+    def _build(self):
+        import torch
+
+        timm = require("timm", "timm")
+        checkpoint = self.weights not in ("pretrained", "random")
+        model = timm.create_model(self.model_name, pretrained=self.weights == "pretrained", num_classes=0)
+        if checkpoint:
+            model.load_state_dict(torch.load(self.weights, map_location="cpu", weights_only=True), strict=False)
+        self.dim = int(model.num_features)
+        return model.eval().to(self.device)
+
+    def _forward(self, batch):
+        return self.network(batch)
+
+
+@register_embedding_prefix("timm")
+def timm_model(model_name: str, **options):
+    return TimmBackend(model_name, **options)
+
+
+def _dinov2(name):
+    def factory(**options):
+        return TimmBackend(DINOV2[name], **options)
+
+    return factory
+
+
+for _name in DINOV2:
+    register_embedding(_name)(_dinov2(_name))
