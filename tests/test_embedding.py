@@ -70,7 +70,7 @@ def test_weights_load_without_pickle(backend):
 
 def test_registry():
     assert "efficientnet-lite0" in available_embeddings()
-    with pytest.raises(ValueError, match=r"unknown embedding model 'resnet9000'; expected one of \['efficientnet-lite0'"):
+    with pytest.raises(ValueError, match=r"unknown embedding model 'resnet9000'; expected one of \[.*'efficientnet-lite0'"):
         create_embedding("resnet9000")
 
 
