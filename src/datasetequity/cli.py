@@ -74,6 +74,10 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--preset", default=None, help="resnet101 preprocessing preset: imagenet (default) or authors (384x384, Normalize(0.5, 0.5))")
     g.add_argument("--weights", default=None, help="checkpoint to load instead of the backend's bundled weights")
     g.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ... (default: %(default)s)")
+    g.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: DataLoader workers and this process; ray: Ray Data tasks and model actors (extra 'ray') (default: %(default)s)")
+    g.add_argument("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray instance)")
+    g.add_argument("--ray-actors", type=int, default=None, help="model actors (default: one per GPU, else half the CPUs)")
     g.add_argument("--batch-size", type=int, default=32, help="images per inference batch (default: %(default)s)")
     g.add_argument("--workers", type=int, default=None, help="DataLoader decode workers (default: 0 for small inputs, else up to 4)")
     g.add_argument("--resize", choices=RESIZE_MODES, default="squash",
@@ -277,6 +281,8 @@ def _fit_options(args) -> dict:
 def _embed_options(args) -> dict:
     options = {k: getattr(args, k) for k in _EMBED_KEYS}
     options["model_options"] = {"preset": args.preset} if args.preset else {}
+    options["engine"] = args.engine
+    options["engine_options"] = {"address": args.ray_address, "concurrency": args.ray_actors} if args.engine == "ray" else None
     dataset_options = {}
     if args.dataset:
         dataset_options["dataset"] = args.dataset

@@ -264,6 +264,8 @@ def embed_source(
     view_combine: str = "mean",
     errors_file: str = "errors.csv",
     model_options: dict | None = None,
+    engine: str = "local",
+    engine_options: dict | None = None,
 ):
     """Embed every sample of ``source`` into the store under ``out``; embed only what is missing.
 
@@ -278,13 +280,14 @@ def embed_source(
             source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
             image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
             max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
-            errors_file=errors_file, model_options=model_options,
+            errors_file=errors_file, model_options=model_options, engine=engine, engine_options=engine_options,
         )
 
 
 def _embed_source(
     source, out, *, model, device, batch_size, workers, resize, image_size, draft, weights,
     store_dtype, shard_size, max_pixels, progress, dataset_options, view_combine, errors_file="errors.csv", model_options=None,
+    engine="local", engine_options=None,
 ):
     if view_combine not in VIEW_COMBINE:
         raise ValueError(f"view_combine must be one of {VIEW_COMBINE}, got {view_combine!r}")
@@ -353,7 +356,7 @@ def _embed_source(
     todo.sort(key=lambda item: (str(item[1][0]), item[1][1].row_group if item[1][1] else 0, item[1][1].row if item[1][1] else 0))
     report = embed_samples(
         todo, backend, store, batch_size=batch_size, workers=workers,
-        max_pixels=max_pixels or DEFAULT_MAX_PIXELS, progress=progress,
+        max_pixels=max_pixels or DEFAULT_MAX_PIXELS, progress=progress, engine=engine, engine_options=engine_options,
     )
     bad = dict(report.errors)
     result.embedded, result.interrupted = report.embedded, report.interrupted
@@ -427,6 +430,8 @@ def analyze(
     dataset_options: dict | None = None,
     view_combine: str = "mean",
     model_options: dict | None = None,
+    engine: str = "local",
+    engine_options: dict | None = None,
     **fit_options,
 ) -> AnalysisResult:
     """Run every stage on ``source`` and save the bank under ``out``.
@@ -447,7 +452,7 @@ def analyze(
             source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
             image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
             max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
-            model_options=model_options,
+            model_options=model_options, engine=engine, engine_options=engine_options,
         )
         if result.interrupted:
             return result

@@ -80,6 +80,25 @@ def _collate(items):
     return [i for i, _ in good], batch, bad
 
 
+def _local_batches(items, backend, batch_size: int, workers: int | None, max_pixels: int):
+    """Decode in DataLoader workers, embed in this process: yields (indices, vectors, bad)."""
+    from torch.utils.data import DataLoader
+
+    if workers is None:
+        workers = 0 if len(items) < 4 * batch_size else min(4, os.cpu_count() or 1)
+    loader = DataLoader(
+        _DecodeDataset(items, backend.preprocess, max_pixels),
+        batch_size=batch_size,
+        shuffle=False,
+        num_workers=workers,
+        collate_fn=_collate,
+        persistent_workers=False,
+        prefetch_factor=2 if workers > 0 else None,
+    )
+    for indices, batch, bad in loader:
+        yield indices, backend.embed(batch) if batch is not None else None, bad
+
+
 def embed_samples(
     items,
     backend,
@@ -89,30 +108,31 @@ def embed_samples(
     workers: int | None = None,
     max_pixels: int = DEFAULT_MAX_PIXELS,
     progress: bool = True,
+    engine: str = "local",
+    engine_options: dict | None = None,
 ) -> EmbedReport:
     """Embed ``items`` (name, (path, member), fingerprint) with ``backend`` into ``store``.
 
-    Shards are written as they fill; on SIGINT/SIGTERM the current batch finishes, what
-    is queued is flushed, and the pass returns with ``interrupted=True``.
+    ``engine="local"`` decodes in DataLoader workers and embeds here; ``engine="ray"``
+    decodes in Ray tasks and embeds in a pool of model actors (``datasetequity.engines.ray``).
+    Either way the results land in the same sharded store, so resuming, incremental runs
+    and everything downstream are the same. Shards are written as they fill; on
+    SIGINT/SIGTERM the current batch finishes, what is queued is flushed, and the pass
+    returns with ``interrupted=True``.
     """
-    from torch.utils.data import DataLoader
     from tqdm.auto import tqdm
 
     report = EmbedReport()
     if not items:
         return report
-    if workers is None:
-        workers = 0 if len(items) < 4 * batch_size else min(4, os.cpu_count() or 1)
-    dataset = _DecodeDataset(items, backend.preprocess, max_pixels)
-    loader = DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=False,
-        num_workers=workers,
-        collate_fn=_collate,
-        persistent_workers=False,
-        prefetch_factor=2 if workers > 0 else None,
-    )
+    if engine == "local":
+        batches = _local_batches(items, backend, batch_size, workers, max_pixels)
+    elif engine == "ray":
+        from ..engines.ray import ray_batches
+
+        batches = ray_batches(items, backend, batch_size=batch_size, max_pixels=max_pixels, **(engine_options or {}))
+    else:
+        raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
     stop = {"requested": False}
 
     def request_stop(signum, frame):
@@ -122,13 +142,12 @@ def embed_samples(
     if _in_main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, request_stop)
-    bar = tqdm(total=len(items), desc=f"embed ({backend.name})", unit="img", disable=not progress)
+    bar = tqdm(total=len(items), desc=f"embed ({backend.name}, {engine})", unit="img", disable=not progress)
     try:
-        for indices, batch, bad in loader:
+        for indices, vectors, bad in batches:
             for index, reason in bad:
                 report.errors.append((items[index][2], reason))
-            if batch is not None:
-                vectors = backend.embed(batch)
+            if vectors is not None and len(indices):
                 store.add([items[i][0] for i in indices], [items[i][2] for i in indices], vectors)
                 report.embedded += len(indices)
             bar.update(len(indices) + len(bad))
@@ -136,6 +155,9 @@ def embed_samples(
                 report.interrupted = True
                 break
     finally:
+        close = getattr(batches, "close", None)
+        if close:
+            close()
         store.flush()
         bar.close()
         for sig, handler in previous.items():

@@ -1,0 +1,366 @@
+"""Evidence benchmark: does appearance likelihood find rare-style samples, and does weighting help?
+
+Data where the rare appearance is invisible to class labels:
+- scikit-learn digits (real handwriting, balanced classes) with a rare *style* given to
+  ``--rare`` (3%) of the training images: inverted ink, heavy blur, or low-contrast "night";
+- a photo variant: 32x32 crops of six bundled real photos (scikit-learn's two, scikit-image's
+  four), class = photo, with 3% of the training crops darkened to "night".
+The test set is half common, half rare style.
+
+1. Likelihoods, computed without labels by our own pipeline, from raw pixels and from the
+   default EfficientNet-Lite0 embeddings, for every projection, clustering and noise policy:
+   AUROC of (1 - L) for finding the rare-style training samples.
+2. Training a small CNN (>= 5 seeds) with: plain cross-entropy; focal loss; class-balanced
+   weights (Cui et al. 2019); Generalized Focal Loss on the paper's grid (eta in {0.3, 0.5, 1, 3},
+   gamma in {2, 5}) with the default pipeline's likelihoods; sampling by equity weight;
+   inverse-likelihood weights; and the oracle that knows the style (upper bound).
+   Reported: common-style, rare-style and worst-group (the lower of the two) test accuracy.
+
+Run:  python benchmarks/equity/run.py            (full, about 25 minutes on 2 cores)
+      python benchmarks/equity/run.py --quick    (smoke run, about a minute)
+Writes benchmarks/results/equity.md and equity.json (equity-quick.* for --quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _common import RESULTS, machine, markdown_table, write_results  # noqa: E402
+
+from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
+from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402
+
+STYLES = ("invert", "blur", "night")
+GFL_GRID = [(eta, gamma) for eta in (0.3, 0.5, 1.0, 3.0) for gamma in (2.0, 5.0)]
+PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
+CLUSTERINGS = (("dbscan", {}), ("hdbscan", {}))
+POLICIES = ("singleton", "group", "nearest")
+
+
+# ---- data ------------------------------------------------------------------------------------
+def stylise_digits(images: np.ndarray, style: str, rng) -> np.ndarray:
+    """images: (n, 8, 8) in [0, 16]."""
+    from scipy.ndimage import gaussian_filter
+
+    if style == "invert":
+        return 16.0 - images
+    if style == "blur":
+        return np.stack([gaussian_filter(im, sigma=1.1) for im in images]) * 1.6
+    # "night": low contrast, lifted black level, sensor noise
+    return np.clip(images * 0.25 + 2.0 + rng.normal(0, 0.6, images.shape), 0, 16)
+
+
+def stylise_photos(images: np.ndarray, rng) -> np.ndarray:
+    """images: (n, 32, 32, 3) in [0, 1]: night = gamma-darkened, blue cast, noise."""
+    x = images ** 2.2 * 0.35 * np.array([0.75, 0.85, 1.25])
+    return np.clip(x + rng.normal(0, 0.015, x.shape), 0, 1)
+
+
+_DIGITS: dict = {}
+
+
+def _digits_variants(style: str):
+    """All 1797 digits, plain and in ``style`` (the style's noise fixed once), with their embeddings cache."""
+    if style not in _DIGITS:
+        from sklearn.datasets import load_digits
+
+        X, y = load_digits(return_X_y=True)
+        X = X.reshape(-1, 8, 8).astype(np.float64)
+        _DIGITS[style] = {"plain": X, "styled": stylise_digits(X, style, np.random.default_rng(1234)), "y": y, "embeddings": {}}
+    return _DIGITS[style]
+
+
+def digits_embeddings(style: str, which: str) -> np.ndarray:
+    variants = _digits_variants(style)
+    key = "plain" if which == "plain" else style
+    if key not in _DIGITS.setdefault("_embedded", {}):
+        _DIGITS["_embedded"][key] = efficientnet_embeddings(variants[which] / 16.0)
+    return _DIGITS["_embedded"][key]
+
+
+def digits_task(style: str, seed: int, rare_fraction: float, with_embeddings: bool = False):
+    from sklearn.model_selection import train_test_split
+
+    variants = _digits_variants(style)
+    y = variants["y"]
+    rng = np.random.default_rng(seed)
+    train_idx, test_idx = train_test_split(np.arange(len(y)), test_size=0.4, stratify=y, random_state=seed)
+    rare_train = rng.random(len(train_idx)) < rare_fraction
+    rare_test = rng.permutation(len(test_idx)) < len(test_idx) // 2
+    pick = lambda idx, rare: np.where(rare[:, None, None], variants["styled"][idx], variants["plain"][idx])  # noqa: E731
+    Xtr, Xte = pick(train_idx, rare_train), pick(test_idx, rare_test)
+    to_tensor = lambda a: torch.tensor(a[:, None] / 16.0, dtype=torch.float32)  # noqa: E731
+    task = {"name": f"digits/{style}", "train": (to_tensor(Xtr), torch.tensor(y[train_idx])), "test": (to_tensor(Xte), torch.tensor(y[test_idx])),
+            "rare_train": rare_train, "rare_test": rare_test, "raw": Xtr.reshape(len(Xtr), -1), "images": Xtr / 16.0, "n_classes": 10}
+    if with_embeddings:
+        plain, styled = digits_embeddings(style, "plain"), digits_embeddings(style, "styled")
+        task["embeddings"] = np.where(rare_train[:, None], styled[train_idx], plain[train_idx])
+    return task
+
+
+def _photos():
+    from skimage import data
+    from sklearn.datasets import load_sample_image
+
+    photos = [load_sample_image("china.jpg"), load_sample_image("flower.jpg")]
+    photos += [getattr(data, name)() for name in ("astronaut", "coffee", "chelsea", "rocket")]
+    return [np.asarray(p[..., :3], dtype=np.float64) / 255.0 for p in photos]
+
+
+def photo_task(seed: int, rare_fraction: float, per_class: int = 150):
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    crops, labels = [], []
+    for c, photo in enumerate(_photos()):
+        h, w = photo.shape[:2]
+        for _ in range(per_class):
+            size = int(rng.integers(min(h, w) // 4, min(h, w) // 2))
+            top, left = rng.integers(0, h - size), rng.integers(0, w - size)
+            crop = Image.fromarray((photo[top : top + size, left : left + size] * 255).astype(np.uint8)).resize((32, 32), Image.BILINEAR)
+            crops.append(np.asarray(crop, dtype=np.float64) / 255.0)
+            labels.append(c)
+    X, y = np.stack(crops), np.array(labels)
+    order = rng.permutation(len(X))
+    X, y = X[order], y[order]
+    n_train = int(0.6 * len(X))
+    Xtr, Xte, ytr, yte = X[:n_train], X[n_train:], y[:n_train], y[n_train:]
+    rare_train = rng.random(n_train) < rare_fraction
+    rare_test = rng.permutation(len(Xte)) < len(Xte) // 2
+    Xtr = np.where(rare_train[:, None, None, None], stylise_photos(Xtr, rng), Xtr)
+    Xte = np.where(rare_test[:, None, None, None], stylise_photos(Xte, rng), Xte)
+    to_tensor = lambda a: torch.tensor(a.transpose(0, 3, 1, 2), dtype=torch.float32)  # noqa: E731
+    return {"name": "photos/night", "train": (to_tensor(Xtr), torch.tensor(ytr)), "test": (to_tensor(Xte), torch.tensor(yte)),
+            "rare_train": rare_train, "rare_test": rare_test, "raw": Xtr.reshape(n_train, -1), "images": Xtr, "n_classes": 6}
+
+
+# ---- likelihoods ---------------------------------------------------------------------------------
+_BACKEND = None
+
+
+def efficientnet_embeddings(images: np.ndarray) -> np.ndarray:
+    """Default-backend embeddings of in-memory images (gray (n, h, w) or RGB (n, h, w, 3) in [0, 1])."""
+    global _BACKEND
+    from PIL import Image
+
+    from datasetequity.embedding import EfficientNetLite0
+
+    _BACKEND = _BACKEND or EfficientNetLite0()
+    out = []
+    for start in range(0, len(images), 64):
+        chunk = images[start : start + 64]
+        batch = []
+        for im in chunk:
+            pixels = (np.clip(im, 0, 1) * 255).astype(np.uint8)
+            pil = Image.fromarray(pixels).convert("RGB")
+            batch.append(_BACKEND.preprocess(pil))
+        out.append(_BACKEND.embed(np.stack(batch)))
+    return np.vstack(out)
+
+
+def likelihood_sweep(features: dict, rare: np.ndarray, seed: int) -> list[dict]:
+    from sklearn.metrics import roc_auc_score
+
+    rows = []
+    for feature_name, X in features.items():
+        for projection in PROJECTIONS:
+            points = None
+            for method, options in CLUSTERINGS:
+                for policy in POLICIES:
+                    model = DatasetEquity(projection=projection, cluster=method, noise_policy=policy, seed=seed, **options)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        if points is None:
+                            model.fit(X)
+                            points = model.coordinates_
+                        else:  # same projection: reuse its points, refit only the clustering
+                            model = DatasetEquity(projection="none", cluster=method, noise_policy=policy, seed=seed, **options).fit(points)
+                    rows.append({"features": feature_name, "projection": projection, "clustering": method, "noise_policy": policy,
+                                 "auroc": float(roc_auc_score(rare, 1 - model.likelihood_)) if rare.any() else float("nan"),
+                                 "mean_l_rare": float(model.likelihood_[rare].mean()), "mean_l_common": float(model.likelihood_[~rare].mean()),
+                                 "clusters": int(model.n_clusters_), "noise": float(model.noise_fraction_)})
+    return rows
+
+
+# ---- training ------------------------------------------------------------------------------------
+def make_net(channels: int, size: int, n_classes: int) -> nn.Module:
+    return nn.Sequential(
+        nn.Conv2d(channels, 16, 3, padding=1), nn.ReLU(), nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Conv2d(32, 32, 3, padding=1), nn.ReLU(), nn.AdaptiveAvgPool2d(2 if size <= 8 else 4), nn.Flatten(),
+        nn.Linear(32 * (4 if size <= 8 else 16), 64), nn.ReLU(), nn.Linear(64, n_classes),
+    )
+
+
+def class_balanced_weights(y: np.ndarray, beta: float = 0.999) -> np.ndarray:
+    """Cui et al. 2019: w_c = (1 - beta) / (1 - beta^n_c), normalised to mean 1 over samples."""
+    counts = np.bincount(y)
+    w_class = (1 - beta) / (1 - beta ** counts)
+    w = w_class[y]
+    return w / w.mean()
+
+
+def train_and_test(task, method: str, weights: np.ndarray | None, seed: int, epochs: int, sampler_weights=None, focal=False) -> dict:
+    torch.manual_seed(seed)
+    Xtr, ytr = task["train"]
+    Xte, yte = task["test"]
+    net = make_net(Xtr.shape[1], Xtr.shape[-1], task["n_classes"])
+    optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
+    criterion = EquityWeightedLoss(nn.CrossEntropyLoss(reduction="none"))
+    w_all = torch.ones(len(ytr)) if weights is None else torch.as_tensor(weights, dtype=torch.float32)
+    generator = torch.Generator().manual_seed(seed)
+    n = len(ytr)
+    for epoch in range(epochs):
+        if sampler_weights is not None:
+            sampler = EquitySampler(sampler_weights, num_samples=n, seed=seed)
+            sampler.set_epoch(epoch)
+            order = torch.tensor(list(sampler))
+        else:
+            order = torch.randperm(n, generator=generator)
+        for start in range(0, n, 64):
+            idx = order[start : start + 64]
+            logits = net(Xtr[idx])
+            if focal:
+                p_true = logits.softmax(1).gather(1, ytr[idx, None])[:, 0].detach()
+                loss = criterion(logits, ytr[idx], weights=(1 - p_true) ** 2.0)
+            else:
+                loss = criterion(logits, ytr[idx], weights=w_all[idx])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    with torch.no_grad():
+        correct = (net(Xte).argmax(1) == yte).numpy()
+    rare = task["rare_test"]
+    common_acc, rare_acc = float(correct[~rare].mean()), float(correct[rare].mean())
+    return {"method": method, "seed": seed, "common": common_acc, "rare": rare_acc, "worst": min(common_acc, rare_acc)}
+
+
+def methods(task, likelihood: np.ndarray, quick: bool):
+    ytr = task["train"][1].numpy()
+    rare = task["rare_train"]
+    oracle = np.where(rare, (~rare).sum() / max(rare.sum(), 1), 1.0)
+    inverse = 1.0 / likelihood
+    out = [("plain CE", None, None, False), ("focal (γ=2)", None, None, True),
+           ("class-balanced (Cui 2019)", class_balanced_weights(ytr), None, False)]
+    grid = [(1.0, 5.0)] if quick else GFL_GRID
+    out += [(f"GFL η={eta:g} γ={gamma:g}", generalized_focal_weight(likelihood, eta=eta, gamma=gamma), None, False) for eta, gamma in grid]
+    if not quick:
+        out += [("equity sampling (η=1 γ=5)", None, generalized_focal_weight(likelihood, eta=1.0, gamma=5.0), False),
+                ("inverse likelihood", inverse / inverse.mean(), None, False)]
+    out += [("oracle style weights", oracle / oracle.mean(), None, False)]
+    return out
+
+
+# ---- main -----------------------------------------------------------------------------------------
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="one style, 2 seeds, raw-pixel likelihoods, 5 methods")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--rare", type=float, default=0.03, help="rare-style share of the training set")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    seeds = list(range(2 if args.quick else args.seeds))
+    epochs = 8 if args.quick else args.epochs
+    tasks = [("digits", s) for s in (STYLES[:1] if args.quick else STYLES)] + ([] if args.quick else [("photos", "night")])
+    started = time.perf_counter()
+    auroc_rows, train_rows, timing = [], [], {}
+    for kind, style in tasks:
+        for seed in seeds:
+            t0 = time.perf_counter()
+            task = digits_task(style, seed, args.rare, with_embeddings=not args.quick) if kind == "digits" else photo_task(seed, args.rare)
+            features = {"raw pixels": task["raw"]}
+            if not args.quick:
+                features["efficientnet-lite0"] = task["embeddings"] if "embeddings" in task else efficientnet_embeddings(task["images"])
+            timing.setdefault("embed", 0.0)
+            timing["embed"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            if seed < (1 if args.quick else 2):
+                for row in likelihood_sweep(features, task["rare_train"], seed):
+                    auroc_rows.append({"task": task["name"], "seed": seed, **row})
+            # The likelihood a user gets by default: the default pipeline on the default embeddings.
+            default_features = features.get("efficientnet-lite0", features["raw pixels"])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                default = DatasetEquity(seed=seed).fit(default_features)
+            timing["likelihood"] = timing.get("likelihood", 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for name, weights, sampler_weights, focal in methods(task, default.likelihood_, args.quick):
+                row = train_and_test(task, name, weights, seed, epochs, sampler_weights, focal)
+                train_rows.append({"task": task["name"], "likelihood_from": "efficientnet-lite0" if not args.quick else "raw pixels",
+                                   "default_auroc": float(__import__("sklearn.metrics").metrics.roc_auc_score(task["rare_train"], 1 - default.likelihood_)),
+                                   **row})
+            timing["train"] = timing.get("train", 0.0) + time.perf_counter() - t0
+            print(f"{task['name']} seed {seed} done ({time.perf_counter() - started:.0f}s)", flush=True)
+    write(args, auroc_rows, train_rows, timing, seeds, epochs)
+
+
+def _aggregate(rows, keys, metrics):
+    groups: dict[tuple, list] = {}
+    for row in rows:
+        groups.setdefault(tuple(row[k] for k in keys), []).append(row)
+    out = []
+    for key, members in groups.items():
+        entry = dict(zip(keys, key))
+        for m in metrics:
+            values = np.array([r[m] for r in members], dtype=float)
+            entry[m], entry[m + "_std"] = float(np.nanmean(values)), float(np.nanstd(values))
+        entry["n"] = len(members)
+        out.append(entry)
+    return out
+
+
+def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
+    auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
+    training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"])
+    payload = {"machine": machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
+               "seconds": timing, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
+    lines = [
+        "# Evidence: appearance likelihood and loss weighting on rare styles\n",
+        f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}, {payload['machine']['cpu_count']} cores; "
+        f"datasetequity {payload['machine']['versions']['datasetequity']}, torch {payload['machine']['versions'].get('torch')}. "
+        f"Rare style on {args.rare:.0%} of the training images; test sets half common, half rare. "
+        f"Seeds {seeds}, {epochs} epochs. Time: " + ", ".join(f"{k} {v:.0f}s" for k, v in timing.items()) + ".\n",
+        "## 1. Do the likelihoods find the rare-style samples? (AUROC of 1 - L, mean over seeds)\n",
+        "Best settings per task and features, and the default setting (tsne3d + dbscan + singleton):\n",
+    ]
+    best_rows = []
+    for task in sorted({r["task"] for r in auroc}):
+        for features in sorted({r["features"] for r in auroc if r["task"] == task}):
+            subset = [r for r in auroc if r["task"] == task and r["features"] == features]
+            best = max(subset, key=lambda r: r["auroc"])
+            default = next(r for r in subset if (r["projection"], r["clustering"], r["noise_policy"]) == ("tsne3d", "dbscan", "singleton"))
+            best_rows.append([task, features, f"{best['projection']} + {best['clustering']} + {best['noise_policy']}", best["auroc"], default["auroc"],
+                              default["mean_l_rare"], default["mean_l_common"]])
+    lines.append(markdown_table(["task", "features", "best setting", "best AUROC", "default AUROC", "default mean L rare", "default mean L common"], best_rows))
+    lines.append("\nEvery setting (AUROC ± std over seeds):\n")
+    lines.append(markdown_table(["task", "features", "projection", "clustering", "noise policy", "AUROC", "±", "noise"],
+                                [[r["task"], r["features"], r["projection"], r["clustering"], r["noise_policy"], r["auroc"], r["auroc_std"], r["noise"]] for r in auroc]))
+    lines.append("\n## 2. Training a small CNN (test accuracy, mean ± std over seeds)\n")
+    lines.append("GFL, sampling and inverse-likelihood use the likelihoods of the default pipeline "
+                 + ("(raw pixels in --quick mode)" if args.quick else "on EfficientNet-Lite0 embeddings") + "; the oracle knows the style labels.\n")
+    for task in sorted({r["task"] for r in training}):
+        rows = [r for r in training if r["task"] == task]
+        auroc_default = rows[0]["default_auroc"]
+        lines.append(f"\n### {task} (default likelihood AUROC on the training set {auroc_default:.3f})\n")
+        lines.append(markdown_table(["method", "common", "rare", "worst group", "n"],
+                                    [[r["method"], f"{r['common']:.3f} ± {r['common_std']:.3f}", f"{r['rare']:.3f} ± {r['rare_std']:.3f}",
+                                      f"{r['worst']:.3f} ± {r['worst_std']:.3f}", r["n"]] for r in rows]))
+    name = "equity-quick" if args.quick else "equity"
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{name}.json").write_text(__import__("json").dumps(payload, indent=1) + "\n")
+    (args.out / f"{name}.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
