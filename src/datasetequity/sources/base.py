@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["IMAGE_EXTENSIONS", "ParquetImage", "Sample", "Source", "printable_name", "read_split_file"]
+__all__ = ["IMAGE_EXTENSIONS", "ParquetImage", "Sample", "Source", "printable_name", "read_json_list", "read_split_file"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 
@@ -74,6 +74,20 @@ def read_split_file(path, what: str = "split") -> list[str]:
         raise FileNotFoundError(f"{what} file {str(path)!r} does not exist")
     lines = (line.split("#", 1)[0].strip() for line in path.read_text(encoding="utf-8").splitlines())
     return [line for line in lines if line]
+
+
+def read_json_list(path, what: str = "records") -> list:
+    """A JSON file that must hold a list, with errors naming the file."""
+    import json
+
+    path = Path(path)
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from None
+    if not isinstance(rows, list):
+        raise ValueError(f"{path}: expected a list of {what}, got {type(rows).__name__}")
+    return rows
 
 
 class Source:

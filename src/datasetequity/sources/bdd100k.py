@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 
-from .base import Sample, Source
+from .base import Sample, Source, read_json_list
 from .registry import register_source
 
 __all__ = ["BDD100KSource"]
@@ -50,12 +49,7 @@ class BDD100KSource(Source):
         path = self.labels_file()
         if path is None:
             return {}
-        try:
-            frames = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{path} is not valid JSON: {error}") from None
-        if not isinstance(frames, list):
-            raise ValueError(f"{path}: expected a list of frames, got {type(frames).__name__}")
+        frames = read_json_list(path, "frames")
         out = {}
         for frame in frames:
             stem = Path(frame["name"]).stem

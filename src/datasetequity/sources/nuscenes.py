@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import ast
 import importlib.util
-import json
 from pathlib import Path
 
-from .base import Sample, Source, read_split_file
+from .base import Sample, Source, read_json_list, read_split_file
 from .registry import register_source
 
 __all__ = ["CAMERAS", "NuScenesSource", "devkit_splits"]
@@ -64,13 +63,7 @@ def _table(folder: Path, name: str) -> list:
     path = folder / f"{name}.json"
     if not path.is_file():
         raise FileNotFoundError(f"nuScenes table {name}.json not found: expected {path}")
-    try:
-        rows = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not valid JSON: {error}") from None
-    if not isinstance(rows, list):
-        raise ValueError(f"{path}: expected a list of records, got {type(rows).__name__}")
-    return rows
+    return read_json_list(path, "records")
 
 
 @register_source("nuscenes")
