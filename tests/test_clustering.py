@@ -128,3 +128,17 @@ def test_bad_points():
         cluster_points(np.zeros(5))
     with pytest.raises(ValueError, match="must be finite; 1 row"):
         cluster_points(np.array([[0.0, 1.0], [np.nan, 0.0]]))
+
+
+def test_dbscan_memory_is_estimated_and_refused_above_the_limit():
+    from datasetequity.clustering import dbscan_memory_estimate
+
+    X = np.random.default_rng(0).uniform(0, 10, size=(25_000, 3))
+    mean, needed = dbscan_memory_estimate(X, 1.0)
+    # Uniform density: the expected count is N * volume of the eps-ball / volume of the box.
+    expected = 25_000 * (4 / 3 * np.pi) / 1000
+    assert 0.8 * expected < mean < 1.05 * expected and needed > 25_000 * mean * 8
+    with pytest.raises(MemoryError, match=r"would hold about .* GB of neighbourhoods .* above the limit"):
+        cluster_points(X, eps=1.0, max_dbscan_bytes=1_000_000)
+    result = cluster_points(X, eps=0.3)
+    assert result.params["dbscan_memory_estimate_bytes"] > 0

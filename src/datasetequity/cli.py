@@ -15,7 +15,7 @@ __all__ = ["main"]
 
 _FIT_KEYS = (
     "projection", "pca_components", "perplexity", "tsne_backend", "cluster", "eps", "eps_method",
-    "eps_quantile", "min_samples", "min_cluster_size", "noise_policy", "seed", "n_jobs",
+    "eps_quantile", "min_samples", "min_cluster_size", "noise_policy", "seed", "n_jobs", "max_dbscan_bytes",
 )
 _EMBED_KEYS = (
     "model", "device", "batch_size", "workers", "resize", "image_size", "draft", "weights",
@@ -47,6 +47,8 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
                         "nearest: noise joins its nearest cluster (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed for every random step (default: %(default)s)")
     g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
+    g.add_argument("--max-dbscan-gb", dest="max_dbscan_bytes", type=lambda v: int(float(v) * 1e9), default=None,
+                   help="refuse a DBSCAN whose neighbourhoods are estimated above this many GB (default: 8.6, i.e. 8 GiB)")
 
 
 def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
@@ -568,7 +570,7 @@ def main(argv=None) -> int:
     }[args.command]
     try:
         return runner(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError) as error:
+    except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError, MemoryError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"datasetequity: error: {message}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ import numpy as np
 from ._validation import check_embeddings, check_positive_int
 
 __all__ = [
+    "DEFAULT_MAX_DBSCAN_BYTES",
     "CLUSTER_METHODS",
     "EPS_METHODS",
     "ClusteringResult",
@@ -22,6 +23,8 @@ __all__ = [
 ]
 
 CLUSTER_METHODS = ("dbscan", "hdbscan")
+DEFAULT_MAX_DBSCAN_BYTES = 8 * 1024**3
+_BYTES_PER_NEIGHBOUR, _BYTES_PER_POINT = 8, 120  # int64 index per neighbour; a numpy array header per point
 EPS_METHODS = ("knee", "quantile")
 
 
@@ -64,6 +67,23 @@ def k_distances(points: np.ndarray, k: int) -> np.ndarray:
     k = min(check_positive_int(k, "k"), points.shape[0])
     distances, _ = NearestNeighbors(n_neighbors=k).fit(points).kneighbors(points)
     return distances[:, k - 1]
+
+
+def dbscan_memory_estimate(points: np.ndarray, eps: float, sample: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Estimated (mean neighbours per point, bytes) of scikit-learn DBSCAN's neighbourhoods at ``eps``.
+
+    scikit-learn computes every point's eps-neighbourhood up front and keeps them all, so
+    memory grows with N times the mean neighbour count: counted here on a seeded sample.
+    """
+    from sklearn.neighbors import NearestNeighbors
+
+    n = points.shape[0]
+    rng = np.random.default_rng(seed)
+    probe = points[rng.choice(n, size=min(sample, n), replace=False)]
+    index = NearestNeighbors().fit(points)
+    counts = np.array([len(r) for r in index.radius_neighbors(probe, radius=eps, return_distance=False)])
+    mean = float(counts.mean())
+    return mean, n * (mean * _BYTES_PER_NEIGHBOUR + _BYTES_PER_POINT)
 
 
 def _knee(sorted_values: np.ndarray) -> float:
@@ -119,6 +139,7 @@ def cluster_points(
     eps_method: str = "quantile",
     eps_quantile: float = 0.9,
     min_cluster_size: int | None = None,
+    max_dbscan_bytes: int = DEFAULT_MAX_DBSCAN_BYTES,
 ) -> ClusteringResult:
     """Cluster projected points.
 
@@ -136,6 +157,10 @@ def cluster_points(
         How :func:`auto_eps` chooses eps.
     min_cluster_size : int, optional
         HDBSCAN only; defaults to ``max(2, min_samples)``.
+    max_dbscan_bytes : int, default=8 GiB
+        Above 20,000 points the memory of DBSCAN's neighbourhoods is estimated first
+        (:func:`dbscan_memory_estimate`); a run that would need more is refused with the
+        estimate and what to change, instead of exhausting the machine.
 
     Returns
     -------
@@ -174,6 +199,15 @@ def cluster_points(
             if not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
                 raise ValueError(f"eps must be a finite number > 0, got {eps!r}")
             params.update(eps=float(eps), eps_source="given")
+        if n > 20_000:
+            mean, needed = dbscan_memory_estimate(points, float(eps))
+            params["dbscan_memory_estimate_bytes"] = int(needed)
+            if needed > max_dbscan_bytes:
+                raise MemoryError(
+                    f"DBSCAN at eps={eps:.4g} would hold about {needed / 1e9:.1f} GB of neighbourhoods "
+                    f"({mean:.0f} neighbours per point for {n:,} points), above the limit of {max_dbscan_bytes / 1e9:.1f} GB. "
+                    "Use a smaller --eps, --cluster hdbscan, or raise the limit (--max-dbscan-gb)."
+                )
         labels = DBSCAN(eps=float(eps), min_samples=min_samples).fit_predict(points)
     else:
         from sklearn.cluster import HDBSCAN

@@ -52,6 +52,8 @@ class DatasetEquity:
         Seeds every random step: the same inputs and seed give the same result.
     n_jobs : int, optional
         Threads for t-SNE (all cores by default).
+    max_dbscan_bytes : int, optional
+        Refuse a DBSCAN whose neighbourhoods are estimated to need more memory (default 8 GiB).
 
     Attributes
     ----------
@@ -97,6 +99,7 @@ class DatasetEquity:
         noise_policy: str = "singleton",
         seed: int = 0,
         n_jobs: int | None = None,
+        max_dbscan_bytes: int | None = None,
     ):
         self.projection = projection
         self.pca_components = pca_components
@@ -111,6 +114,7 @@ class DatasetEquity:
         self.noise_policy = noise_policy
         self.seed = seed
         self.n_jobs = n_jobs
+        self.max_dbscan_bytes = max_dbscan_bytes
 
     def _check_params(self) -> None:
         choices = {
@@ -155,6 +159,7 @@ class DatasetEquity:
             eps_method=self.eps_method,
             eps_quantile=self.eps_quantile,
             min_cluster_size=self.min_cluster_size,
+            **({"max_dbscan_bytes": self.max_dbscan_bytes} if self.max_dbscan_bytes else {}),
         )
         result = cluster_likelihood(clustering.labels, self.noise_policy, coordinates)
         self.timings_["cluster"] = time.perf_counter() - start
