@@ -50,3 +50,26 @@ def test_ray_engine_matches_local_and_resumes(ray_local, sample_folder, analyzed
 def test_ray_cli_flag(ray_local, sample_folder, tmp_path):
     assert main(["embed", str(sample_folder / "night"), "--out", str(tmp_path / "e"), "--engine", "ray", "--ray-actors", "1", "--quiet"]) == 0
     assert len(_store(tmp_path / "e")) == 3
+
+
+def test_interrupted_ray_run_keeps_its_shards_and_resumes(ray_local, sample_folder, tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    out = tmp_path / "interrupted"
+
+    def interrupt_after_first_shard():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(out.glob("store/*/shard-*.parquet")):
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)  # what Ctrl-C does; the engine stops after the batch in hand
+
+    threading.Thread(target=interrupt_after_first_shard, daemon=True).start()
+    first = analyze(sample_folder, out, engine="ray", engine_options={"concurrency": 1}, batch_size=4, shard_size=4, progress=False)
+    assert first.interrupted and first.bank is None
+    kept = len(_store(out))
+    assert 4 <= kept < 45
+    resumed = analyze(sample_folder, out, engine="ray", engine_options={"concurrency": 1}, batch_size=4, shard_size=4, progress=False)
+    assert resumed.embedded == 45 - kept and len(resumed.bank) == 45

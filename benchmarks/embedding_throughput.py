@@ -1,0 +1,135 @@
+"""End-to-end embedding throughput: our pipeline against the authors' loop style, with a roofline.
+
+Folders of 1280x720 JPEGs (BDD100K-like) and 1242x375 PNGs (KITTI-like) made from the bundled
+real photos. Same model (EfficientNet-Lite0), same images, same 2 threads:
+  authors' loop   one image at a time: PIL full decode, PIL resize, batch 1, eager NCHW, no workers
+  datasetequity   embed_samples: DCT-domain JPEG downscaling, DataLoader workers, batch 32, channels_last,
+                  writing the sharded store (read + decode + resize + infer + store)
+The roofline is a large fp32 matmul in the same run; achieved GFLOP/s = images/s x the model's
+FLOPs per image (counted with torch.utils.flop_counter). Medians of --repeats runs.
+Run: python benchmarks/embedding_throughput.py [--images 96] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, markdown_table, write_results  # noqa: E402
+
+
+def make_folder(root: Path, kind: str, count: int) -> list[Path]:
+    from PIL import Image
+    from sklearn.datasets import load_sample_image
+
+    photos = [load_sample_image("china.jpg"), load_sample_image("flower.jpg")]
+    rng = np.random.default_rng(0)
+    size, suffix = ((1280, 720), "jpg") if kind == "jpeg" else ((1242, 375), "png")
+    root.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(count):
+        photo = photos[k % 2]
+        h, w = photo.shape[:2]
+        top, left = rng.integers(0, h // 4), rng.integers(0, w // 4)
+        crop = Image.fromarray(photo[top : top + 3 * h // 4, left : left + 3 * w // 4]).resize(size, Image.BICUBIC)
+        path = root / f"{k:05d}.{suffix}"
+        crop.save(path, quality=90) if suffix == "jpg" else crop.save(path)
+        paths.append(path)
+    return paths
+
+
+def roofline_gflops(repeats: int = 5) -> float:
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    torch.mm(a, b)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        times.append(time.perf_counter() - start)
+    return 2 * 2048**3 / float(np.median(times)) / 1e9
+
+
+def model_flops(backend) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.zeros(1, 3, 224, 224)
+    with FlopCounterMode(display=False) as counter:
+        backend.embed(x)
+    return float(counter.get_total_flops())
+
+
+def authors_loop(paths, backend) -> float:
+    from PIL import Image
+
+    network = backend.network.to(memory_format=torch.contiguous_format)
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for path in paths:
+            image = Image.open(path).convert("RGB").resize((224, 224), Image.BILINEAR)
+            x = torch.from_numpy(np.asarray(image, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
+            network.features((x - 0.5) / 0.5)
+    elapsed = time.perf_counter() - start
+    backend.network.to(memory_format=torch.channels_last)
+    return len(paths) / elapsed
+
+
+def ours(paths, backend, workers: int, batch_size: int) -> float:
+    from datasetequity.embedding.run import embed_samples
+    from datasetequity.store import EmbeddingStore
+
+    items = [(str(p), (p, None), f"fp{i}") for i, p in enumerate(paths)]
+    with tempfile.TemporaryDirectory() as tmp:
+        store = EmbeddingStore(tmp, backend.model_id, backend.dim)
+        start = time.perf_counter()
+        embed_samples(items, backend, store, batch_size=batch_size, workers=workers, progress=False)
+        return len(paths) / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=int, default=96)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    from datasetequity.embedding import EfficientNetLite0
+
+    backend = EfficientNetLite0()
+    backend.network
+    flops = model_flops(backend)
+    rows, payload_rows = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ("jpeg", "png"):
+            paths = make_folder(Path(tmp) / kind, kind, args.images)
+            ours(paths[:8], backend, 0, 8)  # warm-up
+            runs = {"authors": [], "ours": [], "roofline": []}
+            for _ in range(args.repeats):
+                runs["roofline"].append(roofline_gflops())
+                runs["authors"].append(authors_loop(paths, backend))
+                runs["ours"].append(ours(paths, backend, args.workers, 32))
+            med = {k: float(np.median(v)) for k, v in runs.items()}
+            achieved = med["ours"] * flops / 1e9
+            label = "1280x720 JPEG" if kind == "jpeg" else "1242x375 PNG"
+            rows.append([label, med["authors"], med["ours"], med["ours"] / med["authors"], achieved, med["roofline"], achieved / med["roofline"]])
+            payload_rows.append({"images": label, **med, "speedup": med["ours"] / med["authors"], "achieved_gflops": achieved,
+                                 "roofline_fraction": achieved / med["roofline"], "runs": runs})
+    payload = {"machine": machine(), "model_gflops_per_image": flops / 1e9, "settings": vars(args), "results": payload_rows}
+    md = (
+        "# Embedding throughput (EfficientNet-Lite0, 2 threads)\n\n"
+        f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}. {args.images} images per folder, "
+        f"medians of {args.repeats} runs; the model costs {flops / 1e9:.3f} GFLOP per 224x224 image (torch flop counter).\n\n"
+        + markdown_table(["images", "authors' loop (img/s)", "datasetequity (img/s)", "speed-up", "achieved GFLOP/s", "matmul roofline GFLOP/s", "fraction of roofline"], rows)
+    )
+    write_results("embedding_throughput", payload, md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
