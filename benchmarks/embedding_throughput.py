@@ -3,7 +3,7 @@
 Folders of 1280x720 JPEGs (BDD100K-like) and 1242x375 PNGs (KITTI-like) made from the bundled
 real photos. Same model (EfficientNet-Lite0), same images, same 2 threads:
   authors' loop   one image at a time: PIL full decode, PIL resize, batch 1, eager NCHW, no workers
-  datasetequity   embed_samples: DCT-domain JPEG downscaling, DataLoader workers, batch 32, channels_last,
+  datasetequity   embed_samples: DCT-domain JPEG downscaling, DataLoader workers, batch 8 (the CPU default), channels_last,
                   writing the sharded store (read + decode + resize + infer + store)
 The roofline is a large fp32 matmul in the same run; achieved GFLOP/s = images/s x the model's
 FLOPs per image (counted with torch.utils.flop_counter). Medians of --repeats runs.
@@ -65,6 +65,18 @@ def model_flops(backend) -> float:
     return float(counter.get_total_flops())
 
 
+def batch_inference(backend, batch_size: int) -> float:
+    """Inference alone (no decoding), channels_last, images/s at this batch size."""
+    x = torch.randn(batch_size, 3, 224, 224).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        backend.network.features(x)
+        n = max(2, 64 // batch_size)
+        start = time.perf_counter()
+        for _ in range(n):
+            backend.network.features(x)
+    return n * batch_size / (time.perf_counter() - start)
+
+
 def authors_loop(paths, backend) -> float:
     from PIL import Image
 
@@ -109,16 +121,17 @@ def main() -> None:
         for kind in ("jpeg", "png"):
             paths = make_folder(Path(tmp) / kind, kind, args.images)
             ours(paths[:8], backend, 0, 8)  # warm-up
+            batch_rates = {bs: batch_inference(backend, bs) for bs in (1, 4, 8, 32)}
             runs = {"authors": [], "ours": [], "roofline": []}
             for _ in range(args.repeats):
                 runs["roofline"].append(roofline_gflops())
                 runs["authors"].append(authors_loop(paths, backend))
-                runs["ours"].append(ours(paths, backend, args.workers, 32))
+                runs["ours"].append(ours(paths, backend, args.workers, 8))
             med = {k: float(np.median(v)) for k, v in runs.items()}
             achieved = med["ours"] * flops / 1e9
             label = "1280x720 JPEG" if kind == "jpeg" else "1242x375 PNG"
             rows.append([label, med["authors"], med["ours"], med["ours"] / med["authors"], achieved, med["roofline"], achieved / med["roofline"]])
-            payload_rows.append({"images": label, **med, "speedup": med["ours"] / med["authors"], "achieved_gflops": achieved,
+            payload_rows.append({"images": label, **med, "inference_only_img_s_by_batch": batch_rates, "speedup": med["ours"] / med["authors"], "achieved_gflops": achieved,
                                  "roofline_fraction": achieved / med["roofline"], "runs": runs})
     payload = {"machine": machine(), "model_gflops_per_image": flops / 1e9, "settings": vars(args), "results": payload_rows}
     md = (
@@ -127,6 +140,8 @@ def main() -> None:
         f"medians of {args.repeats} runs; the model costs {flops / 1e9:.3f} GFLOP per 224x224 image (torch flop counter).\n\n"
         + markdown_table(["images", "authors' loop (img/s)", "datasetequity (img/s)", "speed-up", "achieved GFLOP/s", "matmul roofline GFLOP/s", "fraction of roofline"], rows)
     )
+    md += "\nInference alone (no decoding), channels_last, images/s by batch size: " + "; ".join(
+        f"{r['images']}: " + ", ".join(f"batch {bs} {v:.1f}" for bs, v in r["inference_only_img_s_by_batch"].items()) for r in payload_rows) + ".\n"
     write_results("embedding_throughput", payload, md)
     print(md)
 

@@ -40,16 +40,20 @@ def test_features_are_the_heads_input(backend, flower):
     np.testing.assert_allclose(logits, backend.classify(x), rtol=1e-3, atol=1e-3)
 
 
-def test_draft_decoding_matches_full_decoding(backend, china):
+@pytest.mark.parametrize("size", [(1600, 900), (1280, 720)])
+@pytest.mark.parametrize("photo", ["china.jpg", "flower.jpg"])
+def test_draft_decoding_matches_full_decoding(backend, photo, size):
     """The fast JPEG path (DCT-domain downscaling) gives embeddings with cosine >= 0.999."""
     import io
 
-    big = Image.fromarray(china).resize((1600, 900), Image.BICUBIC)
+    big = Image.fromarray(load_sample_image(photo)).resize(size, Image.BICUBIC)
     buffer = io.BytesIO()
     big.save(buffer, "JPEG", quality=92)
     data = buffer.getvalue()
+    draft = backend.preprocess.draft_size(*size)
+    assert decode_image(data, draft_size=draft).size == (size[0] // 2, size[1] // 2)  # it does decode smaller
     full = backend.preprocess(decode_image(data))
-    fast = backend.preprocess(decode_image(data, draft_size=backend.preprocess.draft_size(1600, 900)))
+    fast = backend.preprocess(decode_image(data, draft_size=draft))
     a, b = backend.embed(np.stack([full, fast]))
     assert float(a @ b / np.linalg.norm(a) / np.linalg.norm(b)) >= 0.999
 

@@ -80,7 +80,7 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
                    help="local: DataLoader workers and this process; ray: Ray Data tasks and model actors (extra 'ray') (default: %(default)s)")
     g.add_argument("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray instance)")
     g.add_argument("--ray-actors", type=int, default=None, help="model actors (default: one per GPU, else half the CPUs)")
-    g.add_argument("--batch-size", type=int, default=32, help="images per inference batch (default: %(default)s)")
+    g.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, where larger batches run slower, 64 on CUDA)")
     g.add_argument("--workers", type=int, default=None, help="DataLoader decode workers (default: 0 for small inputs, else up to 4)")
     g.add_argument("--resize", choices=RESIZE_MODES, default="squash",
                    help="efficientnet-lite0 input: squash the whole frame to a square, or center-crop as ImageNet (default: %(default)s)")
@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=float, default=1.0, help="GFL η for the weight column (default: %(default)s)")
     p.add_argument("--gamma", type=float, default=5.0, help="GFL γ for the weight column (default: %(default)s)")
     p.add_argument("--model", default=None, help="refuse to run unless this is the bank's model")
-    p.add_argument("--batch-size", type=int, default=32, help="images per inference batch (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, 64 on CUDA)")
     p.add_argument("--workers", type=int, default=None, help="DataLoader decode workers")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
     p.add_argument("--dataset", default=None, help="read SOURCE with this adapter (see analyze --help)")

@@ -255,7 +255,7 @@ def embed_source(
     *,
     model: str = "efficientnet-lite0",
     device: str = "cpu",
-    batch_size: int = 32,
+    batch_size: int | None = None,
     workers: int | None = None,
     resize: str = "squash",
     image_size: int = 224,
@@ -305,7 +305,7 @@ def _embed_source(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     source = resolve_source(source, **(dataset_options or {}))
-    check_positive_int(batch_size, "batch_size")
+    batch_size = default_batch_size(device) if batch_size is None else check_positive_int(batch_size, "batch_size")
     result = AnalysisResult(bank=None, out=out)
 
     start = time.perf_counter()
@@ -389,6 +389,16 @@ def _embed_source(
     return kept, embeddings, result
 
 
+def default_batch_size(device: str) -> int:
+    """8 on CPU, 64 on a GPU.
+
+    EfficientNet-Lite0 on 2 CPU threads runs 72 img/s at batch 4-8 but 46 img/s at batch 32
+    (its depthwise convolutions stop fitting in cache; benchmarks/results/embedding_throughput.md);
+    embeddings do not depend on the batch size.
+    """
+    return 8 if str(device).startswith("cpu") else 64
+
+
 class _ReadError(OSError):
     pass
 
@@ -422,7 +432,7 @@ def analyze(
     *,
     model: str = "efficientnet-lite0",
     device: str = "cpu",
-    batch_size: int = 32,
+    batch_size: int | None = None,
     workers: int | None = None,
     resize: str = "squash",
     image_size: int = 224,

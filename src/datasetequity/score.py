@@ -123,7 +123,7 @@ def place_embeddings(bank: LikelihoodBank, train_embeddings, new_embeddings, *, 
 
 
 def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, eta: float = 1.0, gamma: float = 5.0,
-          batch_size: int = 32, workers=None, device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
+          batch_size: int | None = None, workers=None, device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
           model: str | None = None) -> pd.DataFrame:
     """Embed ``source`` with the bank's own model and place every image in the bank.
 

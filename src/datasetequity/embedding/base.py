@@ -29,9 +29,9 @@ class Preprocess:
     mean, std : tuple of 3 floats
         Per-channel normalisation of pixels scaled to [0, 1].
     draft : bool
-        Let JPEG decoding downscale in the DCT domain, to no less than twice the resize
-        target: with a 2x margin the embeddings match full decoding (cosine >= 0.999 in
-        the tests), with none they do not (0.987 for a 1600x900 photo).
+        Let JPEG decoding downscale in the DCT domain, to no less than 1.5 times the
+        resize target: with that margin the embeddings match full decoding (cosine >= 0.999
+        in the tests, 0.9996 for a 1600x900 photo), with none they do not (0.987).
     interpolation : {"bicubic", "bilinear"}
         Resampling filter of the resize (antialiased).
     crop_fraction : float
@@ -61,8 +61,8 @@ class Preprocess:
         if not self.draft:
             return None
         if self.resize == "squash":
-            return (2 * self.size, 2 * self.size)
-        scale = 2 * round(self.size / self.crop_fraction) / min(width, height)
+            return (3 * self.size // 2, 3 * self.size // 2)
+        scale = 1.5 * round(self.size / self.crop_fraction) / min(width, height)
         return (max(1, round(width * scale)), max(1, round(height * scale)))
 
     def __call__(self, image) -> np.ndarray:
