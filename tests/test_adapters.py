@@ -146,6 +146,9 @@ def test_nuscenes_analyze_with_two_cameras(nuscenes, tmp_path):
     import pyarrow.parquet as pq
 
     assert pq.read_table(tmp_path / "e.parquet").schema.field("embedding").type.list_size == 2560
+    # cluster from that embed folder finds each sample's two camera embeddings again
+    assert main(["cluster", str(concat_out), "--out", str(tmp_path / "bank"), "--quiet"]) == 0
+    assert len(LikelihoodBank.load(tmp_path / "bank")) == 9
 
 
 # -- Waymo ------------------------------------------------------------------------------
@@ -185,6 +188,9 @@ def test_waymo_analyze_reads_row_groups(waymo, tmp_path, monkeypatch):
     image_reads = [r for r in reads if "[CameraImageComponent].image" in r[1]]
     assert len(image_reads) == 6  # each of the 2 x 3 row groups once, never a whole file
     assert main(["explain", str(out), "--by", "time_of_day"]) == 0
+    assert main(["embed", str(waymo), "--dataset", "waymo", "--out", str(tmp_path / "emb"), "--quiet"]) == 0
+    assert main(["cluster", str(tmp_path / "emb"), "--out", str(tmp_path / "emb"), "--quiet"]) == 0
+    assert len(LikelihoodBank.load(tmp_path / "emb")) == 6
 
 
 # -- BDD100K ----------------------------------------------------------------------------

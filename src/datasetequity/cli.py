@@ -362,14 +362,16 @@ def _run_embed(args) -> int:
 
 
 def _write_sample_list(out: Path, samples, result) -> None:
-    import json
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from ._io import atomic_path, write_json_atomic
 
-    table = pa.table({"sample_id": [s.sample_id for s in samples], "path": [s.relpath for s in samples]})
+    table = pa.table({
+        "sample_id": [s.sample_id for s in samples],
+        "path": [s.relpath for s in samples],
+        "fingerprint": [" ".join(result.image_fingerprints[s.sample_id]) for s in samples],
+    })
     with atomic_path(out / "samples.parquet") as tmp:
         pq.write_table(table, tmp)
     write_json_atomic(out / "embedding.json", {"model_id": result.model_id, "model": result.model_config, "source": result.source})
@@ -396,18 +398,21 @@ def _embeddings_from_run(folder: Path):
 
     import pyarrow.parquet as pq
 
-    from .store import EmbeddingStore, FingerprintCache
+    from .pipeline import _combine_views
+    from .store import EmbeddingStore
 
     info_path, list_path = folder / "embedding.json", folder / "samples.parquet"
     if not (info_path.is_file() and list_path.is_file()):
         raise SystemExit(f"datasetequity: error: {folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
     info = json.loads(info_path.read_text(encoding="utf-8"))
     table = pq.read_table(list_path).to_pydict()
-    source_root = Path(info["source"]["root"])
-    cache = FingerprintCache(folder / "store" / "fingerprints.parquet")
-    store = EmbeddingStore(folder / "store", info["model_id"], info["model"]["dim"])
-    fps = [cache.fingerprint(source_root / p if not Path(p).is_absolute() else p) for p in table["path"]]
-    return table["sample_id"], store.get(fps), table["path"], {"model": {"id": info["model_id"], **info["model"]}, "source": info["source"]}
+    dim = info["model"]["dim"]
+    store = EmbeddingStore(folder / "store", info["model_id"], dim)
+    # The fingerprints of each sample's images, as embed stored them (several for multi-camera samples).
+    fingerprints = [f.split() for f in table["fingerprint"]]
+    embeddings = _combine_views(fingerprints, store, dim, info["model"].get("view_combine", "mean"))
+    meta = {"model": {"id": info["model_id"], **info["model"]}, "source": info["source"]}
+    return table["sample_id"], embeddings, table["path"], meta, table["fingerprint"]
 
 
 def _run_cluster(args) -> int:
@@ -415,8 +420,12 @@ def _run_cluster(args) -> int:
     from .pipeline import fit_bank
 
     start = time.perf_counter()
+    metadata = None
     if args.embeddings.is_dir():
-        ids, embeddings, paths, meta = _embeddings_from_run(args.embeddings)
+        ids, embeddings, paths, meta, fingerprints = _embeddings_from_run(args.embeddings)
+        import pandas as pd
+
+        metadata = pd.DataFrame({"fingerprint": fingerprints})
     else:
         ids, embeddings = load_precomputed(args.embeddings, args.ids)
         paths, meta = None, {"embeddings": {"file": str(args.embeddings)}}
@@ -424,7 +433,7 @@ def _run_cluster(args) -> int:
     from ._lock import RunLock
 
     with RunLock(args.out):
-        bank = fit_bank(ids, embeddings, args.out, paths=paths, meta=meta, timings=timings, **_fit_options(args))
+        bank = fit_bank(ids, embeddings, args.out, paths=paths, metadata=metadata, meta=meta, timings=timings, **_fit_options(args))
     _save_config(args.out, args)
     if not args.quiet:
         print_summary(bank, timings, out=args.out)
