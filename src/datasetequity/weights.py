@@ -6,9 +6,9 @@ tensor passed in is handled with its own operations, so its dtype and device are
 
 from __future__ import annotations
 
-from ._validation import check_nonnegative, check_probability_array
-
 import numpy as np
+
+from ._validation import check_nonnegative, check_probability_array
 
 __all__ = ["generalized_focal_weight", "weight_bounds"]
 

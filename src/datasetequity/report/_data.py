@@ -142,10 +142,12 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
 
     # Galleries: rarest and largest clusters, and the noise samples.
     clusters = bank.cluster_table()
+    noise = table[table["is_noise"].astype(bool)] if "is_noise" in table else table.iloc[:0]
+
     def gallery(rows, label):
         out = []
         for cluster_id, size, likelihood in rows:
-            members = table[table["cluster_id"] == cluster_id] if cluster_id is not None else table[table.get("is_noise", False) == True]  # noqa: E712
+            members = table[table["cluster_id"] == cluster_id] if cluster_id is not None else noise
             images = []
             for row in members.head(limits.gallery_images).itertuples():
                 images.append({"id": str(row.sample_id), "likelihood": float(row.likelihood),
@@ -154,7 +156,6 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
         return out
     rare_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.head(limits.gallery_clusters).itertuples()]
     big_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.tail(min(3, len(clusters))).iloc[::-1].itertuples()]
-    noise = table[table["is_noise"]] if "is_noise" in table else table.iloc[:0]
     galleries = {"rarest": gallery(rare_rows, "rarest"), "largest": gallery(big_rows, "largest")}
     if len(noise):
         galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
