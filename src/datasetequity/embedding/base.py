@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import json
 from dataclasses import asdict, dataclass
@@ -84,7 +85,7 @@ class Preprocess:
         return np.ascontiguousarray(array.transpose(2, 0, 1))
 
 
-class EmbeddingBackend:
+class EmbeddingBackend(abc.ABC):
     """A pretrained network that maps preprocessed images to fixed-size vectors.
 
     Subclasses set ``name`` and ``dim``, build the network lazily in ``_build`` (so a run
@@ -121,11 +122,13 @@ class EmbeddingBackend:
             self._network = self._build()
         return self._network
 
-    def _build(self):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _build(self):
+        """Build the network (called once, on first use) and return it."""
 
-    def _forward(self, batch):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _forward(self, batch):
+        """Features (N, dim) of a preprocessed batch already on the device."""
 
     def embed(self, batch) -> np.ndarray:
         """Embed a batch (torch tensor or array, N x 3 x H x W) -> float32 array (N, dim)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,7 +91,7 @@ def read_json_list(path, what: str = "records") -> list:
     return rows
 
 
-class Source:
+class Source(abc.ABC):
     """A list of samples from somewhere. Subclasses set ``name`` and implement ``samples``."""
 
     name = "source"
@@ -98,8 +99,9 @@ class Source:
     def __init__(self, root):
         self.root = Path(root)
 
-    def samples(self) -> list[Sample]:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def samples(self) -> list[Sample]:
+        """Every sample of the source, in a stable order."""
 
     def describe(self) -> dict:
         """What to record about this source in ``bank.json``."""
