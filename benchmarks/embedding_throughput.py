@@ -5,6 +5,7 @@ real photos. Same model (EfficientNet-Lite0), same images, same 2 threads:
   authors' loop   one image at a time: PIL full decode, PIL resize, batch 1, eager NCHW, no workers
   datasetequity   embed_samples: DCT-domain JPEG downscaling, DataLoader workers, batch 8 (the CPU default), channels_last,
                   writing the sharded store (read + decode + resize + infer + store)
+  + ONNX Runtime  the same, with --runtime onnx (when onnxruntime is installed)
 The roofline is a large fp32 matmul in the same run; achieved GFLOP/s = images/s x the model's
 FLOPs per image (counted with torch.utils.flop_counter). Medians of --repeats runs.
 Run: python benchmarks/embedding_throughput.py [--images 96] [--repeats 3]
@@ -115,6 +116,11 @@ def main() -> None:
 
     backend = EfficientNetLite0()
     backend.network
+    try:
+        onnx_backend = EfficientNetLite0(runtime="onnx")
+        onnx_backend.embed(np.zeros((1, 3, 224, 224), np.float32))
+    except ImportError:
+        onnx_backend = None
     flops = model_flops(backend)
     rows, payload_rows = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -122,23 +128,29 @@ def main() -> None:
             paths = make_folder(Path(tmp) / kind, kind, args.images)
             ours(paths[:8], backend, 0, 8)  # warm-up
             batch_rates = {bs: batch_inference(backend, bs) for bs in (1, 4, 8, 32)}
-            runs = {"authors": [], "ours": [], "roofline": []}
+            runs = {"authors": [], "ours": [], "onnx": [], "roofline": []}
             for _ in range(args.repeats):
                 runs["roofline"].append(roofline_gflops())
                 runs["authors"].append(authors_loop(paths, backend))
                 runs["ours"].append(ours(paths, backend, args.workers, 8))
-            med = {k: float(np.median(v)) for k, v in runs.items()}
-            achieved = med["ours"] * flops / 1e9
+                if onnx_backend is not None:
+                    runs["onnx"].append(ours(paths, onnx_backend, args.workers, 8))
+            med = {k: float(np.median(v)) if v else float("nan") for k, v in runs.items()}
+            best = max(med["ours"], med["onnx"] if runs["onnx"] else 0.0)
+            achieved = best * flops / 1e9
             label = "1280x720 JPEG" if kind == "jpeg" else "1242x375 PNG"
-            rows.append([label, med["authors"], med["ours"], med["ours"] / med["authors"], achieved, med["roofline"], achieved / med["roofline"]])
-            payload_rows.append({"images": label, **med, "inference_only_img_s_by_batch": batch_rates, "speedup": med["ours"] / med["authors"], "achieved_gflops": achieved,
+            rows.append([label, med["authors"], med["ours"], med["ours"] / med["authors"], med["onnx"], med["onnx"] / med["authors"],
+                         achieved, med["roofline"], achieved / med["roofline"]])
+            payload_rows.append({"images": label, **med, "inference_only_img_s_by_batch": batch_rates, "speedup": med["ours"] / med["authors"],
+                                 "speedup_onnx": med["onnx"] / med["authors"], "achieved_gflops": achieved,
                                  "roofline_fraction": achieved / med["roofline"], "runs": runs})
     payload = {"machine": machine(), "model_gflops_per_image": flops / 1e9, "settings": vars(args), "results": payload_rows}
     md = (
         "# Embedding throughput (EfficientNet-Lite0, 2 threads)\n\n"
         f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}. {args.images} images per folder, "
         f"medians of {args.repeats} runs; the model costs {flops / 1e9:.3f} GFLOP per 224x224 image (torch flop counter).\n\n"
-        + markdown_table(["images", "authors' loop (img/s)", "datasetequity (img/s)", "speed-up", "achieved GFLOP/s", "matmul roofline GFLOP/s", "fraction of roofline"], rows)
+        + markdown_table(["images", "authors' loop (img/s)", "datasetequity (img/s)", "speed-up", "+ ONNX Runtime (img/s)", "speed-up",
+                          "achieved GFLOP/s (best)", "matmul roofline GFLOP/s", "fraction of roofline"], rows)
     )
     md += "\nInference alone (no decoding), channels_last, images/s by batch size: " + "; ".join(
         f"{r['images']}: " + ", ".join(f"batch {bs} {v:.1f}" for bs, v in r["inference_only_img_s_by_batch"].items()) for r in payload_rows) + ".\n"

@@ -83,3 +83,20 @@ def test_bad_preprocess():
         Preprocess(resize="stretch")
     with pytest.raises(ValueError, match="input size must be an integer >= 8"):
         Preprocess(size=4)
+
+
+def test_onnx_runtime_matches_torch(backend, china, flower, tmp_path, monkeypatch):
+    pytest.importorskip("onnxruntime", reason="the ONNX runtime needs the 'onnx' extra")
+    pytest.importorskip("onnx", reason="exporting needs the 'onnx' extra")
+    monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path))
+    fast = EfficientNetLite0(runtime="onnx")
+    assert fast.model_id != backend.model_id  # never mixed with torch embeddings in a store
+    batch = np.stack([fast.preprocess(Image.fromarray(a)) for a in (china, flower, china[:, ::-1])])
+    a, b = backend.embed(batch), fast.embed(batch)
+    cosine = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert b.shape == (3, 1280) and cosine.min() >= 0.999
+    assert len(list(tmp_path.glob("*.onnx"))) == 1
+    again = EfficientNetLite0(runtime="onnx").embed(batch[:1])  # reuses the cached export
+    np.testing.assert_allclose(again[0], b[0], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="runtime must be"):
+        EfficientNetLite0(runtime="tensorrt")

@@ -74,6 +74,8 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
                    help=f"embedding backend, one of {', '.join(available_embeddings())} (default: %(default)s); "
                         "all but efficientnet-lite0 need an extra, see docs/backends.md")
     g.add_argument("--preset", default=None, help="resnet101 preprocessing preset: imagenet (default) or authors (384x384, Normalize(0.5, 0.5))")
+    g.add_argument("--runtime", choices=("torch", "onnx"), default=None,
+                   help="efficientnet-lite0 on ONNX Runtime: about 1.7x eager PyTorch on CPU (extra 'onnx'); default torch")
     g.add_argument("--weights", default=None, help="checkpoint to load instead of the backend's bundled weights")
     g.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ... (default: %(default)s)")
     g.add_argument("--engine", choices=("local", "ray"), default="local",
@@ -282,7 +284,7 @@ def _fit_options(args) -> dict:
 
 def _embed_options(args) -> dict:
     options = {k: getattr(args, k) for k in _EMBED_KEYS}
-    options["model_options"] = {"preset": args.preset} if args.preset else {}
+    options["model_options"] = {k: v for k, v in (("preset", args.preset), ("runtime", args.runtime)) if v}
     options["engine"] = args.engine
     options["engine_options"] = {"address": args.ray_address, "concurrency": args.ray_actors} if args.engine == "ray" else None
     dataset_options = {}
