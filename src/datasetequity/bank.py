@@ -17,7 +17,7 @@ from ._io import atomic_path, write_json_atomic
 from ._validation import check_probability_array
 from .weights import generalized_focal_weight
 
-__all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "LikelihoodBank"]
+__all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "LikelihoodBank"]
 
 BANK_FORMAT_VERSION = 1
 BANK_FILE = "bank.parquet"
@@ -34,6 +34,8 @@ BANK_COLUMNS = (
     "y",
     "z",
 )
+# Columns every bank row has (BANK_COLUMNS) plus those analyze adds; anything else is metadata.
+CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint"}
 _MISSING = object()
 
 

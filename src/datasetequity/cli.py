@@ -446,11 +446,10 @@ def _run_weights(args) -> int:
     import pandas as pd
 
     from .bank import LikelihoodBank
-    from .weights import generalized_focal_weight
 
     bank = LikelihoodBank.load(args.bank)
     table = bank.to_pandas()[["sample_id", "likelihood"]]
-    table["weight"] = generalized_focal_weight(table["likelihood"].to_numpy(), eta=args.eta, gamma=args.gamma)
+    table["weight"] = bank.weights(table["sample_id"], eta=args.eta, gamma=args.gamma)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     from ._io import atomic_path
 

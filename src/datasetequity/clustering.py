@@ -213,7 +213,7 @@ def cluster_points(
         from sklearn.cluster import HDBSCAN
 
         min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
-        min_cluster_size = min(min_cluster_size, n) if n >= 2 else 2
+        min_cluster_size = min(min_cluster_size, n)
         params.update(min_cluster_size=min_cluster_size)
         labels = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
     return ClusteringResult(np.asarray(labels, dtype=np.int64), method, params)

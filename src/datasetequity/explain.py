@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .bank import LikelihoodBank
+from .bank import CORE_COLUMNS, LikelihoodBank
 
 __all__ = ["explain"]
 
@@ -38,8 +38,7 @@ def explain(bank: LikelihoodBank, by: str, edges=(0.1, 0.25, 0.5)) -> pd.DataFra
     """
     table = bank.to_pandas()
     if by not in table.columns:
-        extra = [c for c in table.columns if c not in ("sample_id", "path", "cluster_id", "cluster_size", "largest_cluster_size",
-                                                        "likelihood", "probability", "x", "y", "z", "is_noise", "fingerprint")]
+        extra = [c for c in table.columns if c not in CORE_COLUMNS]
         raise KeyError(f"the bank has no column {by!r}; its metadata columns are {extra}")
     edges = sorted(float(e) for e in edges)
     if any(not 0 < e < 1 for e in edges):

@@ -237,6 +237,10 @@ class AnalysisResult:
     errors: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     interrupted: bool = False
+    model_id: str | None = None
+    model_config: dict = field(default_factory=dict)
+    source: dict = field(default_factory=dict)
+    image_fingerprints: dict = field(default_factory=dict)  # sample id -> fingerprint of each of its images
 
 
 def _write_errors(path: Path, errors) -> None:
@@ -418,12 +422,13 @@ def _combine_views(fingerprints: list[list[str]], store, dim: int, how: str) -> 
     if not fingerprints:
         return np.empty((0, dim), np.float32)
     views = len(fingerprints[0])
+    # One pass over the shards for every view of every sample: (n, views, dim).
+    stacked = store.get([fp for fps in fingerprints for fp in fps]).reshape(len(fingerprints), views, dim)
     if views == 1:
-        return store.get([fps[0] for fps in fingerprints])
-    per_view = [store.get([fps[v] for fps in fingerprints]) for v in range(views)]
+        return stacked[:, 0]
     if how == "mean":
-        return np.mean(per_view, axis=0, dtype=np.float64).astype(np.float32)
-    return np.concatenate(per_view, axis=1)
+        return stacked.mean(axis=1, dtype=np.float64).astype(np.float32)
+    return stacked.reshape(len(fingerprints), views * dim)
 
 
 def analyze(

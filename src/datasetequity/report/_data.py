@@ -10,13 +10,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..bank import LikelihoodBank
+from ..bank import CORE_COLUMNS, LikelihoodBank
 from ..weights import generalized_focal_weight
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
 
-_CORE = {"sample_id", "path", "cluster_id", "cluster_size", "largest_cluster_size", "likelihood", "probability", "x", "y", "z",
-         "is_noise", "fingerprint"}
 STANDARD_CURVES = [(0.0, 2.0), (0.5, 2.0), (1.0, 5.0), (3.0, 5.0)]
 
 
@@ -84,7 +82,7 @@ def _attribute_tables(bank: LikelihoodBank) -> list[dict]:
     table = bank.to_pandas()
     out = []
     for column in table.columns:
-        if column in _CORE:
+        if column in CORE_COLUMNS:
             continue
         values = table[column]
         if values.map(lambda v: isinstance(v, (list, dict, np.ndarray))).any():

@@ -7,6 +7,7 @@ from typing import Callable
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from .._validation import check_nonnegative
 from ..weights import generalized_focal_weight
 
 __all__ = ["EquityDataset", "batch_weights", "equity_collate"]
@@ -40,7 +41,7 @@ class EquityDataset(Dataset):
         self.sample_id = sample_id
         self.eta, self.gamma, self.scale = eta, gamma, scale
         self.default_likelihood = default_likelihood
-        generalized_focal_weight(0.5, eta=eta, gamma=gamma)
+        check_nonnegative(eta, "eta"), check_nonnegative(gamma, "gamma")
 
     def __len__(self):
         return len(self.dataset)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .._validation import check_nonnegative
 from ..weights import generalized_focal_weight
 
 __all__ = ["EquityWeightedLoss", "weighted_reduce"]
@@ -88,7 +89,7 @@ class EquityWeightedLoss(nn.Module):
             )
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
-        generalized_focal_weight(0.5, eta=eta, gamma=gamma)  # validates eta and gamma
+        check_nonnegative(eta, "eta"), check_nonnegative(gamma, "gamma")
         self.criterion, self.bank = criterion, bank
         self.eta, self.gamma, self.reduction = eta, gamma, reduction
         self.default_likelihood = default_likelihood
