@@ -14,8 +14,8 @@ from . import __version__
 __all__ = ["main"]
 
 _FIT_KEYS = (
-    "projection", "pca_components", "perplexity", "tsne_backend", "cluster", "eps", "eps_method",
-    "eps_quantile", "min_samples", "min_cluster_size", "noise_policy", "seed", "n_jobs", "max_dbscan_bytes",
+    "projection", "pca_components", "perplexity", "tsne_backend", "tsne_max_samples", "cluster", "eps", "eps_method",
+    "eps_quantile", "min_samples", "min_cluster_size", "hdbscan_backend", "noise_policy", "seed", "n_jobs", "max_dbscan_bytes",
 )
 _EMBED_KEYS = (
     "model", "device", "batch_size", "workers", "resize", "image_size", "draft", "weights",
@@ -24,16 +24,21 @@ _EMBED_KEYS = (
 
 
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
-    from .clustering import CLUSTER_METHODS, EPS_METHODS
+    from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
     from .likelihood import NOISE_POLICIES
-    from .projection import PROJECTIONS, TSNE_BACKENDS
+    from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
 
     g = parser.add_argument_group("projection and clustering")
     g.add_argument("--projection", choices=PROJECTIONS, default="tsne3d",
                    help="tsne3d: PCA then 3-D t-SNE with PCA init (the paper); tsne2d; pca: 3 principal components; none: raw embeddings (default: %(default)s)")
     g.add_argument("--pca-components", type=int, default=50, help="PCA components before t-SNE, capped by n and dims (default: %(default)s)")
     g.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity, capped at (n-1)/3 (default: %(default)s)")
-    g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne", help="t-SNE implementation (default: %(default)s)")
+    g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne",
+                   help="opentsne: Barnes-Hut; fft: our PyTorch FFT-interpolation gradient (uses a GPU when present); "
+                        "sklearn: reference (default: %(default)s)")
+    g.add_argument("--tsne-max-samples", type=int, default=DEFAULT_MAX_SAMPLES,
+                   help="above this many samples t-SNE embeds a seeded random subset of this size and places the rest "
+                        "at the median of their 5 nearest subset members; 0: embed all (default: %(default)s)")
     g.add_argument("--cluster", choices=CLUSTER_METHODS, default="dbscan", help="clustering method (default: %(default)s)")
     g.add_argument("--eps", type=float, default=None,
                    help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")
@@ -42,6 +47,8 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--eps-quantile", type=float, default=0.9, help="k-distance quantile for --eps-method quantile (default: %(default)s)")
     g.add_argument("--min-samples", type=int, default=5, help="DBSCAN/HDBSCAN min_samples, the point itself included (default: %(default)s)")
     g.add_argument("--min-cluster-size", type=int, default=None, help="HDBSCAN min_cluster_size (default: max(2, min-samples))")
+    g.add_argument("--hdbscan-backend", choices=HDBSCAN_BACKENDS, default="auto",
+                   help="auto: fast_hdbscan when installed (pip install 'datasetequity[hdbscan]'), else scikit-learn (default: %(default)s)")
     g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
                    help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
                         "nearest: noise joins its nearest cluster (default: %(default)s)")

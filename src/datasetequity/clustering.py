@@ -16,6 +16,7 @@ __all__ = [
     "DEFAULT_MAX_DBSCAN_BYTES",
     "CLUSTER_METHODS",
     "EPS_METHODS",
+    "HDBSCAN_BACKENDS",
     "ClusteringResult",
     "auto_eps",
     "cluster_points",
@@ -23,6 +24,7 @@ __all__ = [
 ]
 
 CLUSTER_METHODS = ("dbscan", "hdbscan")
+HDBSCAN_BACKENDS = ("auto", "fast_hdbscan", "sklearn")
 DEFAULT_MAX_DBSCAN_BYTES = 8 * 1024**3
 _BYTES_PER_NEIGHBOUR, _BYTES_PER_POINT = 8, 120  # int64 index per neighbour; a numpy array header per point
 EPS_METHODS = ("knee", "quantile")
@@ -140,6 +142,7 @@ def cluster_points(
     eps_quantile: float = 0.9,
     min_cluster_size: int | None = None,
     max_dbscan_bytes: int = DEFAULT_MAX_DBSCAN_BYTES,
+    hdbscan_backend: str = "auto",
 ) -> ClusteringResult:
     """Cluster projected points.
 
@@ -161,6 +164,11 @@ def cluster_points(
         Above 20,000 points the memory of DBSCAN's neighbourhoods is estimated first
         (:func:`dbscan_memory_estimate`); a run that would need more is refused with the
         estimate and what to change, instead of exhausting the machine.
+    hdbscan_backend : {"auto", "fast_hdbscan", "sklearn"}, default="auto"
+        ``"auto"``: fast_hdbscan when it is installed (``pip install
+        'datasetequity[hdbscan]'``; 4-6x scikit-learn's here, same clusters: its
+        ``min_samples`` excludes the point itself, so it is passed ``min_samples - 1``),
+        else scikit-learn. The implementation used is recorded in ``params``.
 
     Returns
     -------
@@ -175,6 +183,8 @@ def cluster_points(
     """
     if method not in CLUSTER_METHODS:
         raise ValueError(f"clustering method must be one of {CLUSTER_METHODS}, got {method!r}")
+    if hdbscan_backend not in HDBSCAN_BACKENDS:
+        raise ValueError(f"hdbscan_backend must be one of {HDBSCAN_BACKENDS}, got {hdbscan_backend!r}")
     points = check_embeddings(points, "points")
     min_samples = check_positive_int(min_samples, "min_samples")
     n = points.shape[0]
@@ -210,10 +220,31 @@ def cluster_points(
                 )
         labels = DBSCAN(eps=float(eps), min_samples=min_samples).fit_predict(points)
     else:
-        from sklearn.cluster import HDBSCAN
-
         min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
         min_cluster_size = min(min_cluster_size, n)
-        params.update(min_cluster_size=min_cluster_size)
-        labels = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
+        implementation = _hdbscan_implementation(hdbscan_backend)
+        params.update(min_cluster_size=min_cluster_size, hdbscan_implementation=implementation)
+        if implementation == "fast_hdbscan" and n > min_samples:
+            import fast_hdbscan
+
+            labels = fast_hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, min_samples=max(1, min_samples - 1)).fit_predict(
+                np.ascontiguousarray(points, dtype=np.float64))
+        else:
+            from sklearn.cluster import HDBSCAN
+
+            labels = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
     return ClusteringResult(np.asarray(labels, dtype=np.int64), method, params)
+
+
+def _hdbscan_implementation(backend: str) -> str:
+    if backend == "sklearn":
+        return "sklearn"
+    try:
+        import fast_hdbscan  # noqa: F401
+    except ImportError:
+        if backend == "fast_hdbscan":
+            from ._optional import require
+
+            require("fast_hdbscan", "hdbscan")
+        return "sklearn"
+    return "fast_hdbscan"

@@ -19,9 +19,9 @@ from . import __version__
 from ._io import atomic_path, write_text_atomic
 from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import LikelihoodBank
-from .clustering import CLUSTER_METHODS, EPS_METHODS, cluster_points
+from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .likelihood import NOISE_POLICIES, cluster_likelihood
-from .projection import PROJECTIONS, TSNE_BACKENDS, project
+from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, project
 from .weights import generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -36,7 +36,10 @@ class DatasetEquity:
         PCA then t-SNE with PCA initialisation to 3-D is the paper's setting.
     pca_components : int, default=50
     perplexity : float, default=30.0
-    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+    tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
+    tsne_max_samples : int, default=20000
+        Above this many samples, t-SNE embeds a seeded random subset of this size and
+        places the others at the median of their 5 nearest subset members; 0: never.
     cluster : {"dbscan", "hdbscan"}, default="dbscan"
     eps : float, optional
         DBSCAN radius in projected units. When omitted it is chosen from the
@@ -46,6 +49,8 @@ class DatasetEquity:
     min_samples : int, default=5
     min_cluster_size : int, optional
         HDBSCAN only.
+    hdbscan_backend : {"auto", "fast_hdbscan", "sklearn"}, default="auto"
+        HDBSCAN only: fast_hdbscan when installed (the ``hdbscan`` extra), else scikit-learn.
     noise_policy : {"singleton", "group", "nearest"}, default="singleton"
         What a noise sample's cluster is; see :func:`cluster_likelihood`.
     seed : int, default=0
@@ -90,12 +95,14 @@ class DatasetEquity:
         pca_components: int = 50,
         perplexity: float = 30.0,
         tsne_backend: str = "opentsne",
+        tsne_max_samples: int = DEFAULT_MAX_SAMPLES,
         cluster: str = "dbscan",
         eps: float | None = None,
         eps_method: str = "quantile",
         eps_quantile: float = 0.9,
         min_samples: int = 5,
         min_cluster_size: int | None = None,
+        hdbscan_backend: str = "auto",
         noise_policy: str = "singleton",
         seed: int = 0,
         n_jobs: int | None = None,
@@ -105,12 +112,14 @@ class DatasetEquity:
         self.pca_components = pca_components
         self.perplexity = perplexity
         self.tsne_backend = tsne_backend
+        self.tsne_max_samples = tsne_max_samples
         self.cluster = cluster
         self.eps = eps
         self.eps_method = eps_method
         self.eps_quantile = eps_quantile
         self.min_samples = min_samples
         self.min_cluster_size = min_cluster_size
+        self.hdbscan_backend = hdbscan_backend
         self.noise_policy = noise_policy
         self.seed = seed
         self.n_jobs = n_jobs
@@ -122,6 +131,7 @@ class DatasetEquity:
             "tsne_backend": (self.tsne_backend, TSNE_BACKENDS),
             "cluster": (self.cluster, CLUSTER_METHODS),
             "eps_method": (self.eps_method, EPS_METHODS),
+            "hdbscan_backend": (self.hdbscan_backend, HDBSCAN_BACKENDS),
             "noise_policy": (self.noise_policy, NOISE_POLICIES),
         }
         for name, (value, allowed) in choices.items():
@@ -129,6 +139,7 @@ class DatasetEquity:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         check_positive_int(self.min_samples, "min_samples")
         check_positive_int(self.seed, "seed", minimum=0)
+        check_positive_int(self.tsne_max_samples or 0, "tsne_max_samples", minimum=0)
         if not (isinstance(self.perplexity, (int, float)) and self.perplexity > 0):
             raise ValueError(f"perplexity must be a number > 0, got {self.perplexity!r}")
 
@@ -148,6 +159,7 @@ class DatasetEquity:
             seed=self.seed,
             n_jobs=self.n_jobs,
             tsne_backend=self.tsne_backend,
+            tsne_max_samples=self.tsne_max_samples,
         )
         self.timings_["project"] = time.perf_counter() - start
         start = time.perf_counter()
@@ -159,6 +171,7 @@ class DatasetEquity:
             eps_method=self.eps_method,
             eps_quantile=self.eps_quantile,
             min_cluster_size=self.min_cluster_size,
+            hdbscan_backend=self.hdbscan_backend,
             **({"max_dbscan_bytes": self.max_dbscan_bytes} if self.max_dbscan_bytes else {}),
         )
         result = cluster_likelihood(clustering.labels, self.noise_policy, coordinates)

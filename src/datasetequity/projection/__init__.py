@@ -6,9 +6,9 @@ import numpy as np
 
 from .._validation import check_embeddings, check_positive_int
 from .pca import pca
-from .tsne import TSNE_BACKENDS, default_perplexity, tsne
+from .tsne import DEFAULT_MAX_SAMPLES, TSNE_BACKENDS, default_perplexity, place_by_landmarks, tsne
 
-__all__ = ["PROJECTIONS", "TSNE_BACKENDS", "default_perplexity", "pca", "project", "tsne"]
+__all__ = ["DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "default_perplexity", "pca", "place_by_landmarks", "project", "tsne"]
 
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
 
@@ -22,6 +22,7 @@ def project(
     seed: int = 0,
     n_jobs: int | None = None,
     tsne_backend: str = "opentsne",
+    tsne_max_samples: int | None = DEFAULT_MAX_SAMPLES,
 ) -> tuple[np.ndarray, dict]:
     """Project embeddings for clustering.
 
@@ -39,7 +40,13 @@ def project(
     seed : int, default=0
     n_jobs : int, optional
         Threads for t-SNE; all cores by default.
-    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+    tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
+        openTSNE Barnes-Hut; our PyTorch FFT-interpolation gradient (CPU/GPU; its grid
+        grows with the cube of the embedding's extent, see docs/performance.md);
+        scikit-learn (reference).
+    tsne_max_samples : int or None, default=20000
+        Above this many samples t-SNE embeds a seeded random subset and places the rest
+        at the median of their 5 nearest subset members' coordinates; 0/None: never.
 
     Returns
     -------
@@ -73,6 +80,7 @@ def project(
         seed=seed,
         n_jobs=n_jobs,
         backend=tsne_backend,
+        max_samples=tsne_max_samples,
     )
     params.update(used)
     return coords, params

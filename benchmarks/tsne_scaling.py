@@ -1,0 +1,183 @@
+"""Cost of a bank (PCA, projection, DBSCAN, likelihood) versus N for every projection method.
+
+Data: planted clusters in 1280-d (30 Gaussian clusters, Zipf sizes, the shape of real
+embeddings' heavy-tailed appearance groups). Each (method, N, run) is a fresh subprocess so
+that its peak RSS (ru_maxrss) is its own; wall time covers DatasetEquity.fit (PCA, t-SNE,
+DBSCAN with the default automatic eps, likelihoods), not the data generation.
+Quality: ARI of the cluster ids (noise as singletons) against the planted labels, and the
+mean absolute error of the likelihoods against the planted ones (|C| / max |C|).
+
+Methods that would run past --budget at an N are not run; their row says so and gives
+the N log N extrapolation from the largest N they ran at.
+
+Run: python benchmarks/tsne_scaling.py            (about an hour on 2 cores)
+     python benchmarks/tsne_scaling.py --quick    (10k and 20k only, one run)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from datasetequity.projection import DEFAULT_MAX_SAMPLES
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, markdown_table, write_results  # noqa: E402
+
+SIZES = (10_000, 20_000, 50_000, 100_000, 200_000)
+DIM, N_CLUSTERS = 1280, 30
+# name -> DatasetEquity settings
+METHODS = {
+    "tsne3d, openTSNE BH, landmarks (default)": {"projection": "tsne3d", "tsne_backend": "opentsne"},
+    "tsne3d, openTSNE BH, all points": {"projection": "tsne3d", "tsne_backend": "opentsne", "tsne_max_samples": 0},
+    "tsne3d, scikit-learn (the authors')": {"projection": "tsne3d", "tsne_backend": "sklearn", "tsne_max_samples": 0},
+    "tsne2d, openTSNE FFT, all points": {"projection": "tsne2d", "tsne_backend": "opentsne", "tsne_max_samples": 0},
+    "pca (3 components)": {"projection": "pca"},
+}
+
+
+DEFAULT, ALL_POINTS = "tsne3d, openTSNE BH, landmarks (default)", "tsne3d, openTSNE BH, all points"
+
+
+def planted(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points in 30 Gaussian clusters with Zipf(1.1) sizes in 1280-d, float32."""
+    rng = np.random.default_rng(seed)
+    share = 1.0 / np.arange(1, N_CLUSTERS + 1) ** 1.1
+    labels = rng.choice(N_CLUSTERS, size=n, p=share / share.sum())
+    centres = rng.standard_normal((N_CLUSTERS, DIM), dtype=np.float32) * 0.35
+    points = rng.standard_normal((n, DIM), dtype=np.float32)
+    points += centres[labels]
+    return points, labels
+
+
+def one_run(method: str, n: int, seed: int) -> dict:
+    """Run in a child process: build the bank, report time, RSS and quality."""
+    from sklearn.metrics import adjusted_rand_score
+
+    from datasetequity import DatasetEquity
+
+    points, labels = planted(n, seed)
+    start = time.perf_counter()
+    model = DatasetEquity(seed=seed, **METHODS[method]).fit(points)
+    seconds = time.perf_counter() - start
+    sizes = np.bincount(labels)
+    true_likelihood = sizes[labels] / sizes.max()
+    return {
+        "method": method, "n": n, "seed": seed, "seconds": seconds,
+        "timings": {k: round(v, 2) for k, v in model.timings_.items()},
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+        "ari": float(adjusted_rand_score(labels, model.cluster_id_)),
+        "likelihood_mae": float(np.abs(model.likelihood_ - true_likelihood).mean()),
+        "n_clusters": int(model.n_clusters_), "eps": model.eps_,
+        "params": {k: v for k, v in model.params_.items() if isinstance(v, (int, float, str))},
+    }
+
+
+def child(method: str, n: int, seed: int, timeout: float) -> dict:
+    command = [sys.executable, __file__, "--child", json.dumps([method, n, seed])]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"method": method, "n": n, "seed": seed, "error": f"over the {timeout:.0f} s budget"}
+    if done.returncode != 0:
+        return {"method": method, "n": n, "seed": seed, "error": done.stderr.strip().splitlines()[-1]}
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def extrapolate(seconds: float, n_from: int, n_to: int) -> float:
+    return seconds * (n_to * math.log(n_to)) / (n_from * math.log(n_from))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="10k and 20k only, one run each")
+    parser.add_argument("--runs", type=int, default=3, help="runs at N <= --repeat-below (default 3)")
+    parser.add_argument("--repeat-below", type=int, default=10_000, help="repeat runs only up to this N (default 10000)")
+    parser.add_argument("--budget", type=float, default=900.0, help="skip a run predicted longer than this (s)")
+    parser.add_argument("--methods", nargs="*", default=list(METHODS), help="subset of the method names")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        method, n, seed = json.loads(args.child)
+        print(json.dumps(one_run(method, n, seed)))
+        return
+    sizes = SIZES[:2] if args.quick else SIZES
+    runs: list[dict] = []
+    largest: dict[str, tuple[int, float]] = {}
+    for n in sizes:
+        for method in args.methods:
+            if method == ALL_POINTS and n <= DEFAULT_MAX_SAMPLES:
+                same = [dict(r, method=ALL_POINTS, same_as_default=True) for r in runs if r["n"] == n and r["method"] == DEFAULT]
+                if same:  # at this N the default embeds every point: the same computation
+                    runs.extend(same)
+                    largest[method] = largest[DEFAULT]
+                    continue
+            if method in largest:
+                predicted = extrapolate(largest[method][1], largest[method][0], n)
+                if predicted > args.budget:
+                    runs.append({"method": method, "n": n, "skipped": f"not run: about {predicted:.0f} s by N log N from "
+                                                                     f"{largest[method][0]:,} points"})
+                    print(runs[-1], flush=True)
+                    continue
+            repeats = 1 if args.quick or n > args.repeat_below else args.runs
+            done = [child(method, n, seed, args.budget * 1.5) for seed in range(repeats)]
+            for d in done:
+                print({k: d.get(k) for k in ("method", "n", "seed", "seconds", "peak_rss_gb", "ari", "error")}, flush=True)
+            ok = [d for d in done if "error" not in d]
+            runs.extend(done)
+            if ok:
+                largest[method] = (n, statistics.median(d["seconds"] for d in ok))
+            else:
+                largest[method] = (n, float("inf"))
+    write(runs, args)
+
+
+def write(runs: list[dict], args) -> None:
+    rows = []
+    for method in args.methods:
+        for n in sorted({r["n"] for r in runs}):
+            mine = [r for r in runs if r["method"] == method and r["n"] == n]
+            ok = [r for r in mine if "seconds" in r]
+            if ok:
+                rows.append([method, f"{n:,}", len(ok), round(statistics.median(r["seconds"] for r in ok), 1),
+                             round(max(r["peak_rss_gb"] for r in ok), 2), round(statistics.median(r["ari"] for r in ok), 3),
+                             round(statistics.median(r["likelihood_mae"] for r in ok), 3)])
+            elif mine:
+                rows.append([method, f"{n:,}", 0, mine[0].get("skipped") or mine[0].get("error"), "", "", ""])
+    ratios = []
+    for n in sorted({r["n"] for r in runs}):
+        def median_of(method):
+            ok = [r["seconds"] for r in runs if r["method"] == method and r["n"] == n and "seconds" in r]
+            return statistics.median(ok) if ok else None
+        base, ours = median_of("tsne3d, scikit-learn (the authors')"), median_of("tsne3d, openTSNE BH, landmarks (default)")
+        bh = median_of("tsne3d, openTSNE BH, all points")
+        if ours:
+            ratios.append([f"{n:,}", f"{base / ours:.1f}x" if base else "", f"{bh / ours:.1f}x" if bh else ""])
+    md = (
+        "# Bank cost versus N, by projection method\n\n"
+        f"`benchmarks/tsne_scaling.py`: planted clusters ({N_CLUSTERS} Gaussian clusters, Zipf sizes, {DIM}-d float32),"
+        " DatasetEquity.fit (PCA to 50, projection, DBSCAN with automatic eps, likelihoods), each run a fresh process."
+        f" Medians over the runs column ({args.runs} runs up to {args.repeat_below:,} points, one above: the"
+        " big runs take minutes each). ARI: cluster ids (noise as singletons) vs planted labels. Likelihood MAE:"
+        f" mean |L - planted L|. Up to {DEFAULT_MAX_SAMPLES:,} points the default embeds every point, so its runs"
+        " are also the all-points rows there.\n\n"
+        + markdown_table(["method", "N", "runs", "seconds", "peak RSS GB", "ARI", "likelihood MAE"], rows)
+        + "\n## Speed-up of the default (landmarks) in the same run\n\n"
+        + markdown_table(["N", "vs scikit-learn 3-D", "vs openTSNE BH on all points"], ratios)
+        + f"\nMachine: {machine()['cpu_count']} cores; versions in tsne_scaling.json.\n"
+    )
+    write_results("tsne_scaling", {"machine": machine(), "runs": runs}, md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
