@@ -104,15 +104,22 @@ def main() -> None:
     parser.add_argument("--repeat-below", type=int, default=10_000, help="repeat runs only up to this N (default 10000)")
     parser.add_argument("--budget", type=float, default=900.0, help="skip a run predicted longer than this (s)")
     parser.add_argument("--methods", nargs="*", default=list(METHODS), help="subset of the method names")
+    parser.add_argument("--sizes", type=int, nargs="*", default=None, help="run only these N (default: all)")
+    parser.add_argument("--merge", action="store_true",
+                        help="replace the runs of these methods and sizes in the existing results file, keep the others")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         method, n, seed = json.loads(args.child)
         print(json.dumps(one_run(method, n, seed)))
         return
-    sizes = SIZES[:2] if args.quick else SIZES
+    sizes = args.sizes or (SIZES[:2] if args.quick else SIZES)
     runs: list[dict] = []
     largest: dict[str, tuple[int, float]] = {}
+    kept: list[dict] = []
+    if args.merge:
+        previous = json.loads((Path(__file__).resolve().parent / "results" / "tsne_scaling.json").read_text())["runs"]
+        kept = [r for r in previous if not (r["n"] in sizes and r["method"] in args.methods)]
     for n in sizes:
         for method in args.methods:
             if method == ALL_POINTS and n <= DEFAULT_MAX_SAMPLES:
@@ -129,7 +136,8 @@ def main() -> None:
                     print(runs[-1], flush=True)
                     continue
             repeats = 1 if args.quick or n > args.repeat_below else args.runs
-            done = [child(method, n, seed, args.budget * 1.5) for seed in range(repeats)]
+            done = [dict(child(method, n, seed, args.budget * 1.5), **({"rerun": True} if args.merge else {}))
+                    for seed in range(repeats)]
             for d in done:
                 print({k: d.get(k) for k in ("method", "n", "seed", "seconds", "peak_rss_gb", "ari", "error")}, flush=True)
             ok = [d for d in done if "error" not in d]
@@ -138,12 +146,12 @@ def main() -> None:
                 largest[method] = (n, statistics.median(d["seconds"] for d in ok))
             else:
                 largest[method] = (n, float("inf"))
-    write(runs, args)
+        write(kept + runs, args)  # after every size, so that a stopped run keeps what it measured
 
 
 def write(runs: list[dict], args) -> None:
     rows = []
-    for method in args.methods:
+    for method in [m for m in METHODS if any(r["method"] == m for r in runs)]:
         for n in sorted({r["n"] for r in runs}):
             mine = [r for r in runs if r["method"] == method and r["n"] == n]
             ok = [r for r in mine if "seconds" in r]
@@ -162,6 +170,7 @@ def write(runs: list[dict], args) -> None:
         bh = median_of("tsne3d, openTSNE BH, all points")
         if ours:
             ratios.append([f"{n:,}", f"{base / ours:.1f}x" if base else "", f"{bh / ours:.1f}x" if bh else ""])
+    reruns = sorted({r["n"] for r in runs if r.get("rerun")})
     md = (
         "# Bank cost versus N, by projection method\n\n"
         f"`benchmarks/tsne_scaling.py`: planted clusters ({N_CLUSTERS} Gaussian clusters, Zipf sizes, {DIM}-d float32),"
@@ -173,6 +182,8 @@ def write(runs: list[dict], args) -> None:
         + markdown_table(["method", "N", "runs", "seconds", "peak RSS GB", "ARI", "likelihood MAE"], rows)
         + "\n## Speed-up of the default (landmarks) in the same run\n\n"
         + markdown_table(["N", "vs scikit-learn 3-D", "vs openTSNE BH on all points"], ratios)
+        + (f"\nRows at N = {', '.join(f'{n:,}' for n in reruns)} were rerun on their own with --merge (see the json)."
+           if reruns else "")
         + f"\nMachine: {machine()['cpu_count']} cores; versions in tsne_scaling.json.\n"
     )
     write_results("tsne_scaling", {"machine": machine(), "runs": runs}, md)

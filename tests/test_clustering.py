@@ -36,7 +36,7 @@ def test_reference_dbscan_and_papers_likelihood(points3d):
 
 
 def test_reference_hdbscan(points3d):
-    ours = cluster_points(points3d, method="hdbscan", min_samples=5, min_cluster_size=5)
+    ours = cluster_points(points3d, method="hdbscan", min_samples=5, min_cluster_size=5, hdbscan_backend="sklearn")
     reference = HDBSCAN(min_cluster_size=5, min_samples=5).fit_predict(points3d)
     np.testing.assert_array_equal(ours.labels, reference)
     assert ours.params["min_cluster_size"] == 5

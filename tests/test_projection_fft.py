@@ -139,3 +139,8 @@ def test_missing_fast_hdbscan_names_the_extra(blobs3d, monkeypatch):
     with pytest.raises(ImportError, match=r"datasetequity\[hdbscan\]"):
         cluster_points(blobs3d[:100], method="hdbscan", hdbscan_backend="fast_hdbscan")
     assert cluster_points(blobs3d[:100], method="hdbscan").params["hdbscan_implementation"] == "sklearn"
+
+
+def test_auto_keeps_scikit_learn_above_30_dimensions():
+    x, _ = make_blobs(300, centers=3, n_features=40, random_state=0)
+    assert cluster_points(x, method="hdbscan").params["hdbscan_implementation"] == "sklearn"

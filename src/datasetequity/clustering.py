@@ -166,9 +166,10 @@ def cluster_points(
         estimate and what to change, instead of exhausting the machine.
     hdbscan_backend : {"auto", "fast_hdbscan", "sklearn"}, default="auto"
         ``"auto"``: fast_hdbscan when it is installed (``pip install
-        'datasetequity[hdbscan]'``; 4-6x scikit-learn's here, same clusters: its
-        ``min_samples`` excludes the point itself, so it is passed ``min_samples - 1``),
-        else scikit-learn. The implementation used is recorded in ``params``.
+        'datasetequity[hdbscan]'``; 5.5x scikit-learn's here, same clusters: its
+        ``min_samples`` excludes the point itself, so it is passed ``min_samples - 1``)
+        and the points have at most 30 dimensions (above, fast_hdbscan's kNN is
+        approximate), else scikit-learn. The implementation used is recorded in ``params``.
 
     Returns
     -------
@@ -222,7 +223,7 @@ def cluster_points(
     else:
         min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
         min_cluster_size = min(min_cluster_size, n)
-        implementation = _hdbscan_implementation(hdbscan_backend)
+        implementation = _hdbscan_implementation(hdbscan_backend, points.shape[1])
         params.update(min_cluster_size=min_cluster_size, hdbscan_implementation=implementation)
         if implementation == "fast_hdbscan" and n > min_samples:
             import fast_hdbscan
@@ -236,8 +237,10 @@ def cluster_points(
     return ClusteringResult(np.asarray(labels, dtype=np.int64), method, params)
 
 
-def _hdbscan_implementation(backend: str) -> str:
-    if backend == "sklearn":
+def _hdbscan_implementation(backend: str, n_dims: int) -> str:
+    # Above 30 dimensions fast_hdbscan switches to an approximate kNN graph (pynndescent),
+    # which no longer gives scikit-learn's clusters: "auto" keeps exact scikit-learn there.
+    if backend == "sklearn" or (backend == "auto" and n_dims > 30):
         return "sklearn"
     try:
         import fast_hdbscan  # noqa: F401

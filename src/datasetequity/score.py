@@ -50,7 +50,7 @@ def _coordinates(bank: LikelihoodBank, train: np.ndarray, new: np.ndarray) -> np
     pca = PCA(n_components=k, svd_solver=solver, random_state=seed).fit(train)
     if projection == "pca":
         return pca.transform(new).astype(np.float32)
-    if params.get("tsne_backend", "opentsne") != "opentsne" or "skipped" in params:
+    if params.get("tsne_backend", "opentsne") not in ("opentsne", "fft") or "skipped" in params:
         return None
     import openTSNE
 
