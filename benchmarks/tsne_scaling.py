@@ -107,18 +107,28 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="*", default=None, help="run only these N (default: all)")
     parser.add_argument("--merge", action="store_true",
                         help="replace the runs of these methods and sizes in the existing results file, keep the others")
+    parser.add_argument("--note", action="append", default=[],
+                        help="a sentence to keep with the results (e.g. that the machine was shared); repeatable")
+    parser.add_argument("--rewrite", action="store_true", help="rewrite the Markdown from the JSON without running")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         method, n, seed = json.loads(args.child)
         print(json.dumps(one_run(method, n, seed)))
         return
+    results = Path(__file__).resolve().parent / "results" / "tsne_scaling.json"
+    if args.rewrite:
+        stored = json.loads(results.read_text())
+        args.notes = stored.get("notes", []) + args.note
+        write(stored["runs"], args)
+        return
+    args.notes = (json.loads(results.read_text()).get("notes", []) if args.merge else []) + args.note
     sizes = args.sizes or (SIZES[:2] if args.quick else SIZES)
     runs: list[dict] = []
     largest: dict[str, tuple[int, float]] = {}
     kept: list[dict] = []
     if args.merge:
-        previous = json.loads((Path(__file__).resolve().parent / "results" / "tsne_scaling.json").read_text())["runs"]
+        previous = json.loads(results.read_text())["runs"]
         kept = [r for r in previous if not (r["n"] in sizes and r["method"] in args.methods)]
     for n in sizes:
         for method in args.methods:
@@ -180,13 +190,14 @@ def write(runs: list[dict], args) -> None:
         f" mean |L - planted L|. Up to {DEFAULT_MAX_SAMPLES:,} points the default embeds every point, so its runs"
         " are also the all-points rows there.\n\n"
         + markdown_table(["method", "N", "runs", "seconds", "peak RSS GB", "ARI", "likelihood MAE"], rows)
-        + "\n## Speed-up of the default (landmarks) in the same run\n\n"
+        + "\n## Speed-up of the default (landmarks)\n\n"
         + markdown_table(["N", "vs scikit-learn 3-D", "vs openTSNE BH on all points"], ratios)
         + (f"\nRows at N = {', '.join(f'{n:,}' for n in reruns)} were rerun on their own with --merge (see the json)."
            if reruns else "")
+        + "".join(f"\n{note}\n" for note in args.notes)
         + f"\nMachine: {machine()['cpu_count']} cores; versions in tsne_scaling.json.\n"
     )
-    write_results("tsne_scaling", {"machine": machine(), "runs": runs}, md)
+    write_results("tsne_scaling", {"machine": machine(), "notes": args.notes, "runs": runs}, md)
     print(md)
 
 

@@ -130,3 +130,15 @@ def test_help_documents_every_flag():
             for flag in ("--seed", "--eps", "--min-samples", "--projection", "--cluster", "--noise-policy", "--batch-size",
                          "--device", "--config", "--workers"):
                 assert flag in text
+
+
+def test_cluster_with_landmarks_and_hdbscan_backend_flags(tmp_path):
+    from sklearn.datasets import make_blobs
+
+    X, _ = make_blobs([80, 30, 10], n_features=16, random_state=0)
+    np.save(tmp_path / "emb.npy", X)
+    assert main(["cluster", str(tmp_path / "emb.npy"), "--out", str(tmp_path / "b"), "--tsne-max-samples", "60",
+                 "--cluster", "hdbscan", "--hdbscan-backend", "sklearn", "--quiet"]) == 0
+    params = LikelihoodBank.load(tmp_path / "b").meta["parameters"]
+    assert params["tsne_landmarks"] == 60 and params["tsne_max_samples"] == 60
+    assert params["hdbscan_implementation"] == "sklearn"

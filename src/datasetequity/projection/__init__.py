@@ -73,6 +73,7 @@ def project(
         return reduced, params
     reduced = pca(embeddings, pca_components, seed)
     params["pca_components"] = reduced.shape[1]
+    params["tsne_max_samples"] = int(tsne_max_samples or 0)
     coords, used = tsne(
         reduced,
         3 if method == "tsne3d" else 2,

@@ -21,8 +21,9 @@ import numpy as np
 __all__ = ["DEFAULT_MAX_SAMPLES", "TSNE_BACKENDS", "default_perplexity", "place_by_landmarks", "tsne"]
 
 TSNE_BACKENDS = ("opentsne", "fft", "sklearn")
-# Chosen by benchmarks/tsne_scaling.py: landmark t-SNE agrees with full t-SNE on planted
-# clusters there, at a fraction of the cost above this size.
+# benchmarks/tsne_scaling.py: on planted clusters, landmark t-SNE with this many landmarks
+# found the clusters at least as well as t-SNE on every point at 50k, at a third of the time,
+# and keeps 100k-200k banks at a few minutes. Below it, every point is embedded (the paper).
 DEFAULT_MAX_SAMPLES = 20000
 PLACEMENT_NEIGHBOURS = 5
 
