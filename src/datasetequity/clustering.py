@@ -166,7 +166,7 @@ def cluster_points(
         estimate and what to change, instead of exhausting the machine.
     hdbscan_backend : {"auto", "fast_hdbscan", "sklearn"}, default="auto"
         ``"auto"``: fast_hdbscan when it is installed (``pip install
-        'datasetequity[hdbscan]'``; 5.5x scikit-learn's here, same clusters: its
+        'datasetequity[hdbscan]'``; 13-31x scikit-learn's on 20k-50k 3-D points, same clusters: its
         ``min_samples`` excludes the point itself, so it is passed ``min_samples - 1``)
         and the points have at most 30 dimensions (above, fast_hdbscan's kNN is
         approximate), else scikit-learn. The implementation used is recorded in ``params``.
