@@ -223,9 +223,10 @@ def cluster_points(
     else:
         min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
         min_cluster_size = min(min_cluster_size, n)
-        implementation = _hdbscan_implementation(hdbscan_backend, points.shape[1])
+        # fast_hdbscan needs more points than min_samples; scikit-learn handles the tiny case.
+        implementation = _hdbscan_implementation(hdbscan_backend, points.shape[1]) if n > min_samples else "sklearn"
         params.update(min_cluster_size=min_cluster_size, hdbscan_implementation=implementation)
-        if implementation == "fast_hdbscan" and n > min_samples:
+        if implementation == "fast_hdbscan":
             import fast_hdbscan
 
             labels = fast_hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, min_samples=max(1, min_samples - 1)).fit_predict(

@@ -264,7 +264,7 @@ def fft_tsne(
                 from tqdm.auto import tqdm
 
                 bar = tqdm(total=early_exaggeration_iter + n_iter, desc="t-SNE (fft)", unit="it")
-            max_side, z = 0, torch.ones((), dtype=dtype)
+            max_side = 0
             for steps, exaggeration in phases:
                 learning_rate = n / exaggeration  # openTSNE's "auto"
                 for _ in range(steps):
