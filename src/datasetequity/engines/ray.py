@@ -18,7 +18,7 @@ import numpy as np
 
 from .._optional import require
 
-__all__ = ["ray_batches"]
+__all__ = ["actor_options", "ray_batches"]
 
 
 def _decode_batch(batch: dict, preprocess, max_pixels: int) -> dict:
@@ -62,6 +62,16 @@ class _EmbedActor:
         return {"index": batch["index"], "embedding": vectors, "error": batch["error"]}
 
 
+def actor_options(backend, *, gpu: bool) -> dict:
+    """What a model actor needs to rebuild ``backend`` exactly: everything in its model id."""
+    options = {"preprocess": backend.preprocess, "device": "auto" if gpu else "cpu"}
+    if getattr(backend, "weights", None) not in (None, "imagenet", "pretrained"):
+        options["weights"] = backend.weights
+    if getattr(backend, "runtime", "torch") != "torch":
+        options["runtime"] = backend.runtime  # else actors would run torch under the ONNX model id
+    return options
+
+
 def ray_batches(items, backend, *, batch_size: int = 32, max_pixels: int, address: str | None = None,
                 concurrency: int | None = None, num_gpus: float | None = None, num_cpus: int | None = None):
     """Yield ``(indices, vectors, bad)`` like the local engine, computed on Ray."""
@@ -79,9 +89,7 @@ def ray_batches(items, backend, *, batch_size: int = 32, max_pixels: int, addres
         rows = [{"index": i, "name": name, "path": str(path), "row_group": member.row_group if member else -1,
                  "row": member.row if member else -1, "column": member.column if member else ""}
                 for i, (name, (path, member), _) in enumerate(items)]
-        options = {"preprocess": backend.preprocess, "device": "auto" if per_actor_gpu else "cpu"}
-        if getattr(backend, "weights", None) not in (None, "imagenet", "pretrained"):
-            options["weights"] = backend.weights
+        options = actor_options(backend, gpu=bool(per_actor_gpu))
         preprocess = backend.preprocess
         dataset = (
             ray.data.from_items(rows)
