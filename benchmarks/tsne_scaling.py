@@ -43,9 +43,17 @@ METHODS = {
     "tsne2d, openTSNE FFT, all points": {"projection": "tsne2d", "tsne_backend": "opentsne", "tsne_max_samples": 0},
     "pca (3 components)": {"projection": "pca"},
 }
+CORE_METHODS = list(METHODS)
+# --landmarks sweep: the default method with fewer t-SNE landmarks (run only when asked)
+LANDMARK_COUNTS = (2_500, 5_000, 10_000)
+for _count in LANDMARK_COUNTS:
+    METHODS[f"tsne3d, openTSNE BH, {_count:,} landmarks"] = {
+        "projection": "tsne3d", "tsne_backend": "opentsne", "tsne_max_samples": _count}
+RARE_CLUSTERS = 10  # the rarest planted clusters, whose likelihood the method exists to get right
 
 
 DEFAULT, ALL_POINTS = "tsne3d, openTSNE BH, landmarks (default)", "tsne3d, openTSNE BH, all points"
+SKLEARN = "tsne3d, scikit-learn (the authors')"
 
 
 def planted(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -71,12 +79,15 @@ def one_run(method: str, n: int, seed: int) -> dict:
     seconds = time.perf_counter() - start
     sizes = np.bincount(labels)
     true_likelihood = sizes[labels] / sizes.max()
+    rare = np.isin(labels, np.argsort(sizes)[:RARE_CLUSTERS])
+    error = np.abs(model.likelihood_ - true_likelihood)
     return {
         "method": method, "n": n, "seed": seed, "seconds": seconds,
         "timings": {k: round(v, 2) for k, v in model.timings_.items()},
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
         "ari": float(adjusted_rand_score(labels, model.cluster_id_)),
-        "likelihood_mae": float(np.abs(model.likelihood_ - true_likelihood).mean()),
+        "likelihood_mae": float(error.mean()),
+        "rare_likelihood_mae": float(error[rare].mean()),
         "n_clusters": int(model.n_clusters_), "eps": model.eps_,
         "params": {k: v for k, v in model.params_.items() if isinstance(v, (int, float, str))},
     }
@@ -103,7 +114,9 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3, help="runs at N <= --repeat-below (default 3)")
     parser.add_argument("--repeat-below", type=int, default=10_000, help="repeat runs only up to this N (default 10000)")
     parser.add_argument("--budget", type=float, default=900.0, help="skip a run predicted longer than this (s)")
-    parser.add_argument("--methods", nargs="*", default=list(METHODS), help="subset of the method names")
+    parser.add_argument("--methods", nargs="*", default=CORE_METHODS, help="subset of the method names")
+    parser.add_argument("--landmarks", action="store_true",
+                        help=f"also run the default with {', '.join(f'{c:,}' for c in LANDMARK_COUNTS)} landmarks")
     parser.add_argument("--sizes", type=int, nargs="*", default=None, help="run only these N (default: all)")
     parser.add_argument("--merge", action="store_true",
                         help="replace the runs of these methods and sizes in the existing results file, keep the others")
@@ -124,6 +137,11 @@ def main() -> None:
         return
     args.notes = (json.loads(results.read_text()).get("notes", []) if args.merge else []) + args.note
     sizes = args.sizes or (SIZES[:2] if args.quick else SIZES)
+    if args.landmarks:
+        args.methods = args.methods + [m for m in METHODS if m not in CORE_METHODS and m not in args.methods]
+    unknown = [m for m in args.methods if m not in METHODS]
+    if unknown:
+        parser.error(f"unknown method {unknown[0]!r}; known: {', '.join(METHODS)}")
     runs: list[dict] = []
     largest: dict[str, tuple[int, float]] = {}
     kept: list[dict] = []
@@ -132,6 +150,9 @@ def main() -> None:
         kept = [r for r in previous if not (r["n"] in sizes and r["method"] in args.methods)]
     for n in sizes:
         for method in args.methods:
+            count = METHODS[method].get("tsne_max_samples")
+            if method not in CORE_METHODS and count >= n:
+                continue  # as many landmarks as points: the all-points run
             if method == ALL_POINTS and n <= DEFAULT_MAX_SAMPLES:
                 same = [dict(r, method=ALL_POINTS, same_as_default=True) for r in runs if r["n"] == n and r["method"] == DEFAULT]
                 if same:  # at this N the default embeds every point: the same computation
@@ -165,33 +186,48 @@ def write(runs: list[dict], args) -> None:
         for n in sorted({r["n"] for r in runs}):
             mine = [r for r in runs if r["method"] == method and r["n"] == n]
             ok = [r for r in mine if "seconds" in r]
+            rare = [r["rare_likelihood_mae"] for r in ok if "rare_likelihood_mae" in r]
             if ok:
                 rows.append([method, f"{n:,}", len(ok), round(statistics.median(r["seconds"] for r in ok), 1),
                              round(max(r["peak_rss_gb"] for r in ok), 2), round(statistics.median(r["ari"] for r in ok), 3),
-                             round(statistics.median(r["likelihood_mae"] for r in ok), 3)])
+                             round(statistics.median(r["likelihood_mae"] for r in ok), 3),
+                             round(statistics.median(rare), 3) if rare else "not recorded"])
             elif mine:
-                rows.append([method, f"{n:,}", 0, mine[0].get("skipped") or mine[0].get("error"), "", "", ""])
+                rows.append([method, f"{n:,}", 0, mine[0].get("skipped") or mine[0].get("error"), "", "", "", ""])
+
+    def median_of(method, n, key="seconds"):
+        ok = [r[key] for r in runs if r["method"] == method and r["n"] == n and "seconds" in r]
+        return statistics.median(ok) if ok else None
+
+    ours = [DEFAULT, ALL_POINTS] + [m for m in METHODS if m not in CORE_METHODS and any(r["method"] == m for r in runs)]
     ratios = []
     for n in sorted({r["n"] for r in runs}):
-        def median_of(method):
-            ok = [r["seconds"] for r in runs if r["method"] == method and r["n"] == n and "seconds" in r]
-            return statistics.median(ok) if ok else None
-        base, ours = median_of("tsne3d, scikit-learn (the authors')"), median_of("tsne3d, openTSNE BH, landmarks (default)")
-        bh = median_of("tsne3d, openTSNE BH, all points")
-        if ours:
-            ratios.append([f"{n:,}", f"{base / ours:.1f}x" if base else "", f"{bh / ours:.1f}x" if bh else ""])
+        base, base_ari = median_of(SKLEARN, n), median_of(SKLEARN, n, "ari")
+        if not base:
+            continue
+        cells = []
+        for method in ours:
+            seconds, ari = median_of(method, n), median_of(method, n, "ari")
+            cells.append(f"{base / seconds:.1f}x, ARI {ari - base_ari:+.3f}" if seconds else "")
+        ratios.append([f"{n:,}", f"{base:.1f} s, ARI {base_ari:.3f}"] + cells)
+    speedups = [[f"{n:,}", f"{median_of(ALL_POINTS, n) / median_of(DEFAULT, n):.1f}x"]
+                for n in sorted({r["n"] for r in runs}) if median_of(ALL_POINTS, n) and median_of(DEFAULT, n)]
     reruns = sorted({r["n"] for r in runs if r.get("rerun")})
     md = (
         "# Bank cost versus N, by projection method\n\n"
         f"`benchmarks/tsne_scaling.py`: planted clusters ({N_CLUSTERS} Gaussian clusters, Zipf sizes, {DIM}-d float32),"
         " DatasetEquity.fit (PCA to 50, projection, DBSCAN with automatic eps, likelihoods), each run a fresh process."
-        f" Medians over the runs column ({args.runs} runs up to {args.repeat_below:,} points, one above: the"
-        " big runs take minutes each). ARI: cluster ids (noise as singletons) vs planted labels. Likelihood MAE:"
-        f" mean |L - planted L|. Up to {DEFAULT_MAX_SAMPLES:,} points the default embeds every point, so its runs"
-        " are also the all-points rows there.\n\n"
-        + markdown_table(["method", "N", "runs", "seconds", "peak RSS GB", "ARI", "likelihood MAE"], rows)
-        + "\n## Speed-up of the default (landmarks)\n\n"
-        + markdown_table(["N", "vs scikit-learn 3-D", "vs openTSNE BH on all points"], ratios)
+        " Medians over the runs counted in the runs column (seeds 0, 1, ...; the slow methods ran once at"
+        " large N). ARI: cluster ids (noise as singletons) vs planted labels. Likelihood MAE:"
+        f" mean |L - planted L|; rare: the same over the samples of the {RARE_CLUSTERS} smallest planted clusters"
+        f" (the samples the method exists to up-weight). Up to {DEFAULT_MAX_SAMPLES:,} points the default embeds"
+        " every point, so its runs are also the all-points rows there.\n\n"
+        + markdown_table(["method", "N", "runs", "seconds", "peak RSS GB", "ARI", "likelihood MAE", "rare MAE"], rows)
+        + "\n## Against scikit-learn 3-D t-SNE + DBSCAN (the authors' method)\n\n"
+        "Speed-up (scikit-learn seconds / ours) and ARI difference (ours - scikit-learn), medians, same N.\n\n"
+        + markdown_table(["N", "scikit-learn"] + ours, ratios)
+        + "\n## Landmarks (the default) vs openTSNE BH on all points\n\n"
+        + markdown_table(["N", "speed-up"], speedups)
         + (f"\nRows at N = {', '.join(f'{n:,}' for n in reruns)} were rerun on their own with --merge (see the json)."
            if reruns else "")
         + "".join(f"\n{note}\n" for note in args.notes)
