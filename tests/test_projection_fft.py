@@ -9,7 +9,7 @@ from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity
 from datasetequity.clustering import cluster_points
-from datasetequity.projection import pca, place_by_landmarks, project, tsne
+from datasetequity.projection import DEFAULT_MAX_SAMPLES, pca, place_by_landmarks, project, tsne
 from datasetequity.projection.tsne_fft import _attractive_forces, exact_repulsive_forces, fft_tsne, repulsive_forces
 
 openTSNE = pytest.importorskip("openTSNE")
@@ -103,6 +103,25 @@ def test_landmark_tsne_keeps_clusters_and_likelihoods():
     again = DatasetEquity(tsne_max_samples=300, seed=0).fit(x)
     np.testing.assert_array_equal(model.coordinates_, again.coordinates_)
     assert model.cluster_size_.max() <= sizes.max() + 5
+
+
+def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
+    # Above DEFAULT_MAX_SAMPLES the default embeds a subset; clusters of 0.7% and 0.4% of the
+    # data get about 35 and 20 landmarks, and must still come out as their own, rare clusters.
+    sizes = [3000, 1800, 900, 300, 40, 25]
+    x, truth = make_blobs(sizes, n_features=50, cluster_std=1.0, center_box=(-8, 8), random_state=1)
+    assert len(x) > DEFAULT_MAX_SAMPLES
+    model = DatasetEquity(seed=0).fit(x)
+    assert model.params_["tsne_landmarks"] == DEFAULT_MAX_SAMPLES
+    for group in (4, 5):
+        ids, counts = np.unique(model.cluster_id_[truth == group], return_counts=True)
+        mode = ids[counts.argmax()]
+        assert counts.max() >= 0.9 * sizes[group]  # the group stays together...
+        assert abs(int((model.cluster_id_ == mode).sum()) - sizes[group]) <= 2  # ...and alone
+        assert np.median(model.likelihood_[truth == group]) < 0.03  # planted: 0.013 and 0.008
+    assert np.median(model.likelihood_[truth == 0]) > 0.9
+    # DBSCAN's automatic eps splits the largest blob into pieces (measured 0.79); the rare ones matter here
+    assert adjusted_rand_score(truth, model.cluster_id_) > 0.7
 
 
 def test_landmarks_off_and_small_data_embed_every_point(digits):

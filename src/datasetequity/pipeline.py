@@ -37,7 +37,7 @@ class DatasetEquity:
     pca_components : int, default=50
     perplexity : float, default=30.0
     tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
-    tsne_max_samples : int, default=20000
+    tsne_max_samples : int, default=5000
         Above this many samples, t-SNE embeds a seeded random subset of this size and
         places the others at the median of their 5 nearest subset members; 0: never.
     cluster : {"dbscan", "hdbscan"}, default="dbscan"

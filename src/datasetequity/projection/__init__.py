@@ -44,7 +44,7 @@ def project(
         openTSNE Barnes-Hut; our PyTorch FFT-interpolation gradient (CPU/GPU; its grid
         grows with the cube of the embedding's extent, see docs/performance.md);
         scikit-learn (reference).
-    tsne_max_samples : int or None, default=20000
+    tsne_max_samples : int or None, default=5000
         Above this many samples t-SNE embeds a seeded random subset and places the rest
         at the median of their 5 nearest subset members' coordinates; 0/None: never.
 

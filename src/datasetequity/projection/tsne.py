@@ -21,10 +21,12 @@ import numpy as np
 __all__ = ["DEFAULT_MAX_SAMPLES", "TSNE_BACKENDS", "default_perplexity", "place_by_landmarks", "tsne"]
 
 TSNE_BACKENDS = ("opentsne", "fft", "sklearn")
-# benchmarks/tsne_scaling.py: on planted clusters, landmark t-SNE with this many landmarks
-# found the clusters at least as well as t-SNE on every point at 50k, at a third of the time,
-# and keeps 100k-200k banks at a few minutes. Below it, every point is embedded (the paper).
-DEFAULT_MAX_SAMPLES = 20000
+# benchmarks/tsne_scaling.py, planted clusters at 20k: 5,000 landmarks found them better than
+# t-SNE on every point (ARI 0.83 vs 0.55, rarest clusters' likelihood error 0.006 vs 0.033) in a
+# seventh of the time; 10,000 and 20,000 landmarks over-fragmented more. 2,500 was as good and
+# faster still on these blobs; the default keeps twice that as a margin for finer groups than
+# planted blobs have (a choice, not a measurement). Below it, every point is embedded (the paper).
+DEFAULT_MAX_SAMPLES = 5000
 PLACEMENT_NEIGHBOURS = 5
 
 
