@@ -8,6 +8,9 @@ real photos. Same model (EfficientNet-Lite0), same images, same 2 threads:
   + ONNX Runtime  the same, with --runtime onnx (when onnxruntime is installed)
 The roofline is a large fp32 matmul in the same run; achieved GFLOP/s = images/s x the model's
 FLOPs per image (counted with torch.utils.flop_counter). Medians of --repeats runs.
+Ceiling: what any pipeline could reach on these cores with this model and runtime, if decoding
+and inference used every core with no overhead: cores / (one-thread seconds to decode and
+preprocess an image our way + one-thread seconds to infer it at batch 8), both measured here.
 Run: python benchmarks/embedding_throughput.py [--images 96] [--repeats 3]
 """
 
@@ -78,6 +81,35 @@ def batch_inference(backend, batch_size: int) -> float:
     return n * batch_size / (time.perf_counter() - start)
 
 
+def decode_seconds(paths, backend) -> float:
+    """One thread: median seconds to decode and preprocess one image the way our workers do."""
+    from datasetequity.decode import decode_image
+
+    times = []
+    for path in paths:
+        start = time.perf_counter()
+        backend.preprocess(decode_image(path, draft_size=backend.preprocess.draft_size))
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def one_thread_inference_seconds(make_backend, batch_size: int = 8, batches: int = 6) -> float:
+    """Seconds per image of inference alone with one thread (a fresh backend, so ONNX Runtime gets 1 thread)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        backend = make_backend()
+        x = torch.randn(batch_size, 3, 224, 224).contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            backend.embed(x)
+            start = time.perf_counter()
+            for _ in range(batches):
+                backend.embed(x)
+        return (time.perf_counter() - start) / (batches * batch_size)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def authors_loop(paths, backend) -> float:
     from PIL import Image
 
@@ -122,12 +154,18 @@ def main() -> None:
     except ImportError:
         onnx_backend = None
     flops = model_flops(backend)
-    rows, payload_rows = [], []
+    rows, payload_rows, ceiling_rows = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for kind in ("jpeg", "png"):
             paths = make_folder(Path(tmp) / kind, kind, args.images)
             ours(paths[:8], backend, 0, 8)  # warm-up
             batch_rates = {bs: batch_inference(backend, bs) for bs in (1, 4, 8, 32)}
+            decode_s = decode_seconds(paths, backend)
+            infer_1t = {"torch": one_thread_inference_seconds(EfficientNetLite0)}
+            if onnx_backend is not None:
+                infer_1t["onnx"] = one_thread_inference_seconds(lambda: EfficientNetLite0(runtime="onnx"))
+            cores = torch.get_num_threads()
+            ceilings = {runtime: cores / (decode_s + seconds) for runtime, seconds in infer_1t.items()}
             runs = {"authors": [], "ours": [], "onnx": [], "roofline": []}
             for _ in range(args.repeats):
                 runs["roofline"].append(roofline_gflops())
@@ -141,7 +179,14 @@ def main() -> None:
             label = "1280x720 JPEG" if kind == "jpeg" else "1242x375 PNG"
             rows.append([label, med["authors"], med["ours"], med["ours"] / med["authors"], med["onnx"], med["onnx"] / med["authors"],
                          achieved, med["roofline"], achieved / med["roofline"]])
-            payload_rows.append({"images": label, **med, "inference_only_img_s_by_batch": batch_rates, "speedup": med["ours"] / med["authors"],
+            ceiling_rows.append([label, 1000 * decode_s] + [1000 * infer_1t.get(r, float("nan")) for r in ("torch", "onnx")]
+                                + [ceilings.get(r, float("nan")) for r in ("torch", "onnx")]
+                                + [max(ceilings.values()) / med["authors"], 4 * med["authors"],
+                                   cores * flops / min(infer_1t.values()) / 1e9 / med["roofline"]])
+            payload_rows.append({"images": label, **med, "inference_only_img_s_by_batch": batch_rates,
+                                 "decode_ms_one_thread": 1000 * decode_s,
+                                 "inference_ms_one_thread": {r: 1000 * v for r, v in infer_1t.items()},
+                                 "ceiling_img_s": ceilings, "ceiling_speedup": max(ceilings.values()) / med["authors"], "speedup": med["ours"] / med["authors"],
                                  "speedup_onnx": med["onnx"] / med["authors"], "achieved_gflops": achieved,
                                  "roofline_fraction": achieved / med["roofline"], "runs": runs})
     payload = {"machine": machine(), "model_gflops_per_image": flops / 1e9, "settings": vars(args), "results": payload_rows}
@@ -154,6 +199,12 @@ def main() -> None:
     )
     md += "\nInference alone (no decoding), channels_last, images/s by batch size: " + "; ".join(
         f"{r['images']}: " + ", ".join(f"batch {bs} {v:.1f}" for bs, v in r["inference_only_img_s_by_batch"].items()) for r in payload_rows) + ".\n"
+    md += ("\n## Ceiling on these cores\n\nOne-thread costs per image; ceiling = cores / (decode + inference), the rate"
+           " of a pipeline that kept every core busy with no overhead. The last column: the fastest runtime's inference"
+           " alone (no decoding), one thread per core, as a fraction of the matmul roofline.\n\n"
+           + markdown_table(["images", "decode + preprocess ms", "torch inference ms", "ONNX inference ms", "ceiling img/s (torch)",
+                             "ceiling img/s (ONNX)", "best ceiling / authors' loop", "4x the authors' loop (img/s)",
+                             "inference alone on every core, fraction of roofline"], ceiling_rows))
     write_results("embedding_throughput", payload, md)
     print(md)
 
