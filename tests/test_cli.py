@@ -67,7 +67,7 @@ def test_cluster_precomputed_parquet_and_npy(tmp_path, capsys):
                    tmp_path / "emb.parquet")
     assert main(["cluster", str(tmp_path / "emb.parquet"), "--out", str(tmp_path / "a"), "--seed", "1"]) == 0
     assert "samples            116" in capsys.readouterr().out
-    np.save(tmp_path / "emb.npy", X)
+    np.save(tmp_path / "emb.npy", X.astype(np.float32))  # the values the Parquet file holds
     (tmp_path / "ids.txt").write_text("\n".join(ids) + "\n")
     assert main(["cluster", str(tmp_path / "emb.npy"), "--ids", str(tmp_path / "ids.txt"), "--out", str(tmp_path / "b"), "--seed", "1", "--quiet"]) == 0
     a, b = LikelihoodBank.load(tmp_path / "a").to_pandas(), LikelihoodBank.load(tmp_path / "b").to_pandas()

@@ -20,12 +20,12 @@ def test_tsne3d_is_pca_then_opentsne_with_pca_init(blobs):
     reduced = PCA(n_components=50, svd_solver="full", random_state=7).fit_transform(X).astype(np.float32)
     reference = openTSNE.TSNE(
         n_components=3, perplexity=30.0, initialization="pca", negative_gradient_method="bh",
-        n_iter=750, n_jobs=2, random_state=7, verbose=False,
+        n_iter=750, n_jobs=2, random_state=7, verbose=False, dof=2,  # scikit-learn's dof in 3-D
     ).fit(reduced.astype(np.float64))
     assert ours.shape == (200, 3)
     np.testing.assert_allclose(ours, np.asarray(reference), rtol=1e-4, atol=1e-3)
     assert params["pca_components"] == 50 and params["negative_gradient_method"] == "bh"
-    assert params["initialization"] == "pca"
+    assert params["initialization"] == "pca" and params["dof"] == 2.0
 
 
 def test_same_seed_same_points(blobs):

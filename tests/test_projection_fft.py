@@ -92,6 +92,24 @@ def test_median_placement_keeps_a_point_in_its_majority_group():
     assert np.all(coords[5] <= 1)  # inside the first group, not on a bridge at (25, 25)
 
 
+def test_landmark_labels_spread_by_majority_of_nearest_landmarks():
+    from datasetequity.projection import LandmarkLayout, nearest_landmarks
+
+    layout = LandmarkLayout(landmarks=np.array([0, 1, 2, 3, 4]), others=np.array([5, 6, 7]),
+                            nearest=np.array([[0, 1, 3, 2, 4], [3, 4, 0, 1, 2], [3, 0, 4, 1, 2]]))
+    landmark_labels = np.array([7, 7, -1, 9, -1])
+    labels = layout.spread_labels(landmark_labels)
+    np.testing.assert_array_equal(labels[:5], landmark_labels)
+    # Votes, nearest first. 5: 7 7 9 -1 -1, two each for 7 and -1: the nearer, 7.
+    # 6: 9 -1 7 7 -1: -1 (2nd nearest) beats 7 (3rd). 7: 9 7 -1 7 -1: 7 (2nd) beats -1 (3rd).
+    assert labels[5] == 7 and labels[6] == -1 and labels[7] == 7
+    points = np.array([[0.0], [1.0], [10.0], [11.0], [0.4], [10.6]])
+    found = nearest_landmarks(points, np.array([3, 0, 2, 1]), k=2)
+    np.testing.assert_array_equal(found.landmarks, [0, 1, 2, 3])
+    np.testing.assert_array_equal(found.nearest, [[0, 1], [3, 2]])
+    np.testing.assert_array_equal(found.place(np.array([[0.0], [2.0], [20.0], [22.0]]))[4:], [[1.0], [21.0]])
+
+
 def test_landmark_tsne_keeps_clusters_and_likelihoods():
     x, truth = make_blobs([600, 250, 100, 30], n_features=30, cluster_std=1.0, random_state=0)
     model = DatasetEquity(tsne_max_samples=300, seed=0).fit(x)
@@ -163,3 +181,22 @@ def test_missing_fast_hdbscan_names_the_extra(blobs3d, monkeypatch):
 def test_auto_keeps_scikit_learn_above_30_dimensions():
     x, _ = make_blobs(300, centers=3, n_features=40, random_state=0)
     assert cluster_points(x, method="hdbscan").params["hdbscan_implementation"] == "sklearn"
+
+
+def test_tsne_dof_defaults_to_scikit_learns_and_is_passed_to_opentsne(digits):
+    from datasetequity.projection import resolve_dof
+
+    assert resolve_dof("auto", 3, "opentsne") == 2.0  # scikit-learn: max(1, n_components - 1)
+    assert resolve_dof("auto", 2, "opentsne") == 1.0
+    assert resolve_dof("auto", 3, "fft") == 1.0
+    for bad, backend in ((0, "opentsne"), ("two", "opentsne"), (2, "fft"), (1, "sklearn")):
+        with pytest.raises(ValueError, match="dof"):
+            resolve_dof(bad, 3, backend)
+    x = digits[:500]
+    heavy, used_heavy = project(x, "tsne3d", tsne_dof=1)
+    light, used_light = project(x, "tsne3d")
+    assert (used_heavy["dof"], used_light["dof"]) == (1.0, 2.0)
+    # The Cauchy kernel's heavier tails push groups further apart: a wider embedding.
+    assert np.ptp(light, axis=0).max() < 0.8 * np.ptp(heavy, axis=0).max()
+    with pytest.raises(ValueError, match="dof"):
+        DatasetEquity(tsne_dof=-1).fit(x)

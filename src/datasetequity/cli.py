@@ -14,13 +14,26 @@ from . import __version__
 __all__ = ["main"]
 
 _FIT_KEYS = (
-    "projection", "pca_components", "perplexity", "tsne_backend", "tsne_max_samples", "cluster", "eps", "eps_method",
+    "projection", "pca_components", "perplexity", "tsne_backend", "tsne_max_samples", "tsne_dof", "cluster", "eps", "eps_method",
     "eps_quantile", "min_samples", "min_cluster_size", "hdbscan_backend", "noise_policy", "seed", "n_jobs", "max_dbscan_bytes",
 )
 _EMBED_KEYS = (
     "model", "device", "batch_size", "workers", "resize", "image_size", "draft", "weights",
     "store_dtype", "shard_size", "max_pixels", "view_combine",
 )
+
+
+def _dof(text: str):
+    """--tsne-dof: "auto" or a number > 0."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number > 0, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number > 0, got {text!r}")
+    return value
 
 
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
@@ -37,8 +50,12 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
                    help="opentsne: Barnes-Hut; fft: our PyTorch FFT-interpolation gradient (uses a GPU when present); "
                         "sklearn: reference (default: %(default)s)")
     g.add_argument("--tsne-max-samples", type=int, default=DEFAULT_MAX_SAMPLES,
-                   help="above this many samples t-SNE embeds a seeded random subset of this size and places the rest "
-                        "at the median of their 5 nearest subset members; 0: embed all (default: %(default)s)")
+                   help="above this many samples t-SNE embeds a seeded random subset of this size, the subset is "
+                        "clustered, and every other sample takes the majority label of its 5 nearest subset members "
+                        "(and the median of their coordinates); 0: embed all (default: %(default)s)")
+    g.add_argument("--tsne-dof", type=_dof, default="auto",
+                   help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
+                        "(1 with --tsne-backend fft) (default: %(default)s)")
     g.add_argument("--cluster", choices=CLUSTER_METHODS, default="dbscan", help="clustering method (default: %(default)s)")
     g.add_argument("--eps", type=float, default=None,
                    help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")

@@ -9,7 +9,7 @@ import os
 import platform
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import LikelihoodBank
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .likelihood import NOISE_POLICIES, cluster_likelihood
-from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, project
+from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, project, resolve_dof
 from .weights import generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -39,7 +39,11 @@ class DatasetEquity:
     tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
     tsne_max_samples : int, default=5000
         Above this many samples, t-SNE embeds a seeded random subset of this size and
-        places the others at the median of their 5 nearest subset members; 0: never.
+        places the others at the median of their 5 nearest subset members; the subset
+        is clustered and each other sample takes the majority label of those 5; 0: never.
+    tsne_dof : float or "auto", default="auto"
+        Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
+        ``max(1, dims - 1)``, 2 in 3-D (1 for the fft backend).
     cluster : {"dbscan", "hdbscan"}, default="dbscan"
     eps : float, optional
         DBSCAN radius in projected units. When omitted it is chosen from the
@@ -96,6 +100,7 @@ class DatasetEquity:
         perplexity: float = 30.0,
         tsne_backend: str = "opentsne",
         tsne_max_samples: int = DEFAULT_MAX_SAMPLES,
+        tsne_dof: float | str = "auto",
         cluster: str = "dbscan",
         eps: float | None = None,
         eps_method: str = "quantile",
@@ -113,6 +118,7 @@ class DatasetEquity:
         self.perplexity = perplexity
         self.tsne_backend = tsne_backend
         self.tsne_max_samples = tsne_max_samples
+        self.tsne_dof = tsne_dof
         self.cluster = cluster
         self.eps = eps
         self.eps_method = eps_method
@@ -140,6 +146,7 @@ class DatasetEquity:
         check_positive_int(self.min_samples, "min_samples")
         check_positive_int(self.seed, "seed", minimum=0)
         check_positive_int(self.tsne_max_samples or 0, "tsne_max_samples", minimum=0)
+        resolve_dof(self.tsne_dof, 3 if self.projection == "tsne3d" else 2, self.tsne_backend)
         if not (isinstance(self.perplexity, (int, float)) and self.perplexity > 0):
             raise ValueError(f"perplexity must be a number > 0, got {self.perplexity!r}")
 
@@ -151,7 +158,7 @@ class DatasetEquity:
             check_sample_ids(sample_ids, embeddings.shape[0])
         self.timings_ = {}
         start = time.perf_counter()
-        coordinates, projection_params = project(
+        coordinates, projection_params, layout = project(
             embeddings,
             self.projection,
             pca_components=self.pca_components,
@@ -160,11 +167,16 @@ class DatasetEquity:
             n_jobs=self.n_jobs,
             tsne_backend=self.tsne_backend,
             tsne_max_samples=self.tsne_max_samples,
+            tsne_dof=self.tsne_dof,
+            return_layout=True,
         )
         self.timings_["project"] = time.perf_counter() - start
         start = time.perf_counter()
+        # With landmarks, cluster the embedded points only and let the others vote: placed
+        # points sit at medians of landmark coordinates, denser than any embedded point, and
+        # shifted DBSCAN's eps (docs/method.md).
         clustering = cluster_points(
-            coordinates,
+            coordinates if layout is None else coordinates[layout.landmarks],
             method=self.cluster,
             eps=self.eps,
             min_samples=self.min_samples,
@@ -174,6 +186,10 @@ class DatasetEquity:
             hdbscan_backend=self.hdbscan_backend,
             **({"max_dbscan_bytes": self.max_dbscan_bytes} if self.max_dbscan_bytes else {}),
         )
+        if layout is not None:
+            clustering = replace(
+                clustering, labels=layout.spread_labels(clustering.labels),
+                params={**clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
         result = cluster_likelihood(clustering.labels, self.noise_policy, coordinates)
         self.timings_["cluster"] = time.perf_counter() - start
         self.coordinates_ = coordinates

@@ -6,9 +6,9 @@ import numpy as np
 
 from .._validation import check_embeddings, check_positive_int
 from .pca import pca
-from .tsne import DEFAULT_MAX_SAMPLES, TSNE_BACKENDS, default_perplexity, place_by_landmarks, tsne
+from .tsne import DEFAULT_MAX_SAMPLES, TSNE_BACKENDS, LandmarkLayout, default_perplexity, nearest_landmarks, place_by_landmarks, resolve_dof, tsne
 
-__all__ = ["DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "default_perplexity", "pca", "place_by_landmarks", "project", "tsne"]
+__all__ = ["DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "LandmarkLayout", "default_perplexity", "nearest_landmarks", "pca", "place_by_landmarks", "project", "resolve_dof", "tsne"]
 
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
 
@@ -23,7 +23,9 @@ def project(
     n_jobs: int | None = None,
     tsne_backend: str = "opentsne",
     tsne_max_samples: int | None = DEFAULT_MAX_SAMPLES,
-) -> tuple[np.ndarray, dict]:
+    tsne_dof: float | str = "auto",
+    return_layout: bool = False,
+) -> tuple:
     """Project embeddings for clustering.
 
     Parameters
@@ -47,12 +49,17 @@ def project(
     tsne_max_samples : int or None, default=5000
         Above this many samples t-SNE embeds a seeded random subset and places the rest
         at the median of their 5 nearest subset members' coordinates; 0/None: never.
+    tsne_dof : float or "auto", default="auto"
+        Degrees of freedom of t-SNE's output kernel; "auto" is scikit-learn's choice,
+        ``max(1, dims - 1)`` (2 in 3-D), and 1 for the fft backend.
 
     Returns
     -------
     points : ndarray of float32, shape (n_samples, n_dims)
     params : dict
         What was used, for the bank's record.
+    layout : LandmarkLayout or None
+        Only with ``return_layout=True``: the landmarks when t-SNE embedded a subset.
 
     Examples
     --------
@@ -65,16 +72,17 @@ def project(
     embeddings = check_embeddings(embeddings)
     pca_components = check_positive_int(pca_components, "pca_components")
     params: dict = {"projection": method}
+    extra = (None,) if return_layout else ()
     if method == "none":
-        return embeddings.astype(np.float32, copy=False), params
+        return (embeddings.astype(np.float32, copy=False), params) + extra
     if method == "pca":
         reduced = pca(embeddings, 3, seed)
         params["pca_components"] = reduced.shape[1]
-        return reduced, params
+        return (reduced, params) + extra
     reduced = pca(embeddings, pca_components, seed)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = int(tsne_max_samples or 0)
-    coords, used = tsne(
+    coords, used, layout = tsne(
         reduced,
         3 if method == "tsne3d" else 2,
         perplexity=perplexity,
@@ -82,6 +90,8 @@ def project(
         n_jobs=n_jobs,
         backend=tsne_backend,
         max_samples=tsne_max_samples,
+        dof=tsne_dof,
+        return_layout=True,
     )
     params.update(used)
-    return coords, params
+    return (coords, params) + ((layout,) if return_layout else ())
