@@ -45,7 +45,7 @@ METHODS = {
 }
 CORE_METHODS = list(METHODS)
 # --landmarks sweep: the default method with fewer t-SNE landmarks (run only when asked)
-LANDMARK_COUNTS = (2_500, 5_000, 10_000)
+LANDMARK_COUNTS = (2_500, 10_000)  # the default is 5,000
 for _count in LANDMARK_COUNTS:
     METHODS[f"tsne3d, openTSNE BH, {_count:,} landmarks"] = {
         "projection": "tsne3d", "tsne_backend": "opentsne", "tsne_max_samples": _count}
@@ -115,6 +115,7 @@ def main() -> None:
     parser.add_argument("--repeat-below", type=int, default=10_000, help="repeat runs only up to this N (default 10000)")
     parser.add_argument("--budget", type=float, default=900.0, help="skip a run predicted longer than this (s)")
     parser.add_argument("--methods", nargs="*", default=CORE_METHODS, help="subset of the method names")
+    parser.add_argument("--once", nargs="*", default=[], help="methods to run once at every N (the slow references)")
     parser.add_argument("--landmarks", action="store_true",
                         help=f"also run the default with {', '.join(f'{c:,}' for c in LANDMARK_COUNTS)} landmarks")
     parser.add_argument("--sizes", type=int, nargs="*", default=None, help="run only these N (default: all)")
@@ -166,7 +167,7 @@ def main() -> None:
                                                                      f"{largest[method][0]:,} points"})
                     print(runs[-1], flush=True)
                     continue
-            repeats = 1 if args.quick or n > args.repeat_below else args.runs
+            repeats = 1 if args.quick or n > args.repeat_below or method in args.once else args.runs
             done = [dict(child(method, n, seed, args.budget * 1.5), **({"rerun": True} if args.merge else {}))
                     for seed in range(repeats)]
             for d in done:
@@ -182,7 +183,9 @@ def main() -> None:
 
 def write(runs: list[dict], args) -> None:
     rows = []
-    for method in [m for m in METHODS if any(r["method"] == m for r in runs)]:
+    # Methods no longer runnable as they were measured (older defaults) follow the current ones.
+    archived = sorted({r["method"] for r in runs if r["method"] not in METHODS})
+    for method in [m for m in METHODS if any(r["method"] == m for r in runs)] + archived:
         for n in sorted({r["n"] for r in runs}):
             mine = [r for r in runs if r["method"] == method and r["n"] == n]
             ok = [r for r in mine if "seconds" in r]
@@ -223,6 +226,10 @@ def write(runs: list[dict], args) -> None:
         f" (the samples the method exists to up-weight). Up to {DEFAULT_MAX_SAMPLES:,} points the default embeds"
         " every point, so its runs are also the all-points rows there.\n\n"
         + markdown_table(["method", "N", "runs", "seconds", "peak RSS GB", "ARI", "likelihood MAE", "rare MAE"], rows)
+        + ("\nRows in [brackets] were measured with earlier defaults and are kept for comparison: dof 1 is openTSNE's"
+           " Cauchy kernel (now dof 2, scikit-learn's choice in 3-D); 'DBSCAN on placed points too' is landmark t-SNE"
+           " before clustering moved to the landmarks alone (the others now take their nearest landmarks' majority"
+           " label).\n" if archived else "")
         + "\n## Against scikit-learn 3-D t-SNE + DBSCAN (the authors' method)\n\n"
         "Speed-up (scikit-learn seconds / ours) and ARI difference (ours - scikit-learn), medians, same N.\n\n"
         + markdown_table(["N", "scikit-learn"] + ours, ratios)
