@@ -32,6 +32,17 @@ def write_results(name: str, payload: dict, markdown: str) -> tuple[Path, Path]:
     return json_path, md_path
 
 
+def likelihood_errors(likelihood, labels, rare_groups: int) -> tuple[float, float, "np.ndarray"]:
+    """Against planted groups: mean |L - |C|/max|C||, the same over the ``rare_groups``
+    smallest groups' samples, and the mask of those samples."""
+    import numpy as np
+
+    sizes = np.bincount(labels)
+    error = np.abs(np.asarray(likelihood) - sizes[labels] / sizes.max())
+    rare = np.isin(labels, np.argsort(sizes)[:rare_groups])
+    return float(error.mean()), float(error[rare].mean()), rare
+
+
 def markdown_table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:

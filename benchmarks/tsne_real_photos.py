@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, markdown_table, write_results  # noqa: E402
+from _common import likelihood_errors, machine, markdown_table, write_results  # noqa: E402
 
 SKIMAGE_PHOTOS = ("astronaut", "brick", "camera", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
                   "hubble_deep_field", "immunohistochemistry", "moon", "page", "rocket", "text", "retina")
@@ -95,17 +95,15 @@ def main() -> None:
     vectors, groups, names = crops_and_embeddings(args.n)
     embed_seconds = time.perf_counter() - start
     sizes = np.bincount(groups, minlength=len(names))
-    true_likelihood = sizes[groups] / sizes.max()
-    rare = np.isin(groups, np.argsort(sizes)[:RARE_GROUPS])
     runs = []
     for seed in range(args.runs):
         for method, settings in METHODS.items():
             start = time.perf_counter()
             model = DatasetEquity(seed=seed, **settings).fit(vectors)
             seconds = time.perf_counter() - start
-            error = np.abs(model.likelihood_ - true_likelihood)
+            mae, rare_mae, rare = likelihood_errors(model.likelihood_, groups, RARE_GROUPS)
             runs.append({"method": method, "seed": seed, "seconds": seconds, "ari": float(adjusted_rand_score(groups, model.cluster_id_)),
-                         "likelihood_mae": float(error.mean()), "rare_likelihood_mae": float(error[rare].mean()),
+                         "likelihood_mae": mae, "rare_likelihood_mae": rare_mae,
                          "rare_median_likelihood": float(np.median(model.likelihood_[rare])),
                          "n_clusters": int(model.n_clusters_), "eps": model.eps_,
                          "landmarks": model.params_.get("tsne_landmarks", 0)})

@@ -31,7 +31,7 @@ import numpy as np
 from datasetequity.projection import DEFAULT_MAX_SAMPLES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, markdown_table, write_results  # noqa: E402
+from _common import likelihood_errors, machine, markdown_table, write_results  # noqa: E402
 
 SIZES = (10_000, 20_000, 50_000, 100_000, 200_000)
 DIM, N_CLUSTERS = 1280, 30
@@ -77,17 +77,14 @@ def one_run(method: str, n: int, seed: int) -> dict:
     start = time.perf_counter()
     model = DatasetEquity(seed=seed, **METHODS[method]).fit(points)
     seconds = time.perf_counter() - start
-    sizes = np.bincount(labels)
-    true_likelihood = sizes[labels] / sizes.max()
-    rare = np.isin(labels, np.argsort(sizes)[:RARE_CLUSTERS])
-    error = np.abs(model.likelihood_ - true_likelihood)
+    mae, rare_mae, _ = likelihood_errors(model.likelihood_, labels, RARE_CLUSTERS)
     return {
         "method": method, "n": n, "seed": seed, "seconds": seconds,
         "timings": {k: round(v, 2) for k, v in model.timings_.items()},
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
         "ari": float(adjusted_rand_score(labels, model.cluster_id_)),
-        "likelihood_mae": float(error.mean()),
-        "rare_likelihood_mae": float(error[rare].mean()),
+        "likelihood_mae": mae,
+        "rare_likelihood_mae": rare_mae,
         "n_clusters": int(model.n_clusters_), "eps": model.eps_,
         "params": {k: v for k, v in model.params_.items() if isinstance(v, (int, float, str))},
     }

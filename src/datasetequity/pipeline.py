@@ -21,7 +21,7 @@ from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import LikelihoodBank
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .likelihood import NOISE_POLICIES, cluster_likelihood
-from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, project, resolve_dof
+from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, project, resolve_dof
 from .weights import generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -146,7 +146,7 @@ class DatasetEquity:
         check_positive_int(self.min_samples, "min_samples")
         check_positive_int(self.seed, "seed", minimum=0)
         check_positive_int(self.tsne_max_samples or 0, "tsne_max_samples", minimum=0)
-        resolve_dof(self.tsne_dof, 3 if self.projection == "tsne3d" else 2, self.tsne_backend)
+        resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
         if not (isinstance(self.perplexity, (int, float)) and self.perplexity > 0):
             raise ValueError(f"perplexity must be a number > 0, got {self.perplexity!r}")
 

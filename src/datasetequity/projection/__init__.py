@@ -8,9 +8,10 @@ from .._validation import check_embeddings, check_positive_int
 from .pca import pca
 from .tsne import DEFAULT_MAX_SAMPLES, TSNE_BACKENDS, LandmarkLayout, default_perplexity, nearest_landmarks, place_by_landmarks, resolve_dof, tsne
 
-__all__ = ["DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "LandmarkLayout", "default_perplexity", "nearest_landmarks", "pca", "place_by_landmarks", "project", "resolve_dof", "tsne"]
+__all__ = ["DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "default_perplexity", "nearest_landmarks", "pca", "place_by_landmarks", "project", "resolve_dof", "tsne"]
 
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
+TSNE_DIMS = {"tsne3d": 3, "tsne2d": 2}
 
 
 def project(
@@ -84,7 +85,7 @@ def project(
     params["tsne_max_samples"] = int(tsne_max_samples or 0)
     coords, used, layout = tsne(
         reduced,
-        3 if method == "tsne3d" else 2,
+        TSNE_DIMS[method],
         perplexity=perplexity,
         seed=seed,
         n_jobs=n_jobs,
