@@ -3,7 +3,7 @@
 Folders of 1280x720 JPEGs (BDD100K-like) and 1242x375 PNGs (KITTI-like) made from the bundled
 real photos. Same model (EfficientNet-Lite0), same images, same 2 threads:
   authors' loop   one image at a time: PIL full decode, PIL resize, batch 1, eager NCHW, no workers
-  datasetequity   embed_samples: DCT-domain JPEG downscaling, DataLoader workers, batch 8 (the CPU default), channels_last,
+  datasetequity   embed_items: DCT-domain JPEG downscaling, DataLoader workers, batch 8 (the CPU default), channels_last,
                   writing the sharded store (read + decode + resize + infer + store)
   + ONNX Runtime  the same, with --runtime onnx (when onnxruntime is installed)
 The roofline is a large fp32 matmul in the same run; achieved GFLOP/s = images/s x the model's
@@ -126,14 +126,17 @@ def authors_loop(paths, backend) -> float:
 
 
 def ours(paths, backend, workers: int, batch_size: int) -> float:
-    from datasetequity.embedding.run import embed_samples
+    from datasetequity.config import EmbedConfig
+    from datasetequity.decode import DEFAULT_MAX_PIXELS
+    from datasetequity.engines import embed_items
     from datasetequity.store import EmbeddingStore
 
     items = [(str(p), (p, None), f"fp{i}") for i, p in enumerate(paths)]
+    config = EmbedConfig(batch_size=batch_size, workers=workers)
     with tempfile.TemporaryDirectory() as tmp:
         store = EmbeddingStore(tmp, backend.model_id, backend.dim)
         start = time.perf_counter()
-        embed_samples(items, backend, store, batch_size=batch_size, workers=workers, progress=False)
+        embed_items(items, backend, store, config, max_pixels=DEFAULT_MAX_PIXELS, progress=False)
         return len(paths) / (time.perf_counter() - start)
 
 

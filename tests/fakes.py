@@ -80,7 +80,7 @@ def make_nuscenes(root: Path, photos, version="v1.0-mini", seed=0) -> Path:
               ("scene-0553", "Wait at intersection, bicycle", "singapore-hollandvillage")]
     timestamp = 1532402927612460
     for s_index, (name, description, location) in enumerate(scenes):
-        log = {"token": _token(rng), "logfile": f"n015-2018-07-24-11-22-45+0800", "vehicle": "n015", "date_captured": "2018-07-24", "location": location}
+        log = {"token": _token(rng), "logfile": "n015-2018-07-24-11-22-45+0800", "vehicle": "n015", "date_captured": "2018-07-24", "location": location}
         tables["log"].append(log)
         sample_tokens = [_token(rng) for _ in range(3)]
         scene = {"token": _token(rng), "name": name, "description": description, "log_token": log["token"], "nbr_samples": 3,

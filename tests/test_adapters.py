@@ -226,3 +226,41 @@ def test_bdd100k_analyze_and_explain(bdd, tmp_path, capsys):
 def test_dataset_flags_need_dataset(tmp_path, capsys):
     assert main(["analyze", str(tmp_path), "--out", str(tmp_path / "o"), "--split", "val"]) == 2
     assert "--split needs --dataset" in capsys.readouterr().err
+
+
+def test_options_a_source_does_not_take_are_refused(kitti, tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"--cameras does not apply to the kitti source \(it takes --split, --split-file\)"):
+        create_source("kitti", kitti, cameras="CAM_FRONT")
+    assert main(["analyze", str(kitti), "--dataset", "kitti", "--cameras", "CAM_FRONT", "--out", str(tmp_path / "o")]) == 2
+    assert "--cameras does not apply to the kitti source" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "bank.parquet").exists()
+    assert main(["analyze", str(tmp_path), "--allow-outside-root", "--out", str(tmp_path / "o")]) == 2
+    assert "--allow-outside-root does not apply to the folder source" in capsys.readouterr().err
+
+
+def test_bdd100k_2018_class_names_are_counted(tmp_path, photos):
+    root, frames = make_bdd100k(tmp_path, photos)
+    labels_2018 = root / "labels" / "bdd100k_labels_images_train.json"
+    frames_2018 = [dict(f, labels=[{"category": c} for c in ("person", "bike", "motor", "car")]) for f in frames["train"]]
+    labels_2018.write_text(json.dumps(frames_2018))
+    (root / "labels" / "det_20" / "det_train.json").unlink()
+    metadata = create_source("bdd100k", root).samples()[0].metadata
+    assert (metadata["n_pedestrian"], metadata["n_bicycle"], metadata["n_motorcycle"], metadata["n_car"]) == (1, 1, 1, 1)
+
+
+def test_waymo_camera_name_stored_as_text(tmp_path, photos):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = make_waymo(tmp_path, photos)
+    for path in (root / "training" / "camera_image").glob("*.parquet"):
+        table = pq.read_table(path)
+        names = {1: "FRONT", 4: "SIDE_LEFT"}
+        text = pa.array([names.get(int(c), str(c)) for c in table["key.camera_name"].to_pylist()], pa.string())
+        pq.write_table(table.set_column(table.schema.get_field_index("key.camera_name"), "key.camera_name", text), path,
+                       row_group_size=4)
+    samples = create_source("waymo", root, cameras=["FRONT", "SIDE_LEFT"]).samples()
+    assert len(samples) == 12 and {s.sample_id[-1] for s in samples} == {"1", "4"}
+    assert {s.metadata["camera"] for s in samples} == {"FRONT", "SIDE_LEFT"}
+    # Where each image sits is typed columns, not a "file#g:r" path.
+    assert all("#" not in s.relpath and isinstance(s.metadata["row_group"], int) for s in samples)

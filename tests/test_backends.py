@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from datasetequity.embedding import Preprocess, available_embeddings, create_embedding
+from datasetequity.embedding import available_embeddings, create_embedding
 
 
 def _importable(module):
@@ -22,11 +22,11 @@ def _importable(module):
 
 
 CASES = [
-    ("resnet101", {"weights": "random"}, "torchvision.models", 2048),
-    ("resnet101", {"weights": "random", "preset": "authors"}, "torchvision.models", 2048),
-    ("clip-vit-b32", {"pretrained": "random"}, "open_clip", 512),
-    ("timm:resnet18", {"weights": "random"}, "timm", 512),
-    ("dinov2-small", {"weights": "random"}, "timm", 384),
+    ("resnet101", {"checkpoint": "random"}, "torchvision.models", 2048),
+    ("resnet101", {"checkpoint": "random", "preset": "authors"}, "torchvision.models", 2048),
+    ("clip-vit-b32", {"checkpoint": "random"}, "open_clip", 512),
+    ("timm:resnet18", {"checkpoint": "random"}, "timm", 512),
+    ("dinov2-small", {"checkpoint": "random"}, "timm", 384),
 ]
 
 

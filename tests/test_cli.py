@@ -142,3 +142,60 @@ def test_cluster_with_landmarks_and_hdbscan_backend_flags(tmp_path):
     params = LikelihoodBank.load(tmp_path / "b").meta["parameters"]
     assert params["tsne_landmarks"] == 60 and params["tsne_max_samples"] == 60
     assert params["hdbscan_implementation"] == "sklearn"
+
+
+def test_embedding_flags_come_from_embed_config():
+    from dataclasses import fields
+
+    from datasetequity.config import EmbedConfig
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices["analyze"]
+    dests = {a.dest: a for a in sub._actions}
+    for spec in fields(EmbedConfig):
+        assert spec.name in dests, spec.name
+        assert spec.metadata["help"].split(" (default")[0].split("}")[-1][-20:] in dests[spec.name].help, spec.name
+
+
+def test_bad_options_are_refused_before_any_image_is_read(sample_folder, tmp_path, capsys):
+    out = tmp_path / "run"
+    cases = [
+        (["--eps", "-1"], "eps must be a finite number > 0"),
+        (["--min-samples", "0"], "min_samples must be >= 1"),
+        (["--perplexity", "0"], "perplexity must be a finite number > 0"),
+        (["--eps-quantile", "5"], "eps_quantile must be a number in (0, 1]"),
+        (["--image-size", "100000"], "image_size must be an integer in [8, 4096]"),
+        (["--device", "bogus"], "device must be cpu, cuda, cuda:N or mps"),
+        (["--preset", "authors"], "preset applies to resnet101 only"),
+        (["--ray-actors", "2"], "need(s) engine 'ray'"),
+        (["--checkpoint", str(tmp_path / "none.pth")], "none.pth' does not exist"),
+    ]
+    for flags, message in cases:
+        assert main(["analyze", str(sample_folder), "--out", str(out), "--quiet", *flags]) == 2, flags
+        assert message in capsys.readouterr().err, flags
+        assert not (out / "store").exists(), flags  # nothing was embedded first
+    config = tmp_path / "bad.toml"
+    for text, message in [("batch-size = 8.5\n", "batch_size must be an integer"), ('draft = "false"\n', "draft must be true or false"),
+                          ("model = 5\n", "model must be a non-empty string"), ("seed = 1.5\n", "seed must be an integer")]:
+        config.write_text(text)
+        assert main(["analyze", str(sample_folder), "--out", str(out), "--quiet", "--config", str(config)]) == 2, text
+        assert message in capsys.readouterr().err, text
+    from datasetequity import analyze
+
+    with pytest.raises(TypeError, match=r"unknown option\(s\) \['bogus'\]"):
+        analyze(sample_folder, out, bogus=1)
+    assert not (out / "store").exists()
+
+
+def test_old_names_still_work_with_a_warning(sample_folder, tmp_path, capsys):
+    from datasetequity.embedding.efficientnet_lite import efficientnet_lite0_weights
+
+    night = str(sample_folder / "night")
+    assert main(["analyze", night, "--out", str(tmp_path / "a"), "--quiet", "--projection", "pca",
+                 "--weights", str(efficientnet_lite0_weights())]) == 0
+    assert "--weights is now --checkpoint" in capsys.readouterr().err
+    assert 'checkpoint = "' in (tmp_path / "a" / "config.toml").read_text()
+    from datasetequity import analyze
+
+    with pytest.warns(DeprecationWarning, match="'weights' is now 'checkpoint'"):
+        analyze(night, tmp_path / "b", progress=False, projection="pca", weights=efficientnet_lite0_weights())

@@ -100,3 +100,52 @@ def test_onnx_runtime_matches_torch(backend, china, flower, tmp_path, monkeypatc
     np.testing.assert_allclose(again[0], b[0], rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="runtime must be"):
         EfficientNetLite0(runtime="tensorrt")
+
+
+def _tuned_checkpoint(path, scale=1.5):
+    from datasetequity.embedding import efficientnet_lite0_weights
+
+    state = torch.load(efficientnet_lite0_weights(), map_location="cpu", weights_only=True)
+    state["_conv_head.weight"] = state["_conv_head.weight"] * scale
+    torch.save(state, path)
+    return path
+
+
+def test_model_id_covers_the_checkpoints_content(tmp_path):
+    from datasetequity.embedding import efficientnet_lite0_weights
+
+    default = EfficientNetLite0().model_id
+    tuned = EfficientNetLite0(checkpoint=_tuned_checkpoint(tmp_path / "a.pth")).model_id
+    assert tuned != default  # was the same id: the store handed back the bundled model's embeddings
+    # Content, not path: a copy shares the id, the same path rewritten does not.
+    (tmp_path / "copy.pth").write_bytes((tmp_path / "a.pth").read_bytes())
+    assert EfficientNetLite0(checkpoint=tmp_path / "copy.pth").model_id == tuned
+    _tuned_checkpoint(tmp_path / "a.pth", scale=2.0)
+    assert EfficientNetLite0(checkpoint=tmp_path / "a.pth").model_id not in (tuned, default)
+    # The bundled weights named by their path keep the default id.
+    assert EfficientNetLite0(checkpoint=efficientnet_lite0_weights()).model_id == default
+    assert EfficientNetLite0(runtime="onnx").model_id != default
+    with pytest.warns(DeprecationWarning, match="checkpoint"):
+        assert EfficientNetLite0(weights=tmp_path / "copy.pth").model_id == tuned
+
+
+def test_a_run_with_another_checkpoint_embeds_again(sample_folder, tmp_path):
+    from datasetequity import analyze
+
+    night = sample_folder / "night"
+    first = analyze(night, tmp_path / "run", progress=False, projection="none")
+    assert first.embedded == 3
+    second = analyze(night, tmp_path / "run", progress=False, projection="none", checkpoint=_tuned_checkpoint(tmp_path / "t.pth"))
+    assert second.embedded == 3 and second.reused == 0  # was 0 embedded, 3 reused from the other network
+    assert second.model_id != first.model_id
+
+
+def test_bad_checkpoints_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="checkpoint .*nope.pth' does not exist"):
+        EfficientNetLite0(checkpoint=tmp_path / "nope.pth")
+    torch.save({"conv.weight": torch.zeros(3)}, tmp_path / "wrong.pth")
+    with pytest.raises(ValueError, match=r"wrong.pth does not fit efficientnet-lite0: .*missing key"):
+        EfficientNetLite0(checkpoint=tmp_path / "wrong.pth").network
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), tmp_path / "script.pt")
+    with pytest.raises(ValueError, match="TorchScript archive"):
+        EfficientNetLite0(checkpoint=tmp_path / "script.pt").network

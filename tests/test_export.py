@@ -78,3 +78,72 @@ def test_import_the_authors_pickle_round_trip(bank, tmp_path, capsys):
         pickle.dump({"000001": {"size": 5}}, handle)
     with pytest.raises(ValueError, match="lacks integer 'cluster_id'"):
         import_authors_pickle(tmp_path / "bad2.pkl", trust_pickle=True)
+
+
+def test_dd3d_export_covers_every_id_of_the_split(bank, tmp_path, capsys):
+    # Two frames of the split were skipped (errors.csv): DD3D's loader would stop at them.
+    (tmp_path / "bank" / "errors.csv").write_text("sample_id,path,stage,reason\n000009,a.png,decode,truncated\n000010,b.png,read,gone\n")
+    out = tmp_path / "kitti_training_cluster_info.pkl"
+    assert main(["export", str(tmp_path / "bank"), "--format", "dd3d", "--out", str(out)]) == 2
+    assert "2 id(s) of the split are not in the bank" in capsys.readouterr().err and not out.exists()
+    assert main(["export", str(tmp_path / "bank"), "--format", "dd3d", "--out", str(out), "--fill-missing", "common"]) == 0
+    with open(out, "rb") as handle:
+        info = pickle.load(handle)
+    split = bank.sample_ids + ["000009", "000010"]
+    # The fork's expression for every frame of the split: the bank's likelihood, 1.0 for the filled ones.
+    for frame in split:
+        fork = info[frame]["cluster_size"] / info[frame]["largest_cluster_size"]
+        assert fork == pytest.approx(bank.likelihood(frame) if frame in bank else 1.0)
+    # A split file names the split exactly.
+    (tmp_path / "train.txt").write_text("\n".join(bank.sample_ids[:3] + ["000042"]) + "\n")
+    assert main(["export", str(tmp_path / "bank"), "--format", "dd3d", "--out", str(out), "--split-file", str(tmp_path / "train.txt")]) == 2
+    assert "'000042'" in capsys.readouterr().err
+
+
+def test_pickles_load_under_numpy_1(bank, tmp_path):
+    # The forks run numpy 1.x, which has no numpy._core: every global the pickle names must exist there.
+    from datasetequity.export import pickle_globals
+
+    infos = [{"token": t, "gt_boxes": np.zeros((2, 7), np.float32), "num_lidar_pts": np.int64(3), "ts": np.float64(1.5)}
+             for t in bank.sample_ids]
+    with open(tmp_path / "infos.pkl", "wb") as handle:
+        pickle.dump({"infos": infos}, handle, protocol=4)
+    assert any(m.startswith("numpy._core") for m, _ in pickle_globals((tmp_path / "infos.pkl").read_bytes()))
+    export_bank(bank, "bevformer", tmp_path / "out.pkl", infos=tmp_path / "infos.pkl", trust_pickle=True)
+    export_bank(bank, "dd3d", tmp_path / "dd3d.pkl")
+    numpy1 = {("numpy.core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"), ("numpy", "ndarray"), ("numpy", "dtype")}
+    for path in (tmp_path / "out.pkl", tmp_path / "dd3d.pkl"):
+        data = path.read_bytes()
+        assert data[:2] == b"\x80\x03"  # protocol 3: Python 3.8 reads it, and it has no frames
+        found = set(pickle_globals(data))
+        assert found <= numpy1 | {("builtins", n) for n in ("dict", "list")} | {("_codecs", "encode")}, found
+    with open(tmp_path / "out.pkl", "rb") as handle:
+        loaded = pickle.load(handle)  # numpy 2 still answers to numpy.core
+    np.testing.assert_array_equal(loaded["infos"][0]["gt_boxes"], np.zeros((2, 7), np.float32))
+    assert loaded["infos"][0]["num_lidar_pts"] == 3 and loaded["infos"][0]["cluster_info"]["cluster_size"] == 3
+
+
+def test_pickles_load_in_a_real_numpy_1_environment(bank, tmp_path):
+    # .ci/run makes a venv with numpy 1.24 (the last release for Python 3.8, the forks' Python)
+    # and names its interpreter here; numpy 1.24 cannot load numpy 2's own pickles.
+    import os
+    import subprocess
+
+    python = os.environ.get("DATASETEQUITY_NUMPY1_PYTHON")
+    if not python:
+        pytest.skip("set DATASETEQUITY_NUMPY1_PYTHON to a Python with numpy 1.x (.ci/run does)")
+    infos = [{"token": t, "gt_boxes": np.zeros((2, 7), np.float32), "n": np.int64(3)} for t in bank.sample_ids]
+    with open(tmp_path / "infos.pkl", "wb") as handle:
+        pickle.dump({"infos": infos}, handle)
+    export_bank(bank, "bevformer", tmp_path / "bev.pkl", infos=tmp_path / "infos.pkl", trust_pickle=True)
+    export_bank(bank, "dd3d", tmp_path / "dd3d.pkl")
+    check = ("import pickle, sys, numpy; assert numpy.__version__.startswith('1.'); "
+             "b = pickle.load(open(sys.argv[1], 'rb')); d = pickle.load(open(sys.argv[2], 'rb')); "
+             "i = b['infos'][0]; print(numpy.__version__, i['gt_boxes'].shape, int(i['n']), i['cluster_info']['cluster_size'], len(d))")
+    done = subprocess.run([python, "-c", check, str(tmp_path / "bev.pkl"), str(tmp_path / "dd3d.pkl")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split()[1:] == ["(2,", "7)", "3", "3", "7"]
+    # The check itself can fail: numpy 2's own pickle of the same infos does not load there.
+    original = subprocess.run([python, "-c", "import pickle, sys; pickle.load(open(sys.argv[1], 'rb'))", str(tmp_path / "infos.pkl")],
+                              capture_output=True, text=True)
+    assert original.returncode != 0 and "numpy._core" in original.stderr

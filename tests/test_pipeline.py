@@ -89,19 +89,65 @@ def test_bad_images_are_skipped_and_recorded(sample_folder, tmp_path):
     assert result.bank.meta["skipped_inputs"] == 2
 
 
-def test_estimator_on_blobs_matches_stagewise_functions():
-    from datasetequity import cluster_likelihood, cluster_points, project
+def test_estimator_matches_scikit_learn_dbscan_and_the_papers_formula():
+    from sklearn.cluster import DBSCAN
+    from sklearn.neighbors import NearestNeighbors
 
-    X, y = make_blobs([150, 40, 10], n_features=32, random_state=1)
-    model = DatasetEquity(seed=2).fit(X)
-    points, _ = project(X, "tsne3d", seed=2)
-    labels = cluster_points(points).labels
-    expected = cluster_likelihood(labels, "singleton")
-    np.testing.assert_array_equal(model.labels_, labels)
-    np.testing.assert_allclose(model.likelihood_, expected.likelihood)
-    assert model.coordinates_.shape == (200, 3) and model.eps_ == pytest.approx(model.params_["eps"])
-    bank = model.to_bank([f"s{i}" for i in range(200)])
-    np.testing.assert_allclose(bank.weights([f"s{i}" for i in range(200)]), model.weights())
+    X, _ = make_blobs([150, 40, 10], n_features=8, cluster_std=0.6, random_state=1)
+    ids = [f"s{i}" for i in range(len(X))]
+    model = DatasetEquity(projection="none", min_samples=5).fit(X, sample_ids=ids)
+    # eps: the 0.9 quantile of each point's distance to its 5th nearest (itself included).
+    distances, _ = NearestNeighbors(n_neighbors=5).fit(X).kneighbors(X)
+    assert model.eps_ == pytest.approx(np.quantile(distances[:, -1], 0.9), rel=1e-5)
+    reference = DBSCAN(eps=model.eps_, min_samples=5).fit_predict(X)
+    np.testing.assert_array_equal(model.labels_, reference)
+    # eq. 3 by hand: a clustered sample's cluster size over the largest; noise counts 1 (singleton).
+    sizes = np.where(reference >= 0, np.bincount(reference[reference >= 0])[np.maximum(reference, 0)], 1)
+    np.testing.assert_allclose(model.likelihood_, sizes / sizes.max())
+    np.testing.assert_allclose(model.probability_, sizes / len(X))
+    weights = model.to_bank().weights(ids)
+    np.testing.assert_allclose(weights, (1.0 + (1 - sizes / sizes.max()) ** 5.0) / 2.0)
+
+
+def test_fit_keeps_the_sample_ids_for_the_bank():
+    X, _ = make_blobs([30, 10], n_features=4, random_state=0)
+    ids = [f"frame_{i:03d}" for i in range(len(X))]
+    bank = DatasetEquity(projection="none", eps=3.0).fit(X, sample_ids=ids).to_bank()
+    assert bank.sample_ids == ids
+    with pytest.warns(FutureWarning, match="sample_ids"):
+        old_style = DatasetEquity(projection="none", eps=3.0).fit(X, ids)
+    assert old_style.to_bank().sample_ids == ids  # was "0".."39", silently
+    with pytest.raises(ValueError, match="no sample ids"):
+        DatasetEquity(projection="none", eps=3.0).fit(X).to_bank()
+
+
+def test_estimator_is_a_scikit_learn_estimator():
+    from sklearn.base import clone
+
+    model = DatasetEquity(eps=2.0, noise_policy="group")
+    assert clone(model).get_params() == model.get_params()
+    assert model.get_params()["noise_policy"] == "group" and "eps" in model.get_params()
+    X, _ = make_blobs([40, 20], n_features=4, random_state=0)
+    labels = DatasetEquity(projection="none", eps=2.0).fit_predict(X)
+    assert labels.shape == (60,) and set(labels.tolist()) >= {0, 1}
+
+
+def test_place_puts_new_samples_in_their_clusters_without_refitting(tmp_path):
+    X, truth = make_blobs([120, 40, 12], n_features=16, cluster_std=0.4, random_state=3)
+    ids = [str(i) for i in range(len(X))]
+    model = DatasetEquity(seed=0).fit(X, sample_ids=ids)
+    new = X[[0, 130, 165]] + 0.01
+    table = model.place(new, sample_ids=["a", "b", "c"])
+    assert table["cluster_id"].tolist() == model.cluster_id_[[0, 130, 165]].tolist()
+    np.testing.assert_allclose(table["likelihood"], model.likelihood_[[0, 130, 165]])
+    assert table["nearest_id"].tolist() == ["0", "130", "165"] and not table["novel"].any()
+    # Coordinates: the median of the neighbours' t-SNE coordinates, so near the sample's own.
+    assert np.linalg.norm(table[["x", "y", "z"]].to_numpy()[0] - model.coordinates_[0]) < 3.0
+    assert model.place(X[:1] + 50.0)["novel"].tolist() == [True]
+    # What is saved beside the bank is enough to place again, identically, in a new process.
+    model.to_bank().save(tmp_path, fitted=model.fitted_arrays())
+    loaded = DatasetEquity.load(tmp_path / "bank.parquet")
+    pd.testing.assert_frame_equal(loaded.place(new, sample_ids=["a", "b", "c"]), table)
 
 
 def test_estimator_bad_arguments():
@@ -111,12 +157,15 @@ def test_estimator_bad_arguments():
         ({"cluster": "kmeans"}, "cluster must be one of"),
         ({"noise_policy": "drop"}, "noise_policy must be one of"),
         ({"min_samples": 0}, "min_samples must be >= 1"),
-        ({"perplexity": -1}, "perplexity must be a number > 0"),
+        ({"perplexity": -1}, "perplexity must be a finite number > 0"),
+        ({"eps": -1.0}, "eps must be a finite number > 0"),
+        ({"eps_quantile": 5}, r"eps_quantile must be a number in \(0, 1\]"),
+        ({"tsne_dof": float("inf")}, "dof must be"),
     ]:
         with pytest.raises(ValueError, match=match):
             DatasetEquity(**kwargs).fit(X)
     with pytest.raises(ValueError, match="Expected 20 sample ids"):
-        DatasetEquity().fit(X, ["a"])
+        DatasetEquity().fit(X, sample_ids=["a"])
 
 
 def test_analyze_errors(tmp_path):
@@ -135,7 +184,8 @@ from hypothesis import strategies as st
 @given(st.integers(0, 2**16), st.integers(8, 40), st.sampled_from(["tsne3d", "tsne2d", "pca"]))
 def test_property_same_seed_same_bank(seed, n, projection):
     X = np.random.default_rng(seed).normal(size=(n, 12))
-    first = DatasetEquity(projection=projection, seed=seed).fit(X).to_bank().to_pandas()
-    second = DatasetEquity(projection=projection, seed=seed).fit(X).to_bank().to_pandas()
+    ids = [f"s{i}" for i in range(n)]
+    first = DatasetEquity(projection=projection, seed=seed).fit(X, sample_ids=ids).to_bank().to_pandas()
+    second = DatasetEquity(projection=projection, seed=seed).fit(X, sample_ids=ids).to_bank().to_pandas()
     pd.testing.assert_frame_equal(first, second)
     assert (first["likelihood"] > 0).all() and first["likelihood"].max() == 1.0

@@ -16,7 +16,8 @@ def blobs():
 
 def test_tsne3d_is_pca_then_opentsne_with_pca_init(blobs):
     X, _ = blobs
-    ours, params = project(X, "tsne3d", seed=7, n_jobs=2)
+    projected = project(X, "tsne3d", seed=7, n_jobs=2)
+    ours, params = projected.points, projected.params
     reduced = PCA(n_components=50, svd_solver="full", random_state=7).fit_transform(X).astype(np.float32)
     reference = openTSNE.TSNE(
         n_components=3, perplexity=30.0, initialization="pca", negative_gradient_method="bh",
@@ -30,8 +31,10 @@ def test_tsne3d_is_pca_then_opentsne_with_pca_init(blobs):
 
 def test_same_seed_same_points(blobs):
     X, _ = blobs
-    a, _ = project(X, "tsne3d", seed=3)
-    b, _ = project(X, "tsne3d", seed=3)
+    projected = project(X, "tsne3d", seed=3)
+    a, _ = projected.points, projected.params
+    projected = project(X, "tsne3d", seed=3)
+    b, _ = projected.points, projected.params
     np.testing.assert_array_equal(a, b)
 
 
@@ -42,7 +45,8 @@ def test_tsne_separates_blobs(blobs):
 
     X, y = blobs
     for method in ("tsne3d", "tsne2d"):
-        points, _ = project(X, method, seed=0)
+        projected = project(X, method, seed=0)
+        points, _ = projected.points, projected.params
         assert points.shape[1] == (3 if method == "tsne3d" else 2)
         labels = cluster_points(points, min_samples=5).labels
         assert adjusted_rand_score(y[labels >= 0], labels[labels >= 0]) > 0.95
@@ -50,34 +54,40 @@ def test_tsne_separates_blobs(blobs):
 
 def test_sklearn_backend(blobs):
     X, _ = blobs
-    points, params = project(X[:80], "tsne3d", tsne_backend="sklearn", seed=0)
+    projected = project(X[:80], "tsne3d", tsne_backend="sklearn", seed=0)
+    points, params = projected.points, projected.params
     assert points.shape == (80, 3) and params["tsne_backend"] == "sklearn"
 
 
 def test_pca_and_none(blobs):
     X, _ = blobs
-    points, params = project(X, "pca")
+    points = project(X, "pca").points
     assert points.shape == (200, 3)
     reference = PCA(n_components=3, svd_solver="full").fit_transform(X)
     # PCA components are defined up to sign.
     np.testing.assert_allclose(np.abs(points), np.abs(reference), rtol=1e-3, atol=1e-3)
-    raw, _ = project(X, "none")
+    projected = project(X, "none")
+    raw, _ = projected.points, projected.params
     np.testing.assert_allclose(raw, X.astype(np.float32))
 
 
 def test_pca_components_capped_by_n_and_dims():
     X = np.random.default_rng(0).normal(size=(12, 30))
-    _, params = project(X, "tsne3d", pca_components=50)
+    projected = project(X, "tsne3d", pca_components=50)
+    _, params = projected.points, projected.params
     assert params["pca_components"] == 12
     assert params["perplexity"] == pytest.approx(11 / 3)
 
 
 def test_tiny_inputs():
-    one, _ = project(np.ones((1, 8)), "tsne3d")
+    projected = project(np.ones((1, 8)), "tsne3d")
+    one, _ = projected.points, projected.params
     assert one.shape == (1, 3)
-    three, params = project(np.eye(3), "tsne3d")
+    projected = project(np.eye(3), "tsne3d")
+    three, params = projected.points, projected.params
     assert three.shape == (3, 3) and "skipped" in params
-    five, _ = project(np.random.default_rng(0).normal(size=(5, 4)), "tsne3d")
+    projected = project(np.random.default_rng(0).normal(size=(5, 4)), "tsne3d")
+    five, _ = projected.points, projected.params
     assert five.shape == (5, 3) and np.isfinite(five).all()
 
 

@@ -9,7 +9,7 @@ from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity
 from datasetequity.clustering import cluster_points
-from datasetequity.projection import DEFAULT_MAX_SAMPLES, pca, place_by_landmarks, project, tsne
+from datasetequity.projection import DEFAULT_MAX_SAMPLES, landmark_tsne, nearest_landmarks, pca, project, tsne
 from datasetequity.projection.tsne_fft import _attractive_forces, exact_repulsive_forces, fft_tsne, repulsive_forces
 
 openTSNE = pytest.importorskip("openTSNE")
@@ -87,7 +87,7 @@ def test_median_placement_keeps_a_point_in_its_majority_group():
     landmarks_space = np.array([[0.0], [0.1], [0.2], [10.0], [10.1]])
     landmark_coords = np.array([[0, 0], [0, 1], [1, 0], [50, 50], [51, 50]], dtype=np.float32)
     points = np.vstack([landmarks_space, [[4.0]]])  # 3 of its 5 neighbours are in the first group
-    coords = place_by_landmarks(points, np.arange(5), landmark_coords)
+    coords = nearest_landmarks(points, np.arange(5)).place(landmark_coords)
     np.testing.assert_array_equal(coords[:5], landmark_coords)
     assert np.all(coords[5] <= 1)  # inside the first group, not on a bridge at (25, 25)
 
@@ -144,12 +144,15 @@ def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
 
 def test_landmarks_off_and_small_data_embed_every_point(digits):
     x = digits[:80]
-    full, used = project(x, "tsne3d", tsne_max_samples=0)
+    projected = project(x, "tsne3d", tsne_max_samples=0)
+    full, used = projected.points, projected.params
     assert "tsne_landmarks" not in used
-    same, used_default = project(x, "tsne3d")  # 80 < the default threshold
+    same = project(x, "tsne3d").points  # 80 < the default threshold
     np.testing.assert_array_equal(full, same)
     with pytest.raises(ValueError, match="max_samples"):
-        tsne(x, 3, max_samples=10)
+        landmark_tsne(x, 3, 10)
+    with pytest.raises(ValueError, match="tsne_max_samples must be 0"):
+        project(x, "tsne3d", tsne_max_samples=10)
 
 
 @pytest.fixture(scope="module")
@@ -193,8 +196,10 @@ def test_tsne_dof_defaults_to_scikit_learns_and_is_passed_to_opentsne(digits):
         with pytest.raises(ValueError, match="dof"):
             resolve_dof(bad, 3, backend)
     x = digits[:500]
-    heavy, used_heavy = project(x, "tsne3d", tsne_dof=1)
-    light, used_light = project(x, "tsne3d")
+    projected = project(x, "tsne3d", tsne_dof=1)
+    heavy, used_heavy = projected.points, projected.params
+    projected = project(x, "tsne3d")
+    light, used_light = projected.points, projected.params
     assert (used_heavy["dof"], used_light["dof"]) == (1.0, 2.0)
     # The Cauchy kernel's heavier tails push groups further apart: a wider embedding.
     assert np.ptp(light, axis=0).max() < 0.8 * np.ptp(heavy, axis=0).max()

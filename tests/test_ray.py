@@ -32,10 +32,10 @@ def test_ray_engine_matches_local_and_resumes(ray_local, sample_folder, analyzed
     shutil.copytree(sample_folder, folder)
     (folder / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
     out = tmp_path / "ray"
-    result = analyze(folder, out, engine="ray", engine_options={"concurrency": 1}, batch_size=8, progress=False, shard_size=16)
+    result = analyze(folder, out, engine="ray", ray_actors=1, batch_size=8, progress=False, shard_size=16)
     assert result.embedded == 45 and [e[0] for e in result.errors] == ["broken"]
     local, remote = _store(analyzed.out), _store(out)
-    fingerprints = LikelihoodBank.load(analyzed.out).to_pandas()["fingerprint"].tolist()
+    fingerprints = [fp for fps in LikelihoodBank.load(analyzed.out).to_pandas()["fingerprint"] for fp in fps]
     np.testing.assert_allclose(remote.get(fingerprints), local.get(fingerprints), rtol=1e-5, atol=1e-6)
     assert len(remote.shards()) == 3  # 16 + 16 + 13: the same shard layout as a local run
     # A rerun embeds nothing, like the local engine; a grown folder embeds only what is new.
@@ -67,11 +67,11 @@ def test_interrupted_ray_run_keeps_its_shards_and_resumes(ray_local, sample_fold
         os.kill(os.getpid(), signal.SIGINT)  # what Ctrl-C does; the engine stops after the batch in hand
 
     threading.Thread(target=interrupt_after_first_shard, daemon=True).start()
-    first = analyze(sample_folder, out, engine="ray", engine_options={"concurrency": 1}, batch_size=4, shard_size=4, progress=False)
+    first = analyze(sample_folder, out, engine="ray", ray_actors=1, batch_size=4, shard_size=4, progress=False)
     assert first.interrupted and first.bank is None
     kept = len(_store(out))
     assert 4 <= kept < 45
-    resumed = analyze(sample_folder, out, engine="ray", engine_options={"concurrency": 1}, batch_size=4, shard_size=4, progress=False)
+    resumed = analyze(sample_folder, out, engine="ray", ray_actors=1, batch_size=4, shard_size=4, progress=False)
     assert resumed.embedded == 45 - kept and len(resumed.bank) == 45
 
 

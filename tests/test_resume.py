@@ -6,9 +6,7 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pandas as pd
-import pytest
 
 from datasetequity import LikelihoodBank, analyze
 

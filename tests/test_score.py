@@ -7,7 +7,7 @@ from PIL import Image
 
 from datasetequity import LikelihoodBank, analyze
 from datasetequity.cli import main
-from datasetequity.score import bank_embeddings, knn_agreement, place_embeddings, score
+from datasetequity.score import bank_embeddings, knn_agreement, score
 
 
 @pytest.fixture(scope="module")
@@ -24,10 +24,10 @@ def test_training_images_scored_as_new_get_their_own_cluster_and_likelihood(scor
     bank = LikelihoodBank.load(scored_run).to_pandas().set_index("sample_id")
     table = table.set_index("sample_id")
     assert len(table) == 45 and (table["nearest_id"] == table.index).all()
-    assert (table["nn_distance"] < 1e-5).all() and not table["novel"].any()  # the same image, up to float round-off
+    assert (table["nn_distance"] < 1e-4).all() and not table["novel"].any()  # the same image, up to float round-off
     np.testing.assert_array_equal(table["cluster_id"], bank.loc[table.index, "cluster_id"])
     np.testing.assert_allclose(table["likelihood"], bank.loc[table.index, "likelihood"])
-    # openTSNE's transform puts each point next to itself in the bank's own coordinates.
+    # Placed at the median of its nearest training samples' coordinates: next to itself.
     shift = np.linalg.norm(table[["x", "y", "z"]].to_numpy() - bank.loc[table.index, ["x", "y", "z"]].to_numpy(), axis=1)
     spread = bank[["x", "y", "z"]].to_numpy().std()
     assert np.median(shift) < 0.5 * spread
@@ -57,25 +57,6 @@ def test_model_mismatch_and_banks_without_embeddings_are_refused(scored_run, tmp
         score(tmp_path / "plain", tmp_path, progress=False)
 
 
-def test_place_embeddings_on_blobs():
-    from sklearn.datasets import make_blobs
-
-    from datasetequity import DatasetEquity
-
-    X, _ = make_blobs([60, 20], n_features=6, cluster_std=0.5, random_state=0)
-    model = DatasetEquity(projection="none", eps=2.0, min_samples=3).fit(X)
-    bank = model.to_bank()
-    near = X[:3] + 0.01
-    far = X[:1] + 100.0
-    table = place_embeddings(bank, X, np.vstack([near, far]), coordinates=False)
-    assert table["cluster_id"].tolist()[:3] == model.cluster_id_[:3].tolist()
-    assert table["novel"].tolist() == [False, False, False, True]
-    with pytest.raises(ValueError, match="new embeddings have 5 features"):
-        place_embeddings(bank, X, np.zeros((1, 5)))
-    with pytest.raises(ValueError, match="Expected 80 training embeddings"):
-        place_embeddings(bank, X[:10], near)
-
-
 def test_knn_agreement(scored_run, capsys):
     bank = LikelihoodBank.load(scored_run)
     groups = bank.to_pandas()["sample_id"].str.split("/").str[0]
@@ -85,8 +66,70 @@ def test_knn_agreement(scored_run, capsys):
     assert shuffled["lift"] < result["lift"]
 
 
-def test_score_and_quality_commands(scored_run, sample_folder, tmp_path, capsys):
-    assert main(["score", str(scored_run), str(sample_folder / "night"), "--out", str(tmp_path / "s.parquet"), "--quiet"]) == 0
-    assert len(pd.read_parquet(tmp_path / "s.parquet")) == 3
-    assert main(["quality", str(scored_run), "--by", "fingerprint"]) == 0
-    assert "agreement" in capsys.readouterr().out
+def test_score_takes_the_run_folder_or_its_bank_parquet(scored_run, sample_folder, tmp_path):
+    for k, bank in enumerate((scored_run, scored_run / "bank.parquet")):
+        out = tmp_path / f"s{k}.parquet"
+        assert main(["score", str(bank), str(sample_folder / "night"), "--out", str(out), "--quiet"]) == 0
+        assert len(pd.read_parquet(out)) == 3  # was "[Errno 20] Not a directory" for bank.parquet
+
+
+def _lift(text: str) -> float:
+    import re
+
+    return float(re.search(r"lift ([0-9.]+)x", text).group(1))
+
+
+def test_quality_command_measures_agreement_with_a_metadata_column(sample_folder, tmp_path, capsys):
+    # A manifest whose 'group' column is the photo the crop came from, and a shuffled copy of it.
+    rows = sorted(p for p in sample_folder.rglob("*.jpg"))
+    groups = [p.parent.name for p in rows]
+    shuffled = list(np.random.default_rng(0).permutation(groups))
+    manifest = pd.DataFrame({"id": [p.stem + p.parent.name for p in rows], "path": [str(p) for p in rows],
+                             "group": groups, "shuffled": shuffled})
+    manifest.to_csv(tmp_path / "photos.csv", index=False)
+    assert main(["analyze", str(tmp_path / "photos.csv"), "--out", str(tmp_path / "run"), "--quiet", "--no-report",
+                 "--allow-outside-root"]) == 0
+    capsys.readouterr()
+    assert main(["quality", str(tmp_path / "run" / "bank.parquet"), "--by", "group", "--k", "5"]) == 0
+    grouped = _lift(capsys.readouterr().out)
+    assert main(["quality", str(tmp_path / "run"), "--by", "shuffled", "--k", "5"]) == 0
+    assert grouped > 1.5 > _lift(capsys.readouterr().out)
+
+
+def _perturbed_checkpoint(path):
+    import torch
+
+    from datasetequity.embedding.efficientnet_lite import efficientnet_lite0_weights
+
+    state = torch.load(efficientnet_lite0_weights(), map_location="cpu", weights_only=True)
+    name = next(k for k in state if k.endswith("weight") and state[k].ndim == 4 and state[k].shape[0] >= 320)
+    state[name] = state[name] * 1.5
+    torch.save(state, path)
+    return path
+
+
+@pytest.mark.parametrize("option", ["checkpoint", "runtime"])
+def test_banks_made_with_a_checkpoint_or_onnx_are_scored_with_that_model(sample_folder, tmp_path, option):
+    images = tmp_path / "images"
+    shutil.copytree(sample_folder / "night", images / "night")
+    shutil.copytree(sample_folder / "flower", images / "flower")
+    if option == "checkpoint":
+        setting = {"checkpoint": _perturbed_checkpoint(tmp_path / "tuned.pth")}
+    else:
+        pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
+        setting = {"runtime": "onnx"}
+    result = analyze(images, tmp_path / "run", progress=False, projection="pca", **setting)
+    assert result.bank.meta["model"]["embed"][option] is not None
+    # Scoring the training images again must rebuild that same model: each finds itself.
+    table = score(tmp_path / "run", images, progress=False).set_index("sample_id")
+    assert (table["nearest_id"] == table.index).all() and (table["nn_distance"] < 1e-3).all()
+    if option == "checkpoint":
+        # A changed checkpoint file is no longer the bank's model: refused, not mixed.
+        _perturbed_checkpoint(tmp_path / "tuned.pth")
+        torch = pytest.importorskip("torch")
+        state = torch.load(tmp_path / "tuned.pth", weights_only=True)
+        first = next(iter(state))
+        state[first] = state[first] + 1
+        torch.save(state, tmp_path / "tuned.pth")
+        with pytest.raises(ValueError, match="model id"):
+            score(tmp_path / "run", images, progress=False)

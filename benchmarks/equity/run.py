@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _common import RESULTS, machine, markdown_table, write_results  # noqa: E402
+from _common import RESULTS, machine, markdown_table  # noqa: E402
 
 from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
 from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402

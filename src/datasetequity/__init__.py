@@ -9,6 +9,7 @@ W(p, eta, gamma) = (eta + (1 - p)^gamma) / (eta + 1).
 __version__ = "0.1.0"
 
 from .bank import LikelihoodBank
+from .config import EmbedConfig
 from .clustering import auto_eps, cluster_points
 from .likelihood import NOISE_POLICIES, cluster_likelihood
 from .pipeline import AnalysisResult, DatasetEquity, analyze, embed_source, fit_bank
@@ -19,6 +20,7 @@ __all__ = [
     "NOISE_POLICIES",
     "AnalysisResult",
     "DatasetEquity",
+    "EmbedConfig",
     "LikelihoodBank",
     "__version__",
     "analyze",

@@ -7,21 +7,27 @@ produced it, package versions, counts, creation time). In code it is a
 
 from __future__ import annotations
 
+import copy
 import json
+from collections.abc import MutableMapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from ._io import atomic_path, write_json_atomic
+from ._io import atomic_path, file_blake2b, write_json_atomic
 from ._validation import check_probability_array
 from .weights import generalized_focal_weight
 
-__all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "LikelihoodBank"]
+__all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "BankMeta", "LikelihoodBank", "resolve_bank_folder"]
 
-BANK_FORMAT_VERSION = 1
+# 2: fingerprints as a list column, Waymo rows as row_group/row columns, the files' digests in
+# bank.json, fitted.npz beside the bank.
+BANK_FORMAT_VERSION = 2
 BANK_FILE = "bank.parquet"
 META_FILE = "bank.json"
+FITTED_FILE = "fitted.npz"
 BANK_COLUMNS = (
     "sample_id",
     "path",
@@ -35,8 +41,113 @@ BANK_COLUMNS = (
     "z",
 )
 # Columns every bank row has (BANK_COLUMNS) plus those analyze adds; anything else is metadata.
-CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint"}
+CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint", "row_group", "row"}
 _MISSING = object()
+
+
+@dataclass
+class BankMeta(MutableMapping):
+    """What ``bank.json`` holds, as typed fields; also a mapping (``meta["parameters"]``,
+    ``meta.get("model", {})``) over the fields that are set plus ``extra``.
+
+    Attributes
+    ----------
+    parameters : dict
+        Every fit parameter used (projection, clustering, chosen eps, noise policy, seed).
+    counts : dict
+        samples, clusters, noise (and noise_fraction).
+    model : dict
+        The embedding model: id, config, and what rebuilds it (``embed``).
+    source : dict
+        Where the samples came from.
+    versions, created, skipped_inputs, warnings
+        Provenance.
+    files : dict
+        BLAKE2b of ``bank.parquet`` and ``fitted.npz``, checked on reading.
+    format_version : int
+    extra : dict
+        Anything else a writer recorded (``embeddings`` of a ``cluster`` run, ...).
+    """
+
+    parameters: dict = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+    model: dict | None = None
+    source: dict | None = None
+    versions: dict | None = None
+    created: str | None = None
+    skipped_inputs: int | None = None
+    warnings: list | None = None
+    files: dict | None = None
+    format_version: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, data) -> "BankMeta":
+        if isinstance(data, BankMeta):
+            return BankMeta(**{f.name: copy.deepcopy(getattr(data, f.name)) for f in fields(BankMeta)})
+        meta = cls()
+        for key, value in dict(data or {}).items():
+            meta[key] = value
+        return meta
+
+    def to_dict(self) -> dict:
+        return {key: self[key] for key in self}
+
+    def _names(self):
+        return [f.name for f in fields(self) if f.name != "extra"]
+
+    def __getitem__(self, key):
+        if key in self._names():
+            value = getattr(self, key)
+            if value is None:
+                raise KeyError(key)
+            return value
+        return self.extra[key]
+
+    def __setitem__(self, key, value):
+        if key in self._names():
+            setattr(self, key, value)
+        else:
+            self.extra[key] = value
+
+    def __delitem__(self, key):
+        if key in self._names():
+            if getattr(self, key) is None:
+                raise KeyError(key)
+            setattr(self, key, {} if key in ("parameters", "counts") else None)
+        else:
+            del self.extra[key]
+
+    def __iter__(self):
+        for name in self._names():
+            if getattr(self, name) is not None:
+                yield name
+        yield from self.extra
+
+    def __len__(self):
+        return sum(1 for _ in self)
+
+
+def file_digest(path) -> str:
+    """BLAKE2b-128 of a file's bytes, as hex (what ``bank.json`` records of the files beside it)."""
+    return file_blake2b(path)
+
+
+def resolve_bank_folder(path) -> Path:
+    """The folder of a bank given as the folder itself, its ``bank.parquet`` or its
+    ``bank.json``: every command that takes a BANK reads it the same way."""
+    path = Path(path)
+    if path.is_dir():
+        folder = path
+    elif path.name in (BANK_FILE, META_FILE) or (path.suffix in (".parquet", ".json") and path.parent.joinpath(BANK_FILE).is_file()):
+        folder = path.parent
+    elif not path.exists():
+        raise FileNotFoundError(f"no likelihood bank at {path}: expected a run folder or its {BANK_FILE}")
+    else:
+        raise ValueError(f"{path} is not a likelihood bank: expected a run folder or its {BANK_FILE}")
+    if not (folder / BANK_FILE).is_file():
+        raise FileNotFoundError(f"no likelihood bank at {path}: expected {folder / BANK_FILE}")
+    return folder
 
 
 class LikelihoodBank:
@@ -75,10 +186,58 @@ class LikelihoodBank:
         self._table["path"] = pd.Series(
             [None if pd.isna(p) else str(p) for p in self._table["path"]], dtype=object
         )
-        self.meta = dict(meta or {})
+        self.meta = BankMeta.from_dict(meta)
         self._index: dict[str, int] | None = None
 
     # -- construction -----------------------------------------------------------------
+    @classmethod
+    def from_columns(
+        cls,
+        sample_ids,
+        *,
+        cluster_id,
+        cluster_size,
+        largest_cluster_size,
+        likelihood,
+        probability,
+        is_noise,
+        coordinates=None,
+        paths=None,
+        metadata: pd.DataFrame | None = None,
+        meta: dict | None = None,
+    ) -> "LikelihoodBank":
+        """The one place a bank's table is built: every constructor ends here.
+
+        ``cluster_size``/``largest_cluster_size`` may be None (a bank of given likelihoods);
+        ``coordinates`` has 1-3 columns (missing axes are NaN); ``metadata`` columns are
+        added unless they would replace a core column.
+        """
+        from ._validation import check_sample_ids
+
+        likelihood = np.asarray(likelihood, dtype=np.float64)
+        n = likelihood.shape[0]
+        ids = check_sample_ids(sample_ids, n)
+        table = pd.DataFrame({"sample_id": pd.Series(ids, dtype=object)})
+        table["path"] = pd.Series(list(paths) if paths is not None else [None] * n, dtype="object")
+        table["cluster_id"] = np.asarray(cluster_id, dtype=np.int64) if cluster_id is not None else np.full(n, -1, np.int64)
+        if cluster_size is None:
+            table["cluster_size"] = pd.array([pd.NA] * n, dtype="Int64")
+            table["largest_cluster_size"] = pd.array([pd.NA] * n, dtype="Int64")
+        else:
+            table["cluster_size"] = np.asarray(cluster_size, dtype=np.int64)
+            table["largest_cluster_size"] = np.broadcast_to(np.asarray(largest_cluster_size, dtype=np.int64), (n,)).copy()
+        table["likelihood"] = likelihood
+        table["probability"] = np.asarray(probability, dtype=np.float64) if probability is not None else np.nan
+        coords = None if coordinates is None else np.asarray(coordinates, dtype=np.float64)
+        for axis, name in enumerate("xyz"):
+            table[name] = coords[:, axis] if coords is not None and coords.ndim == 2 and coords.shape[1] > axis else np.nan
+        table["is_noise"] = np.asarray(is_noise, dtype=bool) if is_noise is not None else np.zeros(n, dtype=bool)
+        if metadata is not None:
+            for column in metadata.columns:
+                if column not in table.columns:
+                    table[column] = metadata[column].to_numpy()
+        return cls(table, meta)
+
     @classmethod
     def from_arrays(
         cls,
@@ -93,88 +252,90 @@ class LikelihoodBank:
         meta: dict | None = None,
     ) -> "LikelihoodBank":
         """Build a bank from cluster labels (likelihood by eq. 3) or from given likelihoods."""
-        from ._validation import check_sample_ids
         from .likelihood import cluster_likelihood
 
         if (labels is None) == (likelihood is None):
             raise ValueError("pass exactly one of labels= or likelihood=")
-        n = len(labels) if labels is not None else len(likelihood)
-        ids = check_sample_ids(sample_ids, n)
-        table = pd.DataFrame({"sample_id": ids})
-        table["path"] = pd.Series(list(paths) if paths is not None else [None] * n, dtype="object")
+        common = {"coordinates": coordinates, "paths": paths, "metadata": metadata, "meta": meta}
         if labels is not None:
             result = cluster_likelihood(np.asarray(labels), noise_policy, coordinates)
-            table["cluster_id"] = result.cluster_id
-            table["cluster_size"] = result.cluster_size
-            table["largest_cluster_size"] = result.largest_cluster_size
-            table["likelihood"] = result.likelihood
-            table["probability"] = result.probability
-            is_noise = result.is_noise
-        else:
-            likelihood = np.asarray(likelihood, dtype=np.float64)
-            check_probability_array(likelihood, "likelihood", ids)
-            table["cluster_id"] = -1
-            table["cluster_size"] = pd.array([pd.NA] * n, dtype="Int64")
-            table["largest_cluster_size"] = pd.array([pd.NA] * n, dtype="Int64")
-            table["likelihood"] = likelihood
-            table["probability"] = np.nan
-            is_noise = np.zeros(n, dtype=bool)
-        coords = np.full((n, 3), np.nan) if coordinates is None else np.asarray(coordinates, dtype=np.float64)
-        for axis, name in enumerate("xyz"):
-            table[name] = coords[:, axis] if coords.ndim == 2 and coords.shape[1] > axis else np.nan
-        table["is_noise"] = is_noise
-        if metadata is not None:
-            for column in metadata.columns:
-                if column not in table.columns:
-                    table[column] = metadata[column].to_numpy()
-        return cls(table, meta)
+            return cls.from_columns(
+                sample_ids, cluster_id=result.cluster_id, cluster_size=result.cluster_size,
+                largest_cluster_size=result.largest_cluster_size, likelihood=result.likelihood,
+                probability=result.probability, is_noise=result.is_noise, **common)
+        likelihood = np.asarray(likelihood, dtype=np.float64)
+        check_probability_array(likelihood, "likelihood", [str(s) for s in sample_ids])
+        return cls.from_columns(sample_ids, cluster_id=None, cluster_size=None, largest_cluster_size=None,
+                                likelihood=likelihood, probability=None, is_noise=None, **common)
 
     @classmethod
     def load(cls, path) -> "LikelihoodBank":
-        """Load a bank from its folder, its ``bank.parquet`` or its ``bank.json``."""
-        path = Path(path)
-        if path.is_dir():
-            folder = path
-        elif path.name in (BANK_FILE, META_FILE) or path.suffix in (".parquet", ".json"):
-            folder = path.parent
-        else:
-            folder = path
+        """Load a bank from its folder, its ``bank.parquet`` or its ``bank.json``.
+
+        The table must be the one ``bank.json`` was written with: a pair left mismatched
+        (a run stopped between writing them) is refused, not read with the wrong parameters.
+        """
+        folder = resolve_bank_folder(path)
         table_path, meta_path = folder / BANK_FILE, folder / META_FILE
-        if not table_path.is_file():
-            raise FileNotFoundError(f"no likelihood bank at {path}: expected {table_path}")
         meta: dict = {}
         if meta_path.is_file():
             try:
                 meta = json.loads(meta_path.read_text(encoding="utf-8"))
-            except json.JSONDecodeError as error:
+            except (json.JSONDecodeError, UnicodeDecodeError) as error:
                 raise ValueError(f"{meta_path} is not valid JSON: {error}") from None
+            if not isinstance(meta, dict):
+                raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
             version = meta.get("format_version")
+            if version is not None and (isinstance(version, bool) or not isinstance(version, int)):
+                raise ValueError(f"{meta_path}: format_version must be an integer, got {version!r}")
             if version is not None and version > BANK_FORMAT_VERSION:
                 raise ValueError(
                     f"{meta_path} has bank format version {version}; this datasetequity reads up to "
                     f"{BANK_FORMAT_VERSION}. Upgrade datasetequity."
                 )
+            expected = (meta.get("files") or {}).get(BANK_FILE)
+            if expected is not None and file_digest(table_path) != expected:
+                raise ValueError(
+                    f"{table_path} is not the table {meta_path} describes (a run was stopped between writing them?); "
+                    "run the command that made the bank again")
         import pyarrow.parquet as pq
 
         try:
             table = pq.read_table(table_path).to_pandas()
         except Exception as error:  # pyarrow raises several types for a damaged file
             raise ValueError(f"{table_path} is not a readable Parquet bank: {error}") from None
+        if "fingerprint" in table:
+            # Format 1 joined a sample's fingerprints with spaces; 2 keeps a list.
+            table["fingerprint"] = [value.split() if isinstance(value, str) else list(value) if value is not None else []
+                                    for value in table["fingerprint"]]
         return cls(table, meta)
 
-    def save(self, folder) -> Path:
-        """Write ``bank.parquet`` and ``bank.json`` into ``folder`` atomically; return the folder."""
+    def save(self, folder, *, fitted: dict | None = None) -> Path:
+        """Write ``bank.parquet`` and ``bank.json`` (and ``fitted.npz``, the arrays
+        :meth:`DatasetEquity.load` needs, when given) into ``folder``; return the folder.
+
+        Each file is written atomically, and ``bank.json`` last, holding the digests of the
+        others: a reader detects a table or fitted model that does not go with it.
+        """
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        meta = dict(self.meta)
+        meta = BankMeta.from_dict(self.meta)
         meta["format_version"] = BANK_FORMAT_VERSION
         meta.setdefault("counts", {}).update(self.counts())
+        files = {}
+        if fitted is not None:
+            with atomic_path(folder / FITTED_FILE) as tmp:
+                with open(tmp, "wb") as handle:
+                    np.savez(handle, **fitted)
+            files[FITTED_FILE] = file_digest(folder / FITTED_FILE)
         with atomic_path(folder / BANK_FILE) as tmp:
             pq.write_table(pa.Table.from_pandas(self._table, preserve_index=False), tmp)
-        write_json_atomic(folder / META_FILE, meta)
+            files[BANK_FILE] = file_digest(tmp)
+        meta["files"] = files
+        write_json_atomic(folder / META_FILE, meta.to_dict())
         self.meta = meta
         return folder
 

@@ -13,14 +13,9 @@ from . import __version__
 
 __all__ = ["main"]
 
-_FIT_KEYS = (
-    "projection", "pca_components", "perplexity", "tsne_backend", "tsne_max_samples", "tsne_dof", "cluster", "eps", "eps_method",
-    "eps_quantile", "min_samples", "min_cluster_size", "hdbscan_backend", "noise_policy", "seed", "n_jobs", "max_dbscan_bytes",
-)
-_EMBED_KEYS = (
-    "model", "device", "batch_size", "workers", "resize", "image_size", "draft", "weights",
-    "store_dtype", "shard_size", "max_pixels", "view_combine",
-)
+# Dataset flags -> the source option each sets (``--version`` is the nuScenes table version).
+_SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras"),
+                 ("allow_outside_root", "allow_outside_root"))
 
 
 def _dof(text: str):
@@ -31,8 +26,8 @@ def _dof(text: str):
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected 'auto' or a number > 0, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a number > 0, got {text!r}")
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number > 0, got {text!r}")
     return value
 
 
@@ -76,15 +71,14 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
-    from .embedding import RESIZE_MODES, available_embeddings
+    from .config import EmbedConfig
     from .sources import available_sources
-    from .store import _DTYPES
 
-    g = parser.add_argument_group("input and embedding")
+    g = parser.add_argument_group("input")
     g.add_argument("--dataset", choices=available_sources(), default=None,
                    help="how to read SOURCE (default: folder for a directory, manifest for a .csv/.jsonl file)")
-    g.add_argument("--allow-outside-root", action="store_true", default=False,
-                   help="let manifest paths point outside the manifest's folder")
+    g.add_argument("--allow-outside-root", action="store_true", default=None,
+                   help="manifest: let paths point outside the manifest's folder")
     g.add_argument("--split", default=None,
                    help="dataset split: kitti train|val|trainval|test; nuscenes train|val|test|mini_train|mini_val|all; "
                         "waymo training|validation|testing; bdd100k train|val|test (default: the training split)")
@@ -92,30 +86,9 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--version", dest="dataset_version", default=None, help="nuscenes table version, e.g. v1.0-trainval, v1.0-mini (default: v1.0-trainval)")
     g.add_argument("--cameras", default=None,
                    help="comma-separated cameras: nuscenes CAM_FRONT,CAM_BACK,... (default CAM_FRONT); waymo FRONT,SIDE_LEFT,... (default FRONT)")
-    g.add_argument("--view-combine", choices=("mean", "concat"), default="mean",
-                   help="how a sample's several camera embeddings become one: their mean, or concatenation (default: %(default)s)")
-    g.add_argument("--model", default="efficientnet-lite0",
-                   help=f"embedding backend, one of {', '.join(available_embeddings())} (default: %(default)s); "
-                        "all but efficientnet-lite0 need an extra, see docs/backends.md")
-    g.add_argument("--preset", default=None, help="resnet101 preprocessing preset: imagenet (default) or authors (384x384, Normalize(0.5, 0.5))")
-    g.add_argument("--runtime", choices=("torch", "onnx"), default=None,
-                   help="efficientnet-lite0 on ONNX Runtime: about 1.7x eager PyTorch on CPU (extra 'onnx'); default torch")
-    g.add_argument("--weights", default=None, help="checkpoint to load instead of the backend's bundled weights")
-    g.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ... (default: %(default)s)")
-    g.add_argument("--engine", choices=("local", "ray"), default="local",
-                   help="local: DataLoader workers and this process; ray: Ray Data tasks and model actors (extra 'ray') (default: %(default)s)")
-    g.add_argument("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray instance)")
-    g.add_argument("--ray-actors", type=int, default=None, help="model actors (default: one per GPU, else half the CPUs)")
-    g.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, where larger batches run slower, 64 on CUDA)")
-    g.add_argument("--workers", type=int, default=None, help="DataLoader decode workers (default: 0 for small inputs, else up to 4)")
-    g.add_argument("--resize", choices=RESIZE_MODES, default="squash",
-                   help="efficientnet-lite0 input: squash the whole frame to a square, or center-crop as ImageNet (default: %(default)s)")
-    g.add_argument("--image-size", type=int, default=224, help="efficientnet-lite0 input side in pixels (default: %(default)s)")
-    g.add_argument("--no-draft", dest="draft", action="store_false", default=True,
-                   help="decode JPEGs at full size instead of letting the decoder downscale in the DCT domain")
-    g.add_argument("--store-dtype", choices=_DTYPES, default="float32", help="embedding storage type (default: %(default)s)")
-    g.add_argument("--shard-size", type=int, default=1024, help="embeddings per store shard, the most a kill can lose (default: %(default)s)")
-    g.add_argument("--max-pixels", type=int, default=None, help="refuse images with more pixels (default: 178,956,970, as Pillow)")
+    # One flag per EmbedConfig field, with the field's own help text.
+    EmbedConfig.add_arguments(parser.add_argument_group("embedding"))
+    parser.add_argument("--weights", dest="weights", default=None, help=argparse.SUPPRESS)  # deprecated: --checkpoint
 
 
 def _add_report_flags(parser: argparse.ArgumentParser) -> None:
@@ -191,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="file to write")
     p.add_argument("--infos", type=Path, default=None, help="bevformer: the info pkl to annotate (a pickle: needs --trust-pickle)")
     p.add_argument("--trust-pickle", action="store_true", help="allow reading a pickle (pickles can run code when loaded)")
+    p.add_argument("--split-file", type=Path, default=None,
+                   help="dd3d: the training split's ids (e.g. mv3d_kitti_splits/train.txt), every one of which must be "
+                        "in the export (default: the bank's ids and the ids it skipped, from errors.csv beside it)")
+    p.add_argument("--fill-missing", choices=("refuse", "common"), default="refuse",
+                   help="dd3d: ids of the split that are not in the bank (skipped images): refuse and name them, or give "
+                        "them likelihood 1, the lowest weight, as the authors' code does for unknown samples (default: %(default)s)")
 
     p = sub.add_parser("import-pkl", help="turn the authors' cluster-info pickle into a bank, for comparison",
                        description="Read {id: {cluster_id, cluster_size, largest_cluster_size}} (the DatasetEquity authors' format) "
@@ -211,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Embed SOURCE with the bank's own model and preprocessing, place each image by its nearest "
                                    "training embeddings (cluster, likelihood, weight; openTSNE transform for the coordinates), and "
                                    "flag images farther from the training data than the training samples' own nearest neighbours.")
-    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder written by analyze (it holds the embedding store)")
+    p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze (it holds the embedding store), or its bank.parquet")
     p.add_argument("source", metavar="SOURCE", help="folder of images, a manifest, or a dataset root with --dataset")
     p.add_argument("--out", type=Path, required=True, help="Parquet file for the scores")
     p.add_argument("--k", type=int, default=5, help="training neighbours that vote on the cluster (default: %(default)s)")
@@ -230,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("quality", help="how well embedding neighbourhoods agree with a metadata column",
                        description="kNN agreement: the mean share of each sample's k nearest neighbours (in embedding space) that "
                                    "share its value of --by, against the share expected by chance. Compare backends with it.")
-    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder written by analyze")
+    p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze, or its bank.parquet")
     p.add_argument("--by", required=True, help="metadata column (timeofday, weather, location, ...)")
     p.add_argument("--k", type=int, default=10, help="neighbours per sample (default: %(default)s)")
 
@@ -285,11 +264,18 @@ def _subparser(parser, name):
     raise KeyError(name)
 
 
-def _save_config(out: Path, args: argparse.Namespace) -> None:
+def _save_config(out: Path, args: argparse.Namespace, config=None) -> None:
+    """config.toml: every flag of the run as resolved, the embedding options from ``config``."""
+    from dataclasses import asdict
+
     from ._io import write_text_atomic
 
+    values = dict(vars(args))
+    values.pop("weights", None)
+    if config is not None:
+        values.update(asdict(config))
     lines = [f"# resolved configuration of this run (datasetequity {__version__})"]
-    for key, value in sorted(vars(args).items()):
+    for key, value in sorted(values.items()):
         if key in ("command", "config", "out", "quiet", "export", "report", "eta", "gamma", "max_points", "thumbnails") or value is None:
             continue
         if isinstance(value, bool):
@@ -303,25 +289,37 @@ def _save_config(out: Path, args: argparse.Namespace) -> None:
 
 
 def _fit_options(args) -> dict:
-    return {k: getattr(args, k) for k in _FIT_KEYS}
+    from .pipeline import DatasetEquity
+
+    return {k: getattr(args, k) for k in DatasetEquity().get_params()}
 
 
-def _embed_options(args) -> dict:
-    options = {k: getattr(args, k) for k in _EMBED_KEYS}
-    options["model_options"] = {k: v for k, v in (("preset", args.preset), ("runtime", args.runtime)) if v}
-    options["engine"] = args.engine
-    options["engine_options"] = {"address": args.ray_address, "concurrency": args.ray_actors} if args.engine == "ray" else None
-    dataset_options = {}
+def _embed_config(args):
+    """The run's EmbedConfig from the flags (and --config); checked here, before any work."""
+    from .config import EmbedConfig
+
+    if getattr(args, "weights", None) is not None:
+        print("datasetequity: warning: --weights is now --checkpoint (the loss weights keep the word); "
+              "--weights will be removed in the next release", file=sys.stderr)
+        if args.checkpoint is None:
+            args.checkpoint = args.weights
+    return EmbedConfig.from_namespace(args)
+
+
+def _dataset_options(args) -> dict:
+    from .sources import resolve_source  # noqa: F401 - registers the sources
+
+    options = {}
     if args.dataset:
-        dataset_options["dataset"] = args.dataset
-    if args.allow_outside_root:
-        dataset_options["allow_outside_root"] = True
-    for flag, key in (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras")):
-        if getattr(args, flag) is not None:
-            if not args.dataset:
-                raise ValueError(f"--{flag.replace('_', '-').replace('dataset-', '')} needs --dataset")
-            dataset_options[key] = getattr(args, flag)
-    options["dataset_options"] = dataset_options
+        options["dataset"] = args.dataset
+    for flag, key in _SOURCE_FLAGS:
+        value = getattr(args, flag, None)
+        if value is not None:
+            options[key] = value
+    given = [f"--{flag.replace('_', '-').replace('dataset-', '')}" for flag, key in _SOURCE_FLAGS
+             if getattr(args, flag, None) is not None and key != "allow_outside_root"]
+    if given and not args.dataset:
+        raise ValueError(f"{', '.join(given)} needs --dataset")
     return options
 
 
@@ -357,8 +355,10 @@ def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused
 def _run_analyze(args) -> int:
     from .pipeline import analyze
 
-    result = analyze(args.source, args.out, progress=not args.quiet, **_embed_options(args), **_fit_options(args))
-    _save_config(args.out, args)
+    config = _embed_config(args)
+    result = analyze(args.source, args.out, embed=config, dataset_options=_dataset_options(args), progress=not args.quiet,
+                     **_fit_options(args))
+    _save_config(args.out, args, config)
     if result.interrupted:
         print(f"interrupted: {result.embedded} images embedded and kept under {args.out}; run the same command to resume", file=sys.stderr)
         return 130
@@ -376,9 +376,11 @@ def _run_analyze(args) -> int:
 def _run_embed(args) -> int:
     from .pipeline import embed_source
 
-    samples, embeddings, result = embed_source(args.source, args.out, progress=not args.quiet, **_embed_options(args))
+    config = _embed_config(args)
+    samples, embeddings, result = embed_source(args.source, args.out, embed=config, dataset_options=_dataset_options(args),
+                                               progress=not args.quiet)
     _write_sample_list(args.out, samples, result)
-    _save_config(args.out, args)
+    _save_config(args.out, args, config)
     if args.export:
         _export_embeddings(args.export, samples, embeddings)
     if not args.quiet:
@@ -396,11 +398,11 @@ def _write_sample_list(out: Path, samples, result) -> None:
     table = pa.table({
         "sample_id": [s.sample_id for s in samples],
         "path": [s.relpath for s in samples],
-        "fingerprint": [" ".join(result.image_fingerprints[s.sample_id]) for s in samples],
+        "fingerprint": pa.array([list(result.image_fingerprints[s.sample_id]) for s in samples], pa.list_(pa.string())),
     })
     with atomic_path(out / "samples.parquet") as tmp:
         pq.write_table(table, tmp)
-    write_json_atomic(out / "embedding.json", {"model_id": result.model_id, "model": result.model_config, "source": result.source})
+    write_json_atomic(out / "embedding.json", {"model_id": result.model_id, "model": result.model, "source": result.source})
 
 
 def _export_embeddings(path: Path, samples, embeddings) -> None:
@@ -424,7 +426,6 @@ def _embeddings_from_run(folder: Path):
 
     import pyarrow.parquet as pq
 
-    from .pipeline import _combine_views
     from .store import EmbeddingStore
 
     info_path, list_path = folder / "embedding.json", folder / "samples.parquet"
@@ -432,19 +433,22 @@ def _embeddings_from_run(folder: Path):
         raise SystemExit(f"datasetequity: error: {folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
     info = json.loads(info_path.read_text(encoding="utf-8"))
     table = pq.read_table(list_path).to_pydict()
-    dim = info["model"]["dim"]
-    store = EmbeddingStore(folder / "store", info["model_id"], dim)
-    # The fingerprints of each sample's images, as embed stored them (several for multi-camera samples).
-    fingerprints = [f.split() for f in table["fingerprint"]]
-    embeddings = _combine_views(fingerprints, store, dim, info["model"].get("view_combine", "mean"))
-    meta = {"model": {"id": info["model_id"], **info["model"]}, "source": info["source"]}
-    return table["sample_id"], embeddings, table["path"], meta, table["fingerprint"]
+    model = {"id": info["model_id"], **info["model"]}
+    store = EmbeddingStore(folder / "store", model["id"], model["dim"])
+    # The fingerprints of each sample's images, as embed stored them (several for multi-camera samples;
+    # folders written before the list column joined them with spaces).
+    fingerprints = [f.split() if isinstance(f, str) else list(f) for f in table["fingerprint"]]
+    embeddings = store.combined(fingerprints, model.get("view_combine", "mean"))
+    return table["sample_id"], embeddings, table["path"], {"model": model, "source": info["source"]}, fingerprints
 
 
 def _run_cluster(args) -> int:
     from .embedding.precomputed import load_precomputed
     from .pipeline import fit_bank
 
+    from .pipeline import DatasetEquity
+
+    estimator = DatasetEquity(**_fit_options(args)).validate()  # checked before any embedding is read
     start = time.perf_counter()
     metadata = None
     if args.embeddings.is_dir():
@@ -454,12 +458,14 @@ def _run_cluster(args) -> int:
         metadata = pd.DataFrame({"fingerprint": fingerprints})
     else:
         ids, embeddings = load_precomputed(args.embeddings, args.ids)
+        if ids is None:
+            ids = [str(i) for i in range(len(embeddings))]  # the documented default: row numbers
         paths, meta = None, {"embeddings": {"file": str(args.embeddings)}}
     timings = {"load": time.perf_counter() - start}
     from ._lock import RunLock
 
     with RunLock(args.out):
-        bank = fit_bank(ids, embeddings, args.out, paths=paths, metadata=metadata, meta=meta, timings=timings, **_fit_options(args))
+        bank = fit_bank(ids, embeddings, args.out, paths=paths, metadata=metadata, meta=meta, timings=timings, estimator=estimator)
     _save_config(args.out, args)
     if not args.quiet:
         print_summary(bank, timings, out=args.out)
@@ -467,7 +473,6 @@ def _run_cluster(args) -> int:
 
 
 def _run_weights(args) -> int:
-    import pandas as pd
 
     from .bank import LikelihoodBank
 
@@ -487,13 +492,36 @@ def _run_weights(args) -> int:
 
 
 def _run_export(args) -> int:
-    from .bank import LikelihoodBank
+    from .bank import LikelihoodBank, resolve_bank_folder
     from .export import export_bank
 
-    summary = export_bank(LikelihoodBank.load(args.bank), args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle)
+    bank = LikelihoodBank.load(args.bank)
+    split_ids = None
+    if args.fmt == "dd3d":
+        split_ids = _split_ids(args.split_file, resolve_bank_folder(args.bank), bank)
+    elif args.split_file is not None or args.fill_missing != "refuse":
+        raise ValueError("--split-file and --fill-missing apply to --format dd3d only")
+    summary = export_bank(bank, args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle, split_ids=split_ids,
+                          fill_missing=args.fill_missing)
     details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))
     print(f"wrote {args.fmt} export to {args.out} ({details})")
     return 0
+
+
+def _split_ids(split_file, folder: Path, bank) -> list[str]:
+    """The ids a dd3d export must cover: the split file's, else the bank's and those it skipped."""
+    import csv
+
+    from .sources.base import read_split_file
+
+    if split_file is not None:
+        return read_split_file(split_file)
+    ids = list(bank.sample_ids)
+    errors = folder / "errors.csv"
+    if errors.is_file():
+        with open(errors, newline="", encoding="utf-8") as handle:
+            ids += [row["sample_id"] for row in csv.DictReader(handle)]
+    return ids
 
 
 def _run_import(args) -> int:
@@ -551,6 +579,8 @@ def _run_quality(args) -> int:
     table = bank.to_pandas()
     if args.by not in table:
         raise KeyError(f"the bank has no column {args.by!r}")
+    if table[args.by].map(lambda v: isinstance(v, (list, np.ndarray))).any():
+        raise ValueError(f"column {args.by!r} holds lists, not one value per sample")
     result = knn_agreement(bank_embeddings(bank, args.bank), table[args.by], k=args.k)
     print(f"{bank.meta.get('model', {}).get('id')}: {args.by} agreement of {result['k']} nearest neighbours "
           f"{result['agreement']:.3f} vs chance {result['chance']:.3f} (lift {result['lift']:.2f}x)")
@@ -561,8 +591,10 @@ def _run_report(args) -> int:
     from .bank import LikelihoodBank
     from .report import write_report
 
+    from .bank import resolve_bank_folder
+
     bank = LikelihoodBank.load(args.bank)
-    folder = args.bank if args.bank.is_dir() else args.bank.parent
+    folder = resolve_bank_folder(args.bank)
     out = write_report(bank, args.out or folder / "report.html", folder=folder, **_report_options(args))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0
@@ -572,7 +604,9 @@ def _run_figures(args) -> int:
     from .bank import LikelihoodBank
     from .report import write_figures
 
-    folder = args.bank if args.bank.is_dir() else args.bank.parent
+    from .bank import resolve_bank_folder
+
+    folder = resolve_bank_folder(args.bank)
     files = write_figures(LikelihoodBank.load(args.bank), args.out, folder=folder, eta=args.eta, gamma=args.gamma)
     print(f"wrote {len(files)} figures to {args.out}")
     return 0
@@ -604,7 +638,7 @@ def main(argv=None) -> int:
     }[args.command]
     try:
         return runner(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError, MemoryError) as error:
+    except (ValueError, TypeError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError, MemoryError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"datasetequity: error: {message}", file=sys.stderr)
         return 2

@@ -38,14 +38,11 @@ class ClusteringResult:
     ----------
     labels : ndarray of int, shape (n_samples,)
         Cluster index per sample, -1 for noise.
-    method : str
-        ``"dbscan"`` or ``"hdbscan"``.
     params : dict
         The parameters actually used, including a chosen ``eps`` and how it was chosen.
     """
 
     labels: np.ndarray
-    method: str
     params: dict = field(default_factory=dict)
 
     @property
@@ -196,7 +193,7 @@ def cluster_points(
         params["min_samples"] = n
     if n == 1:
         # No neighbourhood to speak of: one sample is its own cluster.
-        return ClusteringResult(np.zeros(1, dtype=np.int64), method, params)
+        return ClusteringResult(np.zeros(1, dtype=np.int64), params)
 
     if method == "dbscan":
         from sklearn.cluster import DBSCAN
@@ -235,7 +232,7 @@ def cluster_points(
             from sklearn.cluster import HDBSCAN
 
             labels = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
-    return ClusteringResult(np.asarray(labels, dtype=np.int64), method, params)
+    return ClusteringResult(np.asarray(labels, dtype=np.int64), params)
 
 
 def _hdbscan_implementation(backend: str, n_dims: int) -> str:

@@ -6,7 +6,6 @@ pickle) needs ``trust_pickle=True``; writing one (``dd3d``) is harmless.
 
 from __future__ import annotations
 
-import json
 import pickle
 from pathlib import Path
 
@@ -16,9 +15,13 @@ import pandas as pd
 from ._io import atomic_path, write_json_atomic
 from .bank import LikelihoodBank
 
-__all__ = ["EXPORT_FORMATS", "cluster_info", "export_bank", "import_authors_pickle"]
+__all__ = ["EXPORT_FORMATS", "FILL_MISSING", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals"]
 
 EXPORT_FORMATS = ("dd3d", "bevformer", "csv", "json", "parquet")
+# What the dd3d export does with ids of the split that are not in the bank (skipped images).
+FILL_MISSING = ("refuse", "common")
+# The forks run Python 3.8 with numpy 1.x: protocol 3, and numpy's module paths of 1.x.
+_PICKLE_PROTOCOL = 3
 
 
 def cluster_info(bank: LikelihoodBank) -> dict:
@@ -36,6 +39,75 @@ def cluster_info(bank: LikelihoodBank) -> dict:
     }
 
 
+def _fill_missing(info: dict, split_ids, policy: str) -> tuple[dict, list[str]]:
+    """Every id of ``split_ids`` in ``info``: ``refuse`` names the missing ones, ``common``
+    gives them cluster_size = largest_cluster_size (likelihood 1, the lowest weight, what
+    the authors' code gives a sample outside its bank) and cluster_id -1."""
+    if policy not in FILL_MISSING:
+        raise ValueError(f"fill_missing must be one of {FILL_MISSING}, got {policy!r}")
+    missing = [sid for sid in dict.fromkeys(str(s) for s in split_ids) if sid not in info]
+    if not missing:
+        return info, []
+    if policy == "refuse":
+        shown = ", ".join(repr(m) for m in missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise ValueError(
+            f"{len(missing)} id(s) of the split are not in the bank (skipped inputs, see errors.csv): {shown}. DD3D's loader "
+            "stops with a KeyError at the first of them; pass --fill-missing common (fill_missing='common') to give them "
+            "likelihood 1, the lowest weight")
+    largest = max(entry["largest_cluster_size"] for entry in info.values())
+    filled = dict(info)
+    for sid in missing:
+        filled[sid] = {"cluster_id": -1, "cluster_size": largest, "largest_cluster_size": largest}
+    return filled, missing
+
+
+def pickle_globals(data: bytes) -> list[tuple[str, str]]:
+    """Every (module, name) a pickle refers to: what unpickling it will import."""
+    import pickletools
+
+    found = []
+    strings: list = []
+    for opcode, arg, _ in pickletools.genops(data):
+        if opcode.name == "GLOBAL":
+            module, name = arg.split(" ", 1)
+            found.append((module, name))
+        elif opcode.name in ("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE"):
+            strings.append(arg)
+        elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:
+            found.append((strings[-2], strings[-1]))
+    return found
+
+
+def _dumps_for_numpy1(obj) -> bytes:
+    """Pickle ``obj`` so that Python 3.8 with numpy 1.x loads it.
+
+    numpy 2 pickles arrays and scalars by ``numpy._core.*`` paths, which numpy 1.x lacks
+    (its module is ``numpy.core``; numpy 2 still answers to that name). Protocol 3 writes
+    each global as a GLOBAL opcode of plain text, rewritten here to the 1.x path.
+    """
+    import pickletools
+
+    data = pickle.dumps(obj, protocol=_PICKLE_PROTOCOL)
+    out = bytearray()
+    last = 0
+    for opcode, arg, pos in pickletools.genops(data):
+        if opcode.name != "GLOBAL":
+            continue
+        module, name = arg.split(" ", 1)
+        if module == "numpy._core" or module.startswith("numpy._core."):
+            module = "numpy.core" + module[len("numpy._core"):]
+        original = b"c" + arg.split(" ", 1)[0].encode() + b"\n" + name.encode() + b"\n"
+        if data[pos:pos + len(original)] != original:  # a GLOBAL is always this text; anything else is a bug here
+            raise RuntimeError(f"unexpected pickle layout at byte {pos}")
+        out += data[last:pos] + b"c" + module.encode() + b"\n" + name.encode() + b"\n"
+        last = pos + len(original)
+    out += data[last:]
+    private = sorted({f"{m}.{n}" for m, n in pickle_globals(bytes(out)) if m.startswith("numpy._")})
+    if private:
+        raise ValueError(f"the infos hold objects numpy 1.x cannot load ({', '.join(private)}); convert them to arrays or lists")
+    return bytes(out)
+
+
 def _untrusted(path: Path, trust_pickle: bool):
     if not trust_pickle:
         raise ValueError(
@@ -48,18 +120,25 @@ def _untrusted(path: Path, trust_pickle: bool):
         return pickle.load(handle)  # noqa: S301 - the caller vouched for the file
 
 
-def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle: bool = False) -> dict:
+def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle: bool = False, split_ids=None,
+                fill_missing: str = "refuse") -> dict:
     """Write ``bank`` as ``fmt`` to ``out``; return a summary of what was written.
 
     Formats
     -------
     dd3d
         ``{id: {'cluster_id', 'cluster_size', 'largest_cluster_size'}}`` pickle, as the
-        DD3D fork reads ``<KITTI3D root>/kitti_training_cluster_info.pkl``.
+        DD3D fork reads ``<KITTI3D root>/kitti_training_cluster_info.pkl``. It must cover
+        every id of the training split (``split_ids``: the split file's ids, or the bank's
+        plus the skipped ones), since the fork looks every frame up: ``fill_missing``
+        ``"refuse"`` (default) names the missing ids, ``"common"`` gives them likelihood 1.
     bevformer
         A copy of the mmdetection3d/BEVFormer info pickle ``infos`` in which every info
         whose ``token`` is in the bank carries ``info['cluster_info']``; the others are
         left without it (the fork then uses likelihood 1.0), and counted.
+
+    Both pickles are written with protocol 3 and numpy 1.x module paths, so the forks'
+    environments (Python 3.8, numpy 1.x) load them.
     csv, parquet
         The bank table.
     json
@@ -70,11 +149,14 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     table = bank.to_pandas()
+    if fmt not in ("dd3d",) and split_ids is not None:
+        raise ValueError(f"split ids apply to the dd3d export only, not {fmt!r}")
     if fmt == "dd3d":
-        info = cluster_info(bank)
-        with atomic_path(out) as tmp, open(tmp, "wb") as handle:
-            pickle.dump(info, handle, protocol=4)
-        return {"format": fmt, "samples": len(info), "out": str(out)}
+        info, filled = _fill_missing(cluster_info(bank), split_ids if split_ids is not None else [], fill_missing)
+        data = _dumps_for_numpy1(info)
+        with atomic_path(out) as tmp:
+            Path(tmp).write_bytes(data)
+        return {"format": fmt, "samples": len(info), "filled": len(filled), "out": str(out)}
     if fmt == "bevformer":
         if infos is None:
             raise ValueError("the bevformer export needs the info pickle to annotate (--infos FILE.pkl)")
@@ -88,8 +170,9 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
             if entry["token"] in info:
                 entry["cluster_info"] = dict(info[entry["token"]])
                 annotated += 1
-        with atomic_path(out) as tmp, open(tmp, "wb") as handle:
-            pickle.dump(data, handle, protocol=4)
+        payload = _dumps_for_numpy1(data)
+        with atomic_path(out) as tmp:
+            Path(tmp).write_bytes(payload)
         return {"format": fmt, "infos": len(entries), "annotated": annotated, "not_in_bank": len(entries) - annotated, "out": str(out)}
     if fmt == "csv":
         with atomic_path(out) as tmp:
@@ -133,9 +216,6 @@ def import_authors_pickle(path, *, trust_pickle: bool = False) -> LikelihoodBank
     if (sizes_a < 1).any() or (sizes_a > largest_a).any():
         row = int(np.flatnonzero((sizes_a < 1) | (sizes_a > largest_a))[0])
         raise ValueError(f"{path}: entry {ids[row]!r} has cluster_size {sizes[row]} outside [1, largest_cluster_size={largest[row]}]")
-    table = pd.DataFrame({
-        "sample_id": ids, "path": pd.Series([None] * len(ids), dtype=object), "cluster_id": cids, "cluster_size": sizes,
-        "largest_cluster_size": largest, "likelihood": sizes_a / largest_a, "probability": sizes_a / len(ids),
-        "x": np.nan, "y": np.nan, "z": np.nan, "is_noise": np.asarray(cids) < 0,
-    })
-    return LikelihoodBank(table, {"source": {"name": "authors-pickle", "file": str(path)}})
+    return LikelihoodBank.from_columns(
+        ids, cluster_id=cids, cluster_size=sizes_a, largest_cluster_size=largest_a, likelihood=sizes_a / largest_a,
+        probability=sizes_a / len(ids), is_noise=np.asarray(cids) < 0, meta={"source": {"name": "authors-pickle", "file": str(path)}})

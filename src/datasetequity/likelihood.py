@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NOISE_POLICIES", "ClusterLikelihood", "cluster_likelihood"]
+__all__ = ["NOISE_POLICIES", "ClusterLikelihood", "Placement", "cluster_likelihood", "place_samples"]
 
 NOISE_POLICIES = ("singleton", "group", "nearest")
 
@@ -36,7 +36,6 @@ class ClusterLikelihood:
         a rare one.
     probability : ndarray of float, shape (n_samples,)
         |C_i| / N in (0, 1].
-    noise_policy : str
     """
 
     cluster_id: np.ndarray
@@ -45,7 +44,6 @@ class ClusterLikelihood:
     largest_cluster_size: int
     likelihood: np.ndarray
     probability: np.ndarray
-    noise_policy: str
 
 
 def _nearest_cluster(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
@@ -130,5 +128,74 @@ def cluster_likelihood(labels, noise_policy: str = "singleton", points=None) -> 
         largest_cluster_size=largest,
         likelihood=sizes / largest,  # eq. 3
         probability=sizes / n,  # eq. 1
-        noise_policy=noise_policy,
     )
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where new samples fall among fitted ones (:func:`place_samples`).
+
+    Attributes
+    ----------
+    nearest : ndarray of int (n_new, k)
+        Rows of the fitted samples nearest to each new one, nearest first.
+    distances : ndarray of float (n_new, k)
+    cluster_id : ndarray of int (n_new,)
+        The distance-weighted majority cluster of those neighbours.
+    likelihood : ndarray of float (n_new,)
+        That cluster's likelihood (a noise sample's own, for a noise neighbourhood).
+    novel : ndarray of bool (n_new,)
+        Nearest fitted sample farther than ``threshold``.
+    threshold : float
+        The ``novelty_quantile`` of the fitted samples' own nearest-neighbour distances.
+    """
+
+    nearest: np.ndarray
+    distances: np.ndarray
+    cluster_id: np.ndarray
+    likelihood: np.ndarray
+    novel: np.ndarray
+    threshold: float
+
+
+def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int = 5, novelty_quantile: float = 0.99) -> Placement:
+    """Place new points among fitted ones without refitting.
+
+    Each new point takes the cluster that wins a distance-weighted vote of its ``k``
+    nearest fitted points (an exact duplicate of a fitted point decides alone) and that
+    cluster's likelihood; it is *novel* when its nearest fitted point is farther than the
+    ``novelty_quantile`` of the fitted points' own nearest-neighbour distances.
+    """
+    from sklearn.neighbors import NearestNeighbors
+
+    fitted_points = np.asarray(fitted_points)
+    new_points = np.asarray(new_points)
+    if not 0 < novelty_quantile <= 1:
+        raise ValueError(f"novelty_quantile must be in (0, 1], got {novelty_quantile!r}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be an integer >= 1, got {k!r}")
+    n = fitted_points.shape[0]
+    k = min(int(k), n)
+    index = NearestNeighbors(n_neighbors=min(k + 1, n)).fit(fitted_points)
+    if n > 1:
+        own, _ = index.kneighbors(fitted_points, n_neighbors=2)
+        threshold = float(np.quantile(own[:, 1], novelty_quantile))
+    else:
+        threshold = 0.0
+    distances, nearest = index.kneighbors(new_points, n_neighbors=k)
+    cluster_id = np.asarray(cluster_id)
+    likelihood = np.asarray(likelihood, dtype=np.float64)
+    scale = float(np.median(distances[:, -1])) or 1.0
+    out_cluster = np.empty(len(new_points), dtype=np.int64)
+    out_likelihood = np.empty(len(new_points), dtype=np.float64)
+    for row, (dist, nbr) in enumerate(zip(distances, nearest)):
+        weight = 1.0 / (dist + 1e-9 * scale)
+        votes: dict[int, float] = {}
+        for c, w in zip(cluster_id[nbr], weight):
+            votes[int(c)] = votes.get(int(c), 0.0) + float(w)
+        # Ties go to the cluster with the nearer member.
+        best = max(votes, key=lambda c: (votes[c], -min(d for d, cc in zip(dist, cluster_id[nbr]) if cc == c)))
+        members = nbr[cluster_id[nbr] == best]
+        out_cluster[row] = best
+        out_likelihood[row] = likelihood[members[0]]
+    return Placement(nearest, distances, out_cluster, out_likelihood, distances[:, 0] > threshold, threshold)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import hashlib
-import os
 import platform
 import time
 import warnings
@@ -14,21 +13,28 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from sklearn.base import BaseEstimator, ClusterMixin
 
 from . import __version__
-from ._io import atomic_path, write_text_atomic
+from ._io import atomic_path
 from ._validation import check_embeddings, check_positive_int, check_sample_ids
-from .bank import LikelihoodBank
+from .bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
-from .likelihood import NOISE_POLICIES, cluster_likelihood
-from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, project, resolve_dof
+from .config import DEPRECATED_NAMES, EmbedConfig
+from .likelihood import NOISE_POLICIES, cluster_likelihood, place_samples
+from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project, resolve_dof
 from .weights import generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
 
 
-class DatasetEquity:
+class DatasetEquity(ClusterMixin, BaseEstimator):
     """Embeddings -> projection -> clustering -> cluster-size likelihood.
+
+    A scikit-learn estimator: ``get_params``/``set_params``/``clone`` work, ``fit`` returns
+    ``self`` and ``fit_predict`` the cluster labels. It keeps what it fitted (the PCA, the
+    projected points) so that :meth:`place` puts new samples among the fitted ones without
+    refitting.
 
     Parameters
     ----------
@@ -66,6 +72,8 @@ class DatasetEquity:
 
     Attributes
     ----------
+    sample_ids_ : list of str or None
+        The ids given to :meth:`fit`.
     coordinates_ : ndarray (n_samples, n_dims)
         Projected points.
     labels_ : ndarray of int (n_samples,)
@@ -80,6 +88,10 @@ class DatasetEquity:
         |C_i| / N (eq. 1).
     eps_ : float or None
         The DBSCAN eps used.
+    pca_ : PCAFit or None
+        The fitted PCA (None for ``projection="none"``).
+    space_ : ndarray (n_samples, k)
+        The fitted samples where :meth:`place` looks for neighbours (PCA space).
     params_ : dict
         Every parameter used, for the bank's record.
 
@@ -90,6 +102,9 @@ class DatasetEquity:
     >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3).fit(X)
     >>> sorted(set(model.likelihood_.round(3).tolist()))
     [0.083, 0.333, 1.0]
+    >>> placed = model.place(X[:3] + 0.01)  # new samples next to fitted ones
+    >>> bool((placed["likelihood"].to_numpy() == model.likelihood_[:3]).all())
+    True
     """
 
     def __init__(
@@ -131,7 +146,11 @@ class DatasetEquity:
         self.n_jobs = n_jobs
         self.max_dbscan_bytes = max_dbscan_bytes
 
-    def _check_params(self) -> None:
+    def validate(self) -> "DatasetEquity":
+        """Check every parameter (ValueError/TypeError naming it); returns ``self``.
+
+        ``fit`` calls it first, and ``analyze`` calls it before any image is read.
+        """
         choices = {
             "projection": (self.projection, PROJECTIONS),
             "tsne_backend": (self.tsne_backend, TSNE_BACKENDS),
@@ -144,55 +163,69 @@ class DatasetEquity:
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         check_positive_int(self.min_samples, "min_samples")
+        check_positive_int(self.pca_components, "pca_components")
         check_positive_int(self.seed, "seed", minimum=0)
-        check_positive_int(self.tsne_max_samples or 0, "tsne_max_samples", minimum=0)
+        check_max_samples(self.tsne_max_samples)
         resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
-        if not (isinstance(self.perplexity, (int, float)) and self.perplexity > 0):
-            raise ValueError(f"perplexity must be a number > 0, got {self.perplexity!r}")
+        if not (_is_real(self.perplexity) and np.isfinite(self.perplexity) and self.perplexity > 0):
+            raise ValueError(f"perplexity must be a finite number > 0, got {self.perplexity!r}")
+        if self.eps is not None and not (_is_real(self.eps) and np.isfinite(self.eps) and self.eps > 0):
+            raise ValueError(f"eps must be a finite number > 0, got {self.eps!r}")
+        if not (_is_real(self.eps_quantile) and 0 < self.eps_quantile <= 1):
+            raise ValueError(f"eps_quantile must be a number in (0, 1], got {self.eps_quantile!r}")
+        if self.min_cluster_size is not None:
+            check_positive_int(self.min_cluster_size, "min_cluster_size", minimum=2)
+        if self.n_jobs is not None:
+            check_positive_int(self.n_jobs, "n_jobs")
+        if self.max_dbscan_bytes is not None:
+            check_positive_int(self.max_dbscan_bytes, "max_dbscan_bytes")
+        return self
 
-    def fit(self, embeddings, sample_ids=None) -> "DatasetEquity":
-        """Fit on ``embeddings`` (n_samples, n_features); returns ``self``."""
-        self._check_params()
-        embeddings = check_embeddings(embeddings, ids=list(sample_ids) if sample_ids is not None else None)
-        if sample_ids is not None:
-            check_sample_ids(sample_ids, embeddings.shape[0])
+    def fit(self, X, y=None, *, sample_ids=None) -> "DatasetEquity":
+        """Fit on ``X`` (n_samples, n_features); returns ``self``.
+
+        ``y`` is ignored, as scikit-learn's unsupervised estimators do; the rows' ids go in
+        ``sample_ids`` and are kept for :meth:`to_bank`. (``fit(X, ids)`` used to take the ids
+        second: for one release such a ``y`` is still taken as the ids, with a warning.)
+        """
+        if y is not None and sample_ids is None:
+            warnings.warn("DatasetEquity.fit(X, ids): pass the ids as fit(X, sample_ids=ids); the second argument is "
+                          "scikit-learn's y, which this estimator ignores. Taken as the sample ids for this release.",
+                          FutureWarning, stacklevel=2)
+            sample_ids = y
+        self.validate()
+        ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        X = check_embeddings(X, ids=ids)
+        if ids is not None:
+            ids = check_sample_ids(ids, X.shape[0])
         self.timings_ = {}
         start = time.perf_counter()
-        coordinates, projection_params, layout = project(
-            embeddings,
-            self.projection,
-            pca_components=self.pca_components,
-            perplexity=self.perplexity,
-            seed=self.seed,
-            n_jobs=self.n_jobs,
-            tsne_backend=self.tsne_backend,
-            tsne_max_samples=self.tsne_max_samples,
-            tsne_dof=self.tsne_dof,
-            return_layout=True,
+        projected = project(
+            X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
+            n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self.tsne_max_samples, tsne_dof=self.tsne_dof,
         )
         self.timings_["project"] = time.perf_counter() - start
         start = time.perf_counter()
+        layout = projected.layout
         # With landmarks, cluster the embedded points only and let the others vote: placed
         # points sit at medians of landmark coordinates, denser than any embedded point, and
         # shifted DBSCAN's eps (docs/method.md).
         clustering = cluster_points(
-            coordinates if layout is None else coordinates[layout.landmarks],
-            method=self.cluster,
-            eps=self.eps,
-            min_samples=self.min_samples,
-            eps_method=self.eps_method,
-            eps_quantile=self.eps_quantile,
-            min_cluster_size=self.min_cluster_size,
-            hdbscan_backend=self.hdbscan_backend,
+            projected.points if layout is None else projected.points[layout.landmarks],
+            method=self.cluster, eps=self.eps, min_samples=self.min_samples, eps_method=self.eps_method,
+            eps_quantile=self.eps_quantile, min_cluster_size=self.min_cluster_size, hdbscan_backend=self.hdbscan_backend,
             **({"max_dbscan_bytes": self.max_dbscan_bytes} if self.max_dbscan_bytes else {}),
         )
         if layout is not None:
             clustering = replace(
                 clustering, labels=layout.spread_labels(clustering.labels),
                 params={**clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
-        result = cluster_likelihood(clustering.labels, self.noise_policy, coordinates)
+        result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
         self.timings_["cluster"] = time.perf_counter() - start
-        self.coordinates_ = coordinates
+        self.sample_ids_ = ids
+        self.coordinates_ = projected.points
+        self.pca_ = projected.pca
+        self.space_ = projected.space
         self.labels_ = clustering.labels
         self.cluster_id_ = result.cluster_id
         self.is_noise_ = result.is_noise
@@ -204,7 +237,7 @@ class DatasetEquity:
         self.n_clusters_ = clustering.n_clusters
         self.noise_fraction_ = clustering.noise_fraction
         self.params_ = {
-            **projection_params,
+            **projected.params,
             "cluster": self.cluster,
             **clustering.params,
             "noise_policy": self.noise_policy,
@@ -212,35 +245,136 @@ class DatasetEquity:
         }
         return self
 
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "likelihood_"):
+            raise ValueError("this DatasetEquity is not fitted yet: call fit() first (or DatasetEquity.load(folder))")
+
+    def place(self, X_new, *, k: int = 5, novelty_quantile: float = 0.99, sample_ids=None) -> pd.DataFrame:
+        """Place new samples among the fitted ones, without refitting.
+
+        New embeddings go through the fitted PCA; each takes the cluster of a
+        distance-weighted vote of its ``k`` nearest fitted samples there, and that cluster's
+        likelihood (:func:`~datasetequity.likelihood.place_samples`). Its coordinates are the
+        fitted PCA's for ``projection="pca"``/``"none"`` and, for t-SNE, the median of its
+        neighbours' coordinates (the rule landmark t-SNE places samples by). ``novel``: the
+        nearest fitted sample is farther than ``novelty_quantile`` of the fitted samples' own
+        nearest-neighbour distances.
+
+        Returns one row per new sample: ``sample_id, nearest_id, nn_distance, novel,
+        cluster_id, likelihood, x, y, z``; the threshold is in ``attrs["novelty_threshold"]``.
+        """
+        self._check_fitted()
+        ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        X_new = check_embeddings(X_new, "new embeddings", ids=ids)
+        n_features = self.pca_.mean.shape[0] if self.pca_ is not None else self.space_.shape[1]
+        if X_new.shape[1] != n_features:
+            raise ValueError(f"new embeddings have {X_new.shape[1]} features, the fitted ones {n_features}: not the same model")
+        space = self.pca_.transform(X_new) if self.pca_ is not None else X_new.astype(np.float32)
+        placed = place_samples(self.space_, self.cluster_id_, self.likelihood_, space, k=k, novelty_quantile=novelty_quantile)
+        if self.projection in ("pca", "none"):
+            coords = space
+        else:
+            coords = np.median(self.coordinates_[placed.nearest], axis=1)
+        fitted_ids = np.asarray(self.sample_ids_ if self.sample_ids_ is not None else [str(i) for i in range(len(self.likelihood_))], dtype=object)
+        table = pd.DataFrame({
+            "sample_id": ids if ids is not None else [str(i) for i in range(X_new.shape[0])],
+            "nearest_id": fitted_ids[placed.nearest[:, 0]],
+            "nn_distance": placed.distances[:, 0],
+            "novel": placed.novel,
+            "cluster_id": placed.cluster_id,
+            "likelihood": placed.likelihood,
+        })
+        for axis, name in enumerate("xyz"):
+            table[name] = coords[:, axis].astype(np.float64) if coords.shape[1] > axis and self.coordinates_.shape[1] > axis else np.nan
+        table.attrs["novelty_threshold"] = placed.threshold
+        return table
+
     def weights(self, eta: float = 1.0, gamma: float = 5.0) -> np.ndarray:
         """Generalized Focal Loss weight (eq. 4) of every fitted sample."""
+        self._check_fitted()
         return generalized_focal_weight(self.likelihood_, eta=eta, gamma=gamma)
 
     def to_bank(self, sample_ids=None, *, paths=None, metadata: pd.DataFrame | None = None, meta: dict | None = None) -> LikelihoodBank:
-        """The fitted result as a :class:`LikelihoodBank`."""
-        n = self.likelihood_.shape[0]
-        ids = check_sample_ids(sample_ids if sample_ids is not None else [str(i) for i in range(n)], n)
-        table = pd.DataFrame(
-            {
-                "sample_id": ids,
-                "path": pd.Series(list(paths) if paths is not None else [None] * n, dtype="object"),
-                "cluster_id": self.cluster_id_,
-                "cluster_size": self.cluster_size_,
-                "largest_cluster_size": np.full(n, self.largest_cluster_size_, dtype=np.int64),
-                "likelihood": self.likelihood_,
-                "probability": self.probability_,
-            }
-        )
-        for axis, name in enumerate("xyz"):
-            table[name] = self.coordinates_[:, axis].astype(np.float64) if self.coordinates_.shape[1] > axis else np.nan
-        table["is_noise"] = self.is_noise_
-        if metadata is not None:
-            for column in metadata.columns:
-                if column not in table.columns:
-                    table[column] = metadata[column].to_numpy()
+        """The fitted result as a :class:`LikelihoodBank`, keyed by the ids given to
+        :meth:`fit` (or ``sample_ids`` here). Without ids it refuses: row numbers are no
+        stable id."""
+        self._check_fitted()
+        ids = sample_ids if sample_ids is not None else self.sample_ids_
+        if ids is None:
+            raise ValueError("no sample ids: pass sample_ids= to fit() or to_bank() "
+                             "(row numbers would not be stable ids; pass [str(i) for i in range(n)] to use them anyway)")
         record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_}}
         record.update(meta or {})
-        return LikelihoodBank(table, record)
+        return LikelihoodBank.from_columns(
+            ids, cluster_id=self.cluster_id_, cluster_size=self.cluster_size_, largest_cluster_size=self.largest_cluster_size_,
+            likelihood=self.likelihood_, probability=self.probability_, is_noise=self.is_noise_, coordinates=self.coordinates_,
+            paths=paths, metadata=metadata, meta=record,
+        )
+
+    # -- what place() needs, kept beside the bank ---------------------------------------------
+    def fitted_arrays(self) -> dict:
+        """The fitted state :meth:`load` needs beyond the bank's own columns (plain arrays)."""
+        self._check_fitted()
+        arrays = {"space": np.ascontiguousarray(self.space_, dtype=np.float32)}
+        if self.pca_ is not None:
+            arrays.update(pca_mean=self.pca_.mean, pca_components=self.pca_.components)
+        return arrays
+
+    @classmethod
+    def load(cls, folder) -> "DatasetEquity":
+        """The fitted estimator behind a saved bank (its folder or ``bank.parquet``).
+
+        Reads ``fitted.npz`` (plain arrays, no pickle) and the bank; the result can
+        :meth:`place` new samples and :meth:`to_bank`, not refit.
+        """
+        from .bank import resolve_bank_folder
+
+        folder = resolve_bank_folder(folder)
+        bank = LikelihoodBank.load(folder)
+        fitted = folder / FITTED_FILE
+        if not fitted.is_file():
+            raise FileNotFoundError(
+                f"{folder} has no {FITTED_FILE}: the bank was made before datasetequity kept its fitted model. Run analyze "
+                "on the same folder again (its embeddings are reused from the store) to write it")
+        digest = bank.meta.get("files", {}).get(FITTED_FILE)
+        if digest is not None and _file_digest(fitted) != digest:
+            raise ValueError(f"{fitted} does not belong to the bank beside it (a run was stopped between writing them?); "
+                             "run the command that made the bank again")
+        try:
+            with np.load(fitted, allow_pickle=False) as arrays:
+                arrays = {key: arrays[key] for key in arrays.files}
+        except Exception as error:
+            raise ValueError(f"{fitted} is not a readable fitted model: {error}") from None
+        params = bank.meta.get("parameters", {})
+        names = cls().get_params().keys()
+        model = cls(**{k: v for k, v in params.items() if k in names and k not in ("eps",)})
+        table = bank.to_pandas()
+        if len(arrays["space"]) != len(table):
+            raise ValueError(f"{fitted} holds {len(arrays['space'])} samples, the bank {len(table)}: they do not belong together")
+        model.sample_ids_ = table["sample_id"].tolist()
+        dims = 3 if params.get("projection") in ("tsne3d", "pca") else 2 if params.get("projection") == "tsne2d" else 0
+        model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
+        model.space_ = arrays["space"]
+        model.pca_ = PCAFit(arrays["pca_mean"], arrays["pca_components"]) if "pca_mean" in arrays else None
+        model.cluster_id_ = table["cluster_id"].to_numpy(dtype=np.int64)
+        model.labels_ = np.where(table["is_noise"].to_numpy(dtype=bool), -1, model.cluster_id_)
+        model.is_noise_ = table["is_noise"].to_numpy(dtype=bool)
+        model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
+        model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
+        model.likelihood_ = table["likelihood"].to_numpy(dtype=np.float64)
+        model.probability_ = table["probability"].to_numpy(dtype=np.float64)
+        model.eps_ = params.get("eps")
+        model.params_ = dict(params)
+        counts = bank.meta.get("counts", {})
+        model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"])
+        model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()))
+        return model
+
+
+def _is_real(value) -> bool:
+    from numbers import Real
+
+    return isinstance(value, Real) and not isinstance(value, bool)
 
 
 def package_versions() -> dict:
@@ -257,7 +391,12 @@ def package_versions() -> dict:
 
 @dataclass
 class AnalysisResult:
-    """What ``analyze`` returns: the bank plus what happened on the way."""
+    """What ``analyze`` returns: the bank plus what happened on the way.
+
+    ``model`` is what ``bank.json`` records of the embedding model
+    (:meth:`EmbedConfig.record`); ``image_fingerprints`` maps each sample id to the
+    fingerprints of its images.
+    """
 
     bank: LikelihoodBank | None
     out: Path
@@ -266,10 +405,14 @@ class AnalysisResult:
     errors: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     interrupted: bool = False
-    model_id: str | None = None
-    model_config: dict = field(default_factory=dict)
+    config: EmbedConfig | None = None
+    model: dict = field(default_factory=dict)
     source: dict = field(default_factory=dict)
-    image_fingerprints: dict = field(default_factory=dict)  # sample id -> fingerprint of each of its images
+    image_fingerprints: dict = field(default_factory=dict)
+
+    @property
+    def model_id(self) -> str | None:
+        return self.model.get("id")
 
 
 def _write_errors(path: Path, errors) -> None:
@@ -282,64 +425,66 @@ def _write_errors(path: Path, errors) -> None:
             writer.writerows([printable_name(str(field)) for field in row] for row in errors)
 
 
-def embed_source(
-    source,
-    out,
-    *,
-    model: str = "efficientnet-lite0",
-    device: str = "cpu",
-    batch_size: int | None = None,
-    workers: int | None = None,
-    resize: str = "squash",
-    image_size: int = 224,
-    draft: bool = True,
-    weights=None,
-    store_dtype: str = "float32",
-    shard_size: int = 1024,
-    max_pixels: int | None = None,
-    progress: bool = True,
-    dataset_options: dict | None = None,
-    view_combine: str = "mean",
-    errors_file: str = "errors.csv",
-    model_options: dict | None = None,
-    engine: str = "local",
-    engine_options: dict | None = None,
-):
+def _split_options(options: dict, embed: EmbedConfig | None) -> tuple[EmbedConfig, dict]:
+    """Keyword options of analyze/embed_source -> (embedding config, the rest)."""
+    from dataclasses import fields
+
+    options = dict(options)
+    # Names of the previous release: model_options={"preset", "runtime"}, engine_options={"address", "concurrency"}.
+    legacy = {}
+    for key, mapping in (("model_options", {"preset": "preset", "runtime": "runtime", "checkpoint": "checkpoint", "weights": "weights"}),
+                         ("engine_options", {"address": "ray_address", "concurrency": "ray_actors"})):
+        value = options.pop(key, None)
+        if value:
+            warnings.warn(f"{key}= is replaced by EmbedConfig (embed=EmbedConfig(...)); it will be removed in the next release",
+                          DeprecationWarning, stacklevel=3)
+            unknown = sorted(set(value) - set(mapping))
+            if unknown:
+                raise TypeError(f"unknown {key} key(s) {unknown}; expected some of {sorted(mapping)}")
+            legacy.update({mapping[k]: v for k, v in value.items() if v is not None})
+    names = {f.name for f in fields(EmbedConfig)} | set(DEPRECATED_NAMES)
+    embed_options = {**legacy, **{k: options.pop(k) for k in list(options) if k in names}}
+    return EmbedConfig.from_options(embed_options, base=embed), options
+
+
+def embed_source(source, out, *, embed: EmbedConfig | None = None, dataset_options: dict | None = None, progress: bool = True,
+                 errors_file: str = "errors.csv", expected_model_id: str | None = None, **embed_options):
     """Embed every sample of ``source`` into the store under ``out``; embed only what is missing.
 
-    Returns ``(samples, embeddings, result)``: the samples that have an embedding, their
-    embeddings (float32, in sample order) and an :class:`AnalysisResult` without a bank.
-    Holds the output folder's lock while it runs.
+    ``embed`` is an :class:`EmbedConfig`; keyword options (``model=``, ``batch_size=``, ...)
+    set or override its fields. With ``expected_model_id`` (scoring against a bank), a
+    config that builds another model id is refused before any image is read. Returns ``(samples, embeddings, result)``: the samples that
+    have an embedding, their embeddings (float32, in sample order) and an
+    :class:`AnalysisResult` without a bank. Holds the output folder's lock while it runs.
     """
     from ._lock import RunLock
 
+    config, rest = _split_options(embed_options, embed)
+    if rest:
+        raise TypeError(f"embed_source() got unknown option(s) {sorted(rest)}")
     with RunLock(out):
-        return _embed_source(
-            source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
-            image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
-            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
-            errors_file=errors_file, model_options=model_options, engine=engine, engine_options=engine_options,
-        )
+        return _embed_source(source, out, config, dataset_options=dataset_options, progress=progress, errors_file=errors_file,
+                             expected_model_id=expected_model_id)
 
 
-def _embed_source(
-    source, out, *, model, device, batch_size, workers, resize, image_size, draft, weights,
-    store_dtype, shard_size, max_pixels, progress, dataset_options, view_combine, errors_file="errors.csv", model_options=None,
-    engine="local", engine_options=None,
-):
-    if view_combine not in VIEW_COMBINE:
-        raise ValueError(f"view_combine must be one of {VIEW_COMBINE}, got {view_combine!r}")
+def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file="errors.csv",
+                  expected_model_id: str | None = None):
     from .decode import DEFAULT_MAX_PIXELS
-    from .embedding import Preprocess, create_embedding
-    from .embedding.run import embed_samples
+    from .engines import embed_items
     from .sources import resolve_source
     from .store import EmbeddingStore, FingerprintCache
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     source = resolve_source(source, **(dataset_options or {}))
-    batch_size = default_batch_size(device) if batch_size is None else check_positive_int(batch_size, "batch_size")
-    result = AnalysisResult(bank=None, out=out)
+    # The backend (and its checkpoint's digest) before any image is read: a wrong model,
+    # checkpoint or option stops here.
+    backend = config.create_backend()
+    model_id = backend.model_id
+    if expected_model_id is not None and model_id != expected_model_id:
+        raise ValueError(f"these settings build the model id {model_id!r}, but the bank's model is {expected_model_id!r}; "
+                         "was its checkpoint changed or moved?")
+    out.mkdir(parents=True, exist_ok=True)
+    result = AnalysisResult(bank=None, out=out, config=config)
 
     start = time.perf_counter()
     samples = source.samples()
@@ -381,21 +526,12 @@ def _embed_source(
     result.timings["ingest"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    backend_options = dict(model_options or {}, device=device)
-    if model == "efficientnet-lite0":
-        # The resize flags shape the default backend's input; other backends bring their own presets.
-        backend_options.setdefault("preprocess", Preprocess(size=image_size, resize=resize, draft=draft))
-    if weights:
-        backend_options["weights"] = weights
-    backend = create_embedding(model, **backend_options)
-    store = EmbeddingStore(out / "store", backend.model_id, backend.resolve_dim(), config=backend.config(), dtype=store_dtype, shard_size=shard_size)
+    store = EmbeddingStore(out / "store", model_id, backend.resolve_dim(), config=backend.config(), dtype=config.store_dtype,
+                           shard_size=config.shard_size)
     todo = [(_printable_locator(path, member), (path, member), fp) for fp, (path, member) in locator.items() if fp not in store]
-    # File and row-group order keeps Parquet reads sequential (see embedding.run._ParquetBytes).
+    # File and row-group order keeps Parquet reads sequential (see engines.decoding._ParquetBytes).
     todo.sort(key=lambda item: (str(item[1][0]), item[1][1].row_group if item[1][1] else 0, item[1][1].row if item[1][1] else 0))
-    report = embed_samples(
-        todo, backend, store, batch_size=batch_size, workers=workers,
-        max_pixels=max_pixels or DEFAULT_MAX_PIXELS, progress=progress, engine=engine, engine_options=engine_options,
-    )
+    report = embed_items(todo, backend, store, config, max_pixels=config.max_pixels or DEFAULT_MAX_PIXELS, progress=progress)
     bad = dict(report.errors)
     result.embedded, result.interrupted = report.embedded, report.interrupted
     result.timings["embed"] = time.perf_counter() - start
@@ -413,23 +549,12 @@ def _embed_source(
     result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
     _write_errors(out / errors_file, result.errors)
     start = time.perf_counter()
-    embeddings = _combine_views([image_fps[s.sample_id] for s in kept], store, backend.dim, view_combine)
+    embeddings = store.combined([image_fps[s.sample_id] for s in kept], config.view_combine)
     result.timings["load"] = time.perf_counter() - start
-    result.model_config = dict(backend.config(), view_combine=view_combine) if any(s.views for s in samples) else backend.config()
-    result.model_id = backend.model_id
+    result.model = config.record(backend)
     result.source = source.describe()
     result.image_fingerprints = {s.sample_id: image_fps[s.sample_id] for s in kept}
     return kept, embeddings, result
-
-
-def default_batch_size(device: str) -> int:
-    """8 on CPU, 64 on a GPU.
-
-    EfficientNet-Lite0 on 2 CPU threads runs 72 img/s at batch 4-8 but 46 img/s at batch 32
-    (its depthwise convolutions stop fitting in cache; benchmarks/results/embedding_throughput.md);
-    embeddings do not depend on the batch size.
-    """
-    return 8 if str(device).startswith("cpu") else 64
 
 
 class _ReadError(OSError):
@@ -443,92 +568,74 @@ def _printable_locator(path, member) -> str:
     return text if member is None else f"{text} [row group {member.row_group}, row {member.row}]"
 
 
-VIEW_COMBINE = ("mean", "concat")
-
-
-def _combine_views(fingerprints: list[list[str]], store, dim: int, how: str) -> np.ndarray:
-    """One embedding per sample from its images': the mean, or their concatenation."""
-    if not fingerprints:
-        return np.empty((0, dim), np.float32)
-    views = len(fingerprints[0])
-    # One pass over the shards for every view of every sample: (n, views, dim).
-    stacked = store.get([fp for fps in fingerprints for fp in fps]).reshape(len(fingerprints), views, dim)
-    if views == 1:
-        return stacked[:, 0]
-    if how == "mean":
-        return stacked.mean(axis=1, dtype=np.float64).astype(np.float32)
-    return stacked.reshape(len(fingerprints), views * dim)
-
-
-def analyze(
-    source,
-    out,
-    *,
-    model: str = "efficientnet-lite0",
-    device: str = "cpu",
-    batch_size: int | None = None,
-    workers: int | None = None,
-    resize: str = "squash",
-    image_size: int = 224,
-    draft: bool = True,
-    weights=None,
-    store_dtype: str = "float32",
-    shard_size: int = 1024,
-    max_pixels: int | None = None,
-    progress: bool = True,
-    dataset_options: dict | None = None,
-    view_combine: str = "mean",
-    model_options: dict | None = None,
-    engine: str = "local",
-    engine_options: dict | None = None,
-    **fit_options,
-) -> AnalysisResult:
+def analyze(source, out, *, embed: EmbedConfig | None = None, dataset_options: dict | None = None, progress: bool = True,
+            **options) -> AnalysisResult:
     """Run every stage on ``source`` and save the bank under ``out``.
 
     ``source`` is a folder of images, a CSV/JSONL manifest or a :class:`Source`;
     ``dataset_options`` pick and configure a registered source (``{"dataset": "kitti",
-    "split": "train"}``). A sample with several images (nuScenes cameras) gets the mean
-    of their embeddings, or with ``view_combine="concat"`` their concatenation.
-    ``fit_options`` go to :class:`DatasetEquity` (projection, cluster, eps, min_samples,
-    noise_policy, seed, ...). Images already embedded under ``out`` are not embedded
-    again. Returns an :class:`AnalysisResult`; ``result.bank`` is the
-    :class:`LikelihoodBank` also written to ``out/bank.parquet`` and ``out/bank.json``.
+    "split": "train"}``). ``embed`` is an :class:`EmbedConfig`; keyword options that name
+    one of its fields (``model=``, ``checkpoint=``, ``batch_size=``, ...) set them, and the
+    others go to :class:`DatasetEquity` (projection, cluster, eps, min_samples,
+    noise_policy, seed, ...). Every option is checked before any image is read; an unknown
+    one is a TypeError. A sample with several images (nuScenes cameras) gets the mean of
+    their embeddings, or with ``view_combine="concat"`` their concatenation. Images
+    already embedded under ``out`` are not embedded again. Returns an
+    :class:`AnalysisResult`; ``result.bank`` is the :class:`LikelihoodBank` also written
+    to ``out`` (``bank.parquet``, ``bank.json``, ``fitted.npz``).
     """
     from ._lock import RunLock
 
+    config, fit_options = _split_options(options, embed)
+    estimator = _estimator(fit_options)
     with RunLock(out):
-        samples, embeddings, result = _embed_source(
-            source, out, model=model, device=device, batch_size=batch_size, workers=workers, resize=resize,
-            image_size=image_size, draft=draft, weights=weights, store_dtype=store_dtype, shard_size=shard_size,
-            max_pixels=max_pixels, progress=progress, dataset_options=dataset_options, view_combine=view_combine,
-            model_options=model_options, engine=engine, engine_options=engine_options,
-        )
+        samples, embeddings, result = _embed_source(source, out, config, dataset_options=dataset_options, progress=progress)
         if result.interrupted:
             return result
         if not samples:
             raise ValueError(f"no image could be embedded; see {result.out / 'errors.csv'} for the reasons")
         metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else pd.DataFrame(index=range(len(samples)))
-        # Which stored embeddings the bank was fitted on: scoring new images needs them.
-        metadata["fingerprint"] = [" ".join(result.image_fingerprints[s.sample_id]) for s in samples]
-        meta = {"model": {"id": result.model_id, **result.model_config}, "source": result.source}
+        # Which stored embeddings the bank was fitted on: quality and reruns need them.
+        metadata["fingerprint"] = [list(result.image_fingerprints[s.sample_id]) for s in samples]
+        meta = {"model": result.model, "source": result.source}
         result.bank = fit_bank(
             [s.sample_id for s in samples], embeddings, result.out, paths=[s.relpath for s in samples],
-            metadata=metadata, meta=meta, errors=len(result.errors), timings=result.timings, **fit_options,
+            metadata=metadata, meta=meta, errors=len(result.errors), timings=result.timings, estimator=estimator,
         )
         return result
 
 
-def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors: int = 0, timings=None, **fit_options) -> LikelihoodBank:
-    """Fit :class:`DatasetEquity` on embeddings and save the bank under ``out``."""
-    model = DatasetEquity(**fit_options)
+def _estimator(fit_options: dict) -> DatasetEquity:
+    names = DatasetEquity().get_params().keys()
+    unknown = sorted(set(fit_options) - set(names))
+    if unknown:
+        raise TypeError(f"unknown option(s) {unknown}; expected embedding options ({', '.join(sorted(f.name for f in _fields(EmbedConfig)))}) "
+                        f"or fit options ({', '.join(sorted(names))})")
+    return DatasetEquity(**fit_options).validate()
+
+
+def _fields(cls):
+    from dataclasses import fields
+
+    return fields(cls)
+
+
+def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors: int = 0, timings=None,
+             estimator: DatasetEquity | None = None, **fit_options) -> LikelihoodBank:
+    """Fit :class:`DatasetEquity` on embeddings and save the bank (and the fitted model
+    :meth:`DatasetEquity.load` reads) under ``out``."""
+    if estimator is None:
+        estimator = _estimator(fit_options)
+    elif fit_options:
+        raise TypeError("pass either estimator= or fit options, not both")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model.fit(embeddings, sample_ids)
+        estimator.fit(embeddings, sample_ids=sample_ids)
     for warning in caught:
         if issubclass(warning.category, UserWarning):
             warnings.warn(warning.message, warning.category, stacklevel=2)
     if timings is not None:
-        timings.update(model.timings_)
+        timings.update(estimator.timings_)
     record = dict(meta or {})
     record.update(
         {
@@ -538,6 +645,6 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
             "warnings": [str(w.message) for w in caught if issubclass(w.category, UserWarning)],
         }
     )
-    bank = model.to_bank(sample_ids, paths=paths, metadata=metadata, meta=record)
-    bank.save(out)
+    bank = estimator.to_bank(paths=paths, metadata=metadata, meta=record)
+    bank.save(out, fitted=estimator.fitted_arrays())
     return bank

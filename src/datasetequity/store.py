@@ -14,7 +14,6 @@ by the same model, whatever its path.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import uuid
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_path, write_json_atomic
+from ._io import atomic_path, file_blake2b, write_json_atomic
 
 __all__ = ["STORE_FORMAT_VERSION", "EmbeddingStore", "FingerprintCache", "file_fingerprint"]
 
@@ -32,11 +31,7 @@ _DTYPES = ("float32", "float16")
 
 def file_fingerprint(path) -> str:
     """BLAKE2b-128 of the file's bytes, as hex."""
-    digest = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+    return file_blake2b(path)
 
 
 class FingerprintCache:
@@ -228,3 +223,21 @@ class EmbeddingStore:
         if self._index is not None:
             for row, fp in enumerate(fps):
                 self._index.setdefault(fp, (shard, row))
+
+    def combined(self, fingerprints: list[list[str]], how: str = "mean") -> np.ndarray:
+        """One embedding per sample from its images' (one list of fingerprints per sample):
+        the single image's, their mean, or their concatenation (``how="concat"``)."""
+        if how not in ("mean", "concat"):
+            raise ValueError(f"view_combine must be 'mean' or 'concat', got {how!r}")
+        if not fingerprints:
+            return np.empty((0, self.dim), np.float32)
+        views = len(fingerprints[0])
+        if any(len(fps) != views for fps in fingerprints):
+            raise ValueError("every sample must have the same number of images to combine their embeddings")
+        # One pass over the shards for every view of every sample: (n, views, dim).
+        stacked = self.get([fp for fps in fingerprints for fp in fps]).reshape(len(fingerprints), views, self.dim)
+        if views == 1:
+            return stacked[:, 0]
+        if how == "mean":
+            return stacked.mean(axis=1, dtype=np.float64).astype(np.float32)
+        return stacked.reshape(len(fingerprints), views * self.dim)

@@ -10,11 +10,17 @@ import numpy as np
 
 from ._validation import check_nonnegative, check_probability_array
 
-__all__ = ["generalized_focal_weight", "weight_bounds"]
+__all__ = ["check_gfl_parameters", "generalized_focal_weight", "weight_bounds"]
 
 
 def _is_torch_tensor(x) -> bool:
     return type(x).__module__.startswith("torch") and hasattr(x, "detach")
+
+
+def check_gfl_parameters(eta, gamma) -> tuple[float, float]:
+    """``(eta, gamma)`` as floats, or a ValueError/TypeError naming the bad one: call it
+    before expensive work that ends in weights."""
+    return check_nonnegative(eta, "eta"), check_nonnegative(gamma, "gamma")
 
 
 def generalized_focal_weight(p, eta: float = 1.0, gamma: float = 5.0):

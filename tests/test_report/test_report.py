@@ -14,7 +14,7 @@ from PIL import Image
 
 from datasetequity import LikelihoodBank
 from datasetequity.cli import main
-from datasetequity.report import ReportLimits, render_report, report_data, write_figures
+from datasetequity.report import ReportLimits, report_data, write_figures
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
@@ -62,7 +62,6 @@ def test_report_is_self_contained_and_bounded(report_run):
 
 
 def test_attribute_breakdown_appears_for_metadata(analyzed):
-    import pandas as pd
 
     table = analyzed.bank.to_pandas()
     table["timeofday"] = np.where(table["sample_id"].str.startswith("night/"), "night", "day")

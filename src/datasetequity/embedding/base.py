@@ -6,10 +6,11 @@ import abc
 import hashlib
 import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["EmbeddingBackend", "Preprocess", "RESIZE_MODES"]
+__all__ = ["EmbeddingBackend", "Preprocess", "RESIZE_MODES", "checkpoint_digest"]
 
 RESIZE_MODES = ("squash", "center-crop")
 _FILTERS = {"bicubic": "BICUBIC", "bilinear": "BILINEAR"}
@@ -85,24 +86,91 @@ class Preprocess:
         return np.ascontiguousarray(array.transpose(2, 0, 1))
 
 
+_DIGESTS: dict[tuple, str] = {}
+
+
+def checkpoint_digest(path) -> str:
+    """BLAKE2b-128 of a checkpoint file's bytes: what a model id records of its weights.
+
+    The content, not the path: two paths to one file share stored embeddings, and a file
+    overwritten in place gets a new id. Memoised per (path, size, mtime, inode) within a
+    process only, so a long-lived process rehashes a file that changed.
+    """
+    import os
+
+    path = Path(path)
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist") from None
+    if not path.is_file():
+        raise ValueError(f"checkpoint {str(path)!r} is not a file")
+    key = (os.path.abspath(path), stat.st_size, stat.st_mtime_ns, stat.st_ino)
+    if key not in _DIGESTS:
+        from .._io import file_blake2b
+
+        _DIGESTS[key] = file_blake2b(path)
+    return _DIGESTS[key]
+
+
 class EmbeddingBackend(abc.ABC):
     """A pretrained network that maps preprocessed images to fixed-size vectors.
 
     Subclasses set ``name`` and ``dim``, build the network lazily in ``_build`` (so a run
     that finds every embedding stored never loads weights) and implement ``_forward``.
+    ``checkpoint`` is a file of network weights, or one of the subclass's
+    ``checkpoint_tags`` (``"imagenet"``, ``"random"``, ...); a file's content is part of
+    the model id (:meth:`config`).
     """
 
     name = "backend"
     dim = 0
+    checkpoint_tags: tuple = ()
+    default_checkpoint = None
 
-    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu"):
+    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None):
+        if weights is not None:
+            import warnings
+
+            warnings.warn("the 'weights' argument of embedding backends is now 'checkpoint'; 'weights' will be removed "
+                          "in the next release", DeprecationWarning, stacklevel=3)
+            if checkpoint is None:
+                checkpoint = weights
         self.preprocess = preprocess or Preprocess()
         self.device = device
+        self.checkpoint = self.default_checkpoint if checkpoint is None else checkpoint
+        if self.checkpoint is not None and not self.checkpoint_file() and not self._is_tag(str(self.checkpoint)):
+            expected = f" or one of {list(self.checkpoint_tags)}" if self.checkpoint_tags else ""
+            raise FileNotFoundError(f"checkpoint {str(self.checkpoint)!r} does not exist; expected a file of weights{expected}")
         self._network = None
 
+    def _is_tag(self, text: str) -> bool:
+        return text in self.checkpoint_tags
+
+    def checkpoint_file(self) -> Path | None:
+        """The checkpoint as a path, when it names a file (tags return None)."""
+        if self.checkpoint is None:
+            return None
+        text = str(self.checkpoint)
+        if text in self.checkpoint_tags:
+            return None
+        path = Path(text)
+        if path.is_file():
+            return path
+        if path.exists():
+            raise ValueError(f"checkpoint {text!r} is not a file")
+        return None
+
+    def _checkpoint_record(self) -> dict:
+        path = self.checkpoint_file()
+        if path is not None:
+            return {"checkpoint": {"blake2b": checkpoint_digest(path)}}
+        return {} if self.checkpoint is None else {"checkpoint": str(self.checkpoint)}
+
     def config(self) -> dict:
-        """Everything that changes the numbers an image maps to."""
-        return {"model": self.name, "dim": self.dim, "preprocess": asdict(self.preprocess)}
+        """Everything that changes the numbers an image maps to: model, preprocessing, and
+        the checkpoint's content (its BLAKE2b, not its path)."""
+        return {"model": self.name, "dim": self.dim, "preprocess": asdict(self.preprocess), **self._checkpoint_record()}
 
     @property
     def model_id(self) -> str:
@@ -136,8 +204,53 @@ class EmbeddingBackend(abc.ABC):
 
         if not isinstance(batch, torch.Tensor):
             batch = torch.from_numpy(np.asarray(batch, dtype=np.float32))
-        network = self.network
         with torch.inference_mode():
             batch = batch.to(self.device).contiguous(memory_format=torch.channels_last)
             features = self._forward(batch)
         return features.float().cpu().numpy()
+
+
+def load_state_dict(network, path, model: str) -> None:
+    """Load a state-dict checkpoint into ``network`` (``weights_only=True``), with errors naming the file.
+
+    Accepts a bare state dict or one under ``"state_dict"``/``"model"`` (the usual training
+    checkpoints). Refuses a TorchScript archive, a pickle of anything else, and missing,
+    unexpected or wrongly shaped parameters.
+    """
+    import zipfile
+
+    import torch
+
+    path = Path(path)
+    if zipfile.is_zipfile(path):
+        # torch.load hands a TorchScript archive to torch.jit.load, which runs its code: refuse it first.
+        with zipfile.ZipFile(path) as archive:
+            if any(name.endswith("constants.pkl") or "/code/" in name for name in archive.namelist()):
+                raise ValueError(f"checkpoint {path} is a TorchScript archive; {model} expects a state dict "
+                                 "(torch.save(model.state_dict(), FILE))")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"checkpoint {path} cannot be read as a state dict with weights_only=True: "
+                         f"{str(error).splitlines()[0] if str(error) else type(error).__name__}") from None
+    if isinstance(state, dict):
+        for key in ("state_dict", "model"):
+            if key in state and isinstance(state[key], dict):
+                state = state[key]
+                break
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"checkpoint {path} does not hold a state dict of tensors (got {type(state).__name__})")
+    own = network.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} (expected {tuple(own[k].shape)})" for k in own if k in state and state[k].shape != own[k].shape]
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing key(s), e.g. {missing[:3]}")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected key(s), e.g. {unexpected[:3]}")
+        if shapes:
+            parts.append(f"wrong shape(s): {'; '.join(shapes[:3])}")
+        raise ValueError(f"checkpoint {path} does not fit {model}: " + ", ".join(parts))
+    network.load_state_dict(state)

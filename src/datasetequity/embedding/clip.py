@@ -19,29 +19,34 @@ class OpenCLIP(EmbeddingBackend):
     Parameters
     ----------
     architecture : str, default="ViT-B-32"
-    pretrained : str, default="openai"
+    checkpoint : str, default="openai"
         open_clip's pretrained tag (downloaded to its cache on first use), a checkpoint
-        path, or "random" (tests).
+        file, or "random" (tests). ``pretrained`` is the old name.
     """
 
     name = "clip"
+    default_checkpoint = "openai"
 
-    def __init__(self, architecture: str = "ViT-B-32", *, pretrained: str = "openai", preprocess: Preprocess | None = None,
-                 device: str = "cpu", weights=None, image_size: int = 224):
+    def __init__(self, architecture: str = "ViT-B-32", *, checkpoint=None, preprocess: Preprocess | None = None,
+                 device: str = "cpu", weights=None, image_size: int = 224, pretrained=None):
         preprocess = preprocess or Preprocess(size=image_size, resize="center-crop", mean=CLIP_MEAN, std=CLIP_STD, crop_fraction=1.0)
-        super().__init__(preprocess=preprocess, device=device)
-        self.architecture, self.pretrained = architecture, str(weights or pretrained)
+        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights)
+        self.architecture = architecture
         self.name = f"open_clip:{architecture}"
         self.dim = _KNOWN_DIMS.get(architecture)  # otherwise read from the model when it is built
 
-    def config(self) -> dict:
-        return super().config() | {"pretrained": self.pretrained}
+    def _is_tag(self, text: str) -> bool:
+        # open_clip names its pretrained weights freely ("openai", "laion2b_s34b_b79k");
+        # anything that looks like a path must be a file.
+        from pathlib import Path
+
+        return "/" not in text and "\\" not in text and Path(text).suffix.lower() not in (".pt", ".pth", ".bin", ".safetensors", ".ckpt")
 
     def _build(self):
-        import torch
 
         open_clip = require("open_clip", "clip")
-        pretrained = None if self.pretrained == "random" else self.pretrained
+        file = self.checkpoint_file()
+        pretrained = None if self.checkpoint == "random" else str(file or self.checkpoint)
         model = open_clip.create_model(self.architecture, pretrained=pretrained, device=self.device)
         self.dim = int(model.visual.output_dim)
         return model.eval()

@@ -46,7 +46,6 @@ def efficientnet_lite0_weights() -> Path:
 
 
 def _build_network():
-    import torch
     from torch import nn
     from torch.nn import functional as F
 
@@ -122,8 +121,10 @@ class EfficientNetLite0(EmbeddingBackend):
         Default: 224 x 224, whole frame squashed, pixels scaled to [-1, 1]
         (``(x - 0.5) / 0.5``), the normalisation the checkpoint expects.
     device : str, default="cpu"
-    weights : path, optional
-        Another checkpoint with the same parameter names.
+    checkpoint : path, optional
+        Another checkpoint with the same parameter names (default: the bundled one). Its
+        content is part of the model id, so its embeddings never mix with the bundled
+        model's in a store.
     runtime : {"torch", "onnx"}, default="torch"
         ``"onnx"`` exports the network once to ONNX (cached under
         ``$DATASETEQUITY_CACHE``, default ``~/.cache/datasetequity``) and runs it with ONNX
@@ -134,13 +135,26 @@ class EfficientNetLite0(EmbeddingBackend):
     name = "efficientnet-lite0"
     dim = 1280
 
-    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", weights=None, runtime: str = "torch"):
+    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, runtime: str = "torch",
+                 weights=None):
         if runtime not in ("torch", "onnx"):
             raise ValueError(f"runtime must be 'torch' or 'onnx', got {runtime!r}")
-        super().__init__(preprocess=preprocess, device=device)
-        self.weights = Path(weights) if weights else None
+        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint, weights=weights)
         self.runtime = runtime
         self._session = None
+
+    def checkpoint_path(self) -> Path:
+        """The file the network loads: the given checkpoint, else the bundled one."""
+        return self.checkpoint_file() or efficientnet_lite0_weights()
+
+    def _checkpoint_record(self) -> dict:
+        # The bundled weights keep the id they always had, whichever path names them.
+        from .base import checkpoint_digest
+
+        path = self.checkpoint_file()
+        if path is None or checkpoint_digest(path) == checkpoint_digest(efficientnet_lite0_weights()):
+            return {}
+        return super()._checkpoint_record()
 
     def config(self) -> dict:
         config = super().config()
@@ -161,8 +175,9 @@ class EfficientNetLite0(EmbeddingBackend):
             from .._optional import require
 
             ort = require("onnxruntime", "onnx")
-            weights = self.weights or efficientnet_lite0_weights()
-            key = hashlib.blake2b(f"{Path(weights).resolve()}:{Path(weights).stat().st_size}:{self.preprocess.size}".encode(), digest_size=6).hexdigest()
+            from .base import checkpoint_digest
+
+            key = hashlib.blake2b(f"{checkpoint_digest(self.checkpoint_path())}:{self.preprocess.size}".encode(), digest_size=6).hexdigest()
             cache = Path(os.environ.get("DATASETEQUITY_CACHE", Path.home() / ".cache" / "datasetequity"))
             path = cache / f"efficientnet-lite0-{self.preprocess.size}-{key}.onnx"
             if not path.is_file():
@@ -200,10 +215,10 @@ class EfficientNetLite0(EmbeddingBackend):
     def _build(self):
         import torch
 
-        path = self.weights or efficientnet_lite0_weights()
+        from .base import load_state_dict
+
         network = _build_network()
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        network.load_state_dict(state)
+        load_state_dict(network, self.checkpoint_path(), self.name)
         return network.eval().to(self.device).to(memory_format=torch.channels_last)
 
     def _forward(self, batch):

@@ -26,7 +26,7 @@ class ResNet101(EmbeddingBackend):
     Parameters
     ----------
     preset : {"imagenet", "authors"}, default="imagenet"
-    weights : path, "imagenet" or "random", default="imagenet"
+    checkpoint : path, "imagenet" or "random", default="imagenet"
         A state-dict file (loaded with ``weights_only=True``), torchvision's
         IMAGENET1K_V2 weights (downloaded to torch's cache on first use), or random
         initialisation (tests).
@@ -35,25 +35,27 @@ class ResNet101(EmbeddingBackend):
     name = "resnet101"
     dim = 2048
 
-    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", weights="imagenet", preset: str = "imagenet"):
+    checkpoint_tags = ("imagenet", "random")
+    default_checkpoint = "imagenet"
+
+    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, preset: str = "imagenet",
+                 weights=None):
         if preset not in PRESETS:
             raise ValueError(f"resnet101 preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        super().__init__(preprocess=preprocess or PRESETS[preset], device=device)
-        self.weights = weights
-
-    def config(self) -> dict:
-        return super().config() | {"weights": str(self.weights)}
+        super().__init__(preprocess=preprocess or PRESETS[preset], device=device, checkpoint=checkpoint, weights=weights)
 
     def _build(self):
         import torch
 
+        from .base import load_state_dict
+
         models = require("torchvision.models", "torchvision")
-        if self.weights == "imagenet":
+        if self.checkpoint == "imagenet":
             network = models.resnet101(weights=models.ResNet101_Weights.IMAGENET1K_V2)
         else:
             network = models.resnet101(weights=None)
-            if self.weights != "random":
-                network.load_state_dict(torch.load(self.weights, map_location="cpu", weights_only=True))
+            if self.checkpoint_file() is not None:
+                load_state_dict(network, self.checkpoint_file(), self.name)
         network.fc = torch.nn.Identity()
         return network.eval().to(self.device).to(memory_format=torch.channels_last)
 

@@ -17,15 +17,18 @@ class TimmBackend(EmbeddingBackend):
     """A timm model with its classifier removed (``num_classes=0``): pooled features.
 
     Preprocessing follows the model's own ``pretrained_cfg`` (input size, mean, std,
-    crop fraction, interpolation) unless given. ``weights`` is a checkpoint path,
+    crop fraction, interpolation) unless given. ``checkpoint`` is a state-dict file,
     "pretrained" (timm's hub download, first use only) or "random".
     """
 
-    def __init__(self, model_name: str, *, preprocess: Preprocess | None = None, device: str = "cpu", weights="pretrained"):
-        self.model_name, self.weights = model_name, str(weights)
+    checkpoint_tags = ("pretrained", "random")
+    default_checkpoint = "pretrained"
+
+    def __init__(self, model_name: str, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None):
+        self.model_name = model_name
         self.name = f"timm:{model_name}"
         self.dim = _KNOWN_DIMS.get(model_name)  # otherwise read from the model when it is built
-        super().__init__(preprocess=preprocess or self._default_preprocess(), device=device)
+        super().__init__(preprocess=preprocess or self._default_preprocess(), device=device, checkpoint=checkpoint, weights=weights)
 
     def _default_preprocess(self) -> Preprocess:
         timm = require("timm", "timm")
@@ -37,17 +40,14 @@ class TimmBackend(EmbeddingBackend):
                           std=tuple(cfg.get("std", (0.229, 0.224, 0.225))), crop_fraction=float(cfg.get("crop_pct", 0.875)),
                           interpolation=interpolation if interpolation in ("bicubic", "bilinear") else "bicubic")
 
-    def config(self) -> dict:
-        return super().config() | {"weights": self.weights}
-
     def _build(self):
-        import torch
+        from .base import load_state_dict
 
         timm = require("timm", "timm")
-        checkpoint = self.weights not in ("pretrained", "random")
-        model = timm.create_model(self.model_name, pretrained=self.weights == "pretrained", num_classes=0)
-        if checkpoint:
-            model.load_state_dict(torch.load(self.weights, map_location="cpu", weights_only=True), strict=False)
+        path = self.checkpoint_file()
+        model = timm.create_model(self.model_name, pretrained=self.checkpoint == "pretrained", num_classes=0)
+        if path is not None:
+            load_state_dict(model, path, self.name)
         self.dim = int(model.num_features)
         return model.eval().to(self.device)
 

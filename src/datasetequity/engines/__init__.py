@@ -1,5 +1,93 @@
-"""Where embedding runs: ``local`` (DataLoader workers + this process) or ``ray`` (a Ray cluster)."""
+"""Where embedding runs, registered by name: ``local`` (DataLoader workers + this process)
+or ``ray`` (a Ray cluster). Either way the results land in the same sharded store.
 
-ENGINES = ("local", "ray")
+Imports run one way: the pipeline calls :func:`embed_items`; the engines use the
+embedding backends, the decoder and the store, and none of those imports an engine.
+"""
 
-__all__ = ["ENGINES"]
+from __future__ import annotations
+
+import signal
+from dataclasses import dataclass, field
+from typing import Callable
+
+__all__ = ["ENGINES", "EmbedReport", "embed_items"]
+
+
+def _local(items, backend, config, max_pixels):
+    from .local import local_batches
+
+    return local_batches(items, backend, config, max_pixels)
+
+
+def _ray(items, backend, config, max_pixels):
+    from .ray import ray_batches
+
+    return ray_batches(items, backend, batch_size=config.resolved_batch_size(), max_pixels=max_pixels,
+                       address=config.ray_address, concurrency=config.ray_actors)
+
+
+# The one place engine names live: name -> function yielding (indices, vectors, bad) per batch.
+ENGINES: dict[str, Callable] = {"local": _local, "ray": _ray}
+
+
+@dataclass
+class EmbedReport:
+    """What an embedding pass did: how many embedded, which failed and why."""
+
+    embedded: int = 0
+    errors: list = field(default_factory=list)  # (fingerprint, reason)
+    interrupted: bool = False
+
+
+def embed_items(items, backend, store, config, *, max_pixels: int, progress: bool = True) -> EmbedReport:
+    """Embed ``items`` (name, (path, member), fingerprint) with ``backend`` into ``store``.
+
+    ``config`` (an :class:`~datasetequity.embedding.EmbedConfig`) picks the engine, batch
+    size and workers. Shards are written as they fill; on SIGINT/SIGTERM the current batch
+    finishes, what is queued is flushed, and the pass returns with ``interrupted=True``.
+    """
+    from tqdm.auto import tqdm
+
+    report = EmbedReport()
+    if not items:
+        return report
+    if config.engine not in ENGINES:
+        raise ValueError(f"engine must be one of {sorted(ENGINES)}, got {config.engine!r}")
+    batches = ENGINES[config.engine](items, backend, config, max_pixels)
+    stop = {"requested": False}
+
+    def request_stop(signum, frame):
+        stop["requested"] = True
+
+    previous = {}
+    if _in_main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, request_stop)
+    bar = tqdm(total=len(items), desc=f"embed ({backend.name}, {config.engine})", unit="img", disable=not progress)
+    try:
+        for indices, vectors, bad in batches:
+            for index, reason in bad:
+                report.errors.append((items[index][2], reason))
+            if vectors is not None and len(indices):
+                store.add([items[i][0] for i in indices], [items[i][2] for i in indices], vectors)
+                report.embedded += len(indices)
+            bar.update(len(indices) + len(bad))
+            if stop["requested"]:
+                report.interrupted = True
+                break
+    finally:
+        close = getattr(batches, "close", None)
+        if close:
+            close()
+        store.flush()
+        bar.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return report
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

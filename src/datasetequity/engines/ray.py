@@ -22,14 +22,14 @@ __all__ = ["actor_options", "ray_batches"]
 
 
 def _decode_batch(batch: dict, preprocess, max_pixels: int) -> dict:
-    from ..embedding.run import _DecodeDataset
     from ..sources.base import ParquetImage
+    from .decoding import DecodeItems
 
     items = []
     for name, path, group, row, column in zip(batch["name"], batch["path"], batch["row_group"], batch["row"], batch["column"]):
         member = ParquetImage(int(group), int(row), str(column)) if int(group) >= 0 else None
         items.append((str(name), (str(path), member), ""))
-    dataset = _DecodeDataset(items, preprocess, max_pixels)
+    dataset = DecodeItems(items, preprocess, max_pixels)
     pixels = np.zeros((len(items), 3, preprocess.size, preprocess.size), dtype=np.float32)
     errors = []
     for k in range(len(items)):
@@ -65,8 +65,8 @@ class _EmbedActor:
 def actor_options(backend, *, gpu: bool) -> dict:
     """What a model actor needs to rebuild ``backend`` exactly: everything in its model id."""
     options = {"preprocess": backend.preprocess, "device": "auto" if gpu else "cpu"}
-    if getattr(backend, "weights", None) not in (None, "imagenet", "pretrained"):
-        options["weights"] = backend.weights
+    if backend.checkpoint is not None:
+        options["checkpoint"] = str(backend.checkpoint)  # its content is in the model id
     if getattr(backend, "runtime", "torch") != "torch":
         options["runtime"] = backend.runtime  # else actors would run torch under the ONNX model id
     return options

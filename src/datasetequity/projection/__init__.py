@@ -2,16 +2,57 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from .._validation import check_embeddings, check_positive_int
-from .pca import pca
-from .tsne import DEFAULT_MAX_SAMPLES, TSNE_BACKENDS, LandmarkLayout, default_perplexity, nearest_landmarks, place_by_landmarks, resolve_dof, tsne
+from .landmarks import DEFAULT_MAX_SAMPLES, LandmarkLayout, check_max_samples, landmark_tsne, nearest_landmarks
+from .pca import PCAFit, fit_pca, pca
+from .tsne import TSNE_BACKENDS, default_perplexity, resolve_dof, tsne
 
-__all__ = ["DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "default_perplexity", "nearest_landmarks", "pca", "place_by_landmarks", "project", "resolve_dof", "tsne"]
+__all__ = [
+    "DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
+    "check_max_samples", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
+    "resolve_dof", "tsne",
+]
 
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
 TSNE_DIMS = {"tsne3d": 3, "tsne2d": 2}
+
+
+@dataclass(frozen=True)
+class Projection:
+    """What :func:`project` returns.
+
+    Attributes
+    ----------
+    points : ndarray of float32 (n_samples, n_dims)
+        The projected points, what clustering runs on.
+    params : dict
+        What was used, for the bank's record.
+    pca : PCAFit or None
+        The fitted PCA (``None`` for ``"none"``), to bring new samples into ``space``.
+    space : ndarray of float32 (n_samples, k)
+        The points in the space where neighbours are found: the PCA output for t-SNE and
+        ``"pca"``, the embeddings themselves for ``"none"``.
+    layout : LandmarkLayout or None
+        The landmarks when t-SNE embedded a subset.
+    """
+
+    points: np.ndarray
+    params: dict = field(default_factory=dict)
+    pca: PCAFit | None = None
+    space: np.ndarray | None = None
+    layout: LandmarkLayout | None = None
+
+    def __iter__(self):
+        # ``points, params = project(...)`` kept working for one release.
+        import warnings
+
+        warnings.warn("project() now returns a Projection; use .points and .params instead of unpacking it",
+                      DeprecationWarning, stacklevel=2)
+        return iter((self.points, self.params))
 
 
 def project(
@@ -25,8 +66,7 @@ def project(
     tsne_backend: str = "opentsne",
     tsne_max_samples: int | None = DEFAULT_MAX_SAMPLES,
     tsne_dof: float | str = "auto",
-    return_layout: bool = False,
-) -> tuple:
+) -> Projection:
     """Project embeddings for clustering.
 
     Parameters
@@ -49,50 +89,42 @@ def project(
         scikit-learn (reference).
     tsne_max_samples : int or None, default=5000
         Above this many samples t-SNE embeds a seeded random subset and places the rest
-        at the median of their 5 nearest subset members' coordinates; 0/None: never.
+        at the median of their 5 nearest subset members' coordinates
+        (:mod:`.landmarks`); 0/None: never.
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel; "auto" is scikit-learn's choice,
         ``max(1, dims - 1)`` (2 in 3-D), and 1 for the fft backend.
 
     Returns
     -------
-    points : ndarray of float32, shape (n_samples, n_dims)
-    params : dict
-        What was used, for the bank's record.
-    layout : LandmarkLayout or None
-        Only with ``return_layout=True``: the landmarks when t-SNE embedded a subset.
+    Projection
 
     Examples
     --------
     >>> import numpy as np
-    >>> project(np.eye(6), "pca")[0].shape
+    >>> project(np.eye(6), "pca").points.shape
     (6, 3)
     """
     if method not in PROJECTIONS:
         raise ValueError(f"projection must be one of {PROJECTIONS}, got {method!r}")
     embeddings = check_embeddings(embeddings)
     pca_components = check_positive_int(pca_components, "pca_components")
+    max_samples = check_max_samples(tsne_max_samples)
     params: dict = {"projection": method}
-    extra = (None,) if return_layout else ()
     if method == "none":
-        return (embeddings.astype(np.float32, copy=False), params) + extra
+        points = embeddings.astype(np.float32, copy=False)
+        return Projection(points, params, None, points)
     if method == "pca":
-        reduced = pca(embeddings, 3, seed)
+        fit, reduced = fit_pca(embeddings, 3, seed)
         params["pca_components"] = reduced.shape[1]
-        return (reduced, params) + extra
-    reduced = pca(embeddings, pca_components, seed)
+        return Projection(reduced, params, fit, reduced)
+    fit, reduced = fit_pca(embeddings, pca_components, seed)
     params["pca_components"] = reduced.shape[1]
-    params["tsne_max_samples"] = int(tsne_max_samples or 0)
-    coords, used, layout = tsne(
-        reduced,
-        TSNE_DIMS[method],
-        perplexity=perplexity,
-        seed=seed,
-        n_jobs=n_jobs,
-        backend=tsne_backend,
-        max_samples=tsne_max_samples,
-        dof=tsne_dof,
-        return_layout=True,
-    )
+    params["tsne_max_samples"] = max_samples
+    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof}
+    if max_samples and reduced.shape[0] > max_samples:
+        coords, used, layout = landmark_tsne(reduced, TSNE_DIMS[method], max_samples, seed=seed, n_jobs=n_jobs, **options)
+    else:
+        (coords, used), layout = tsne(reduced, TSNE_DIMS[method], seed=seed, n_jobs=n_jobs, **options), None
     params.update(used)
-    return (coords, params) + ((layout,) if return_layout else ())
+    return Projection(coords, params, fit, reduced, layout)

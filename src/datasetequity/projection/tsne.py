@@ -5,13 +5,7 @@ and its ``"auto"`` choice switches to FFT at 10k points and then fails in 3-D, s
 pass ``"bh"`` explicitly for 3-D). ``"fft"`` is our PyTorch FFT-interpolation gradient
 (:mod:`.tsne_fft`, CPU or GPU); scikit-learn's TSNE is kept as a reference method.
 
-Above ``max_samples`` points, t-SNE runs on a seeded random subset of that size (the
-landmarks) and every other point is placed at the coordinate-wise median of its 5
-nearest landmarks' coordinates (neighbours found in the input space). The pipeline then
-clusters the landmarks alone and gives every other point the majority label of those 5
-landmarks (:meth:`LandmarkLayout.spread_labels`); cluster sizes, and so likelihoods, are
-counted over all points. The median keeps a point that sits between two groups inside the
-majority group instead of on a bridge between them.
+t-SNE on a subset of landmarks, for large inputs, is :mod:`.landmarks`.
 
 The output kernel's degrees of freedom default to scikit-learn's ``max(1, dims - 1)``
 (2 in 3-D; openTSNE's own default is 1, the Cauchy kernel): see :func:`resolve_dof`.
@@ -20,19 +14,12 @@ The output kernel's degrees of freedom default to scikit-learn's ``max(1, dims -
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DEFAULT_MAX_SAMPLES", "TSNE_BACKENDS", "default_perplexity", "LandmarkLayout", "nearest_landmarks", "place_by_landmarks", "resolve_dof", "tsne"]
+__all__ = ["TSNE_BACKENDS", "default_perplexity", "resolve_dof", "tsne"]
 
 TSNE_BACKENDS = ("opentsne", "fft", "sklearn")
-# benchmarks/tsne_scaling.py (planted clusters, 10k-200k): 5,000 landmarks found the clusters
-# better than every point and kept a 200k bank near a minute. benchmarks/tsne_real_photos.py
-# (8,000 real crops): every point was better (ARI 0.95 against a median 0.86 over 2 seeds, one
-# seed 0.76) at twice the time; 2,500 landmarks 0.80. A speed/quality trade; 0 embeds all.
-DEFAULT_MAX_SAMPLES = 5000
-PLACEMENT_NEIGHBOURS = 5
 
 
 def default_perplexity(n_samples: int, perplexity: float = 30.0) -> float:
@@ -49,33 +36,15 @@ def tsne(
     n_jobs: int | None = None,
     backend: str = "opentsne",
     n_iter: int = 750,
-    max_samples: int | None = DEFAULT_MAX_SAMPLES,
     dof: float | str = "auto",
-    return_layout: bool = False,
-) -> tuple:
-    """Embed ``points`` with t-SNE; return the coordinates and the parameters used.
+) -> tuple[np.ndarray, dict]:
+    """Embed every one of ``points`` with t-SNE; return the coordinates and the parameters used.
 
-    ``max_samples``: above this many points, embed a seeded random subset and place the
-    rest by :func:`place_by_landmarks`; ``None`` or 0 embeds every point.
     ``dof``: the output kernel's degrees of freedom, see :func:`resolve_dof`.
-    ``return_layout``: also return the :class:`LandmarkLayout` (``None`` when every point
-    was embedded), so that clustering can run on the landmarks and spread its labels.
     """
     if backend not in TSNE_BACKENDS:
         raise ValueError(f"t-SNE backend must be one of {TSNE_BACKENDS}, got {backend!r}")
-    n = points.shape[0]
-    n_jobs = n_jobs or os.cpu_count() or 1
-    if max_samples and n > max_samples:
-        if max_samples < 4 * PLACEMENT_NEIGHBOURS:
-            raise ValueError(f"max_samples must be 0 (off) or at least {4 * PLACEMENT_NEIGHBOURS}, got {max_samples!r}")
-        landmarks = np.sort(np.random.default_rng(seed).choice(n, size=max_samples, replace=False))
-        landmark_coords, used = tsne(points[landmarks], n_components, perplexity=perplexity, seed=seed,
-                                     n_jobs=n_jobs, backend=backend, n_iter=n_iter, max_samples=None, dof=dof)
-        layout = nearest_landmarks(points, landmarks, n_jobs=n_jobs)
-        used.update({"tsne_landmarks": int(max_samples), "placement": f"median of {PLACEMENT_NEIGHBOURS} nearest landmarks"})
-        return (layout.place(landmark_coords), used) + ((layout,) if return_layout else ())
-    coords, used = _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n_iter, dof)
-    return (coords, used) + ((None,) if return_layout else ())
+    return _tsne_every_point(points, n_components, perplexity, seed, n_jobs or os.cpu_count() or 1, backend, n_iter, dof)
 
 
 def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n_iter, dof) -> tuple[np.ndarray, dict]:
@@ -146,8 +115,8 @@ def resolve_dof(dof: float | str, n_components: int, backend: str) -> float:
         value = float(dof)
     except (TypeError, ValueError):
         raise ValueError(f"dof must be 'auto' or a positive number, got {dof!r}") from None
-    if not value > 0:
-        raise ValueError(f"dof must be 'auto' or a positive number, got {dof!r}")
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"dof must be 'auto' or a finite number > 0, got {dof!r}")
     if backend == "fft" and value != 1:
         raise ValueError(f"the fft backend supports dof 1 only (the Cauchy kernel), got {dof!r}")
     if backend == "sklearn" and value != sklearn_dof:
@@ -155,71 +124,3 @@ def resolve_dof(dof: float | str, n_components: int, backend: str) -> float:
     return value
 
 
-@dataclass(frozen=True)
-class LandmarkLayout:
-    """Which points were t-SNE landmarks, and each other point's nearest landmarks.
-
-    Attributes
-    ----------
-    landmarks : ndarray of int
-        Indices of the embedded points, sorted.
-    others : ndarray of int
-        Indices of every other point, sorted.
-    nearest : ndarray of int, shape (len(others), k)
-        For each of ``others``, positions in ``landmarks`` of its ``k`` nearest landmarks
-        (in the input space), nearest first.
-    """
-
-    landmarks: np.ndarray
-    others: np.ndarray
-    nearest: np.ndarray
-
-    @property
-    def n_samples(self) -> int:
-        return len(self.landmarks) + len(self.others)
-
-    def place(self, landmark_coords: np.ndarray) -> np.ndarray:
-        """Coordinates for every point: landmarks keep theirs, the others get the
-        coordinate-wise median of their nearest landmarks' coordinates."""
-        coords = np.empty((self.n_samples, landmark_coords.shape[1]), dtype=np.float32)
-        coords[self.landmarks] = landmark_coords
-        for start in range(0, len(self.others), 65536):
-            rows = slice(start, start + 65536)
-            coords[self.others[rows]] = np.median(landmark_coords[self.nearest[rows]], axis=1)
-        return coords
-
-    def spread_labels(self, landmark_labels: np.ndarray) -> np.ndarray:
-        """Labels for every point: landmarks keep theirs, the others take the label most
-        common among their nearest landmarks (a tie goes to the nearer landmark's label;
-        -1, noise, is a label like any other)."""
-        landmark_labels = np.asarray(landmark_labels)
-        labels = np.empty(self.n_samples, dtype=landmark_labels.dtype)
-        labels[self.landmarks] = landmark_labels
-        votes = landmark_labels[self.nearest]
-        counts = np.stack([(votes == votes[:, [j]]).sum(axis=1) for j in range(votes.shape[1])], axis=1)
-        labels[self.others] = votes[np.arange(len(votes)), counts.argmax(axis=1)]
-        return labels
-
-
-def nearest_landmarks(points: np.ndarray, landmarks: np.ndarray, *, k: int = PLACEMENT_NEIGHBOURS,
-                      n_jobs: int | None = None) -> LandmarkLayout:
-    """Find every non-landmark point's ``k`` nearest landmarks in ``points``' space."""
-    from sklearn.neighbors import NearestNeighbors
-
-    landmarks = np.sort(np.asarray(landmarks))
-    others = np.setdiff1d(np.arange(points.shape[0]), landmarks, assume_unique=True)
-    k = min(k, len(landmarks))
-    nearest = np.empty((len(others), k), dtype=np.int64)
-    index = NearestNeighbors(n_neighbors=k, n_jobs=n_jobs).fit(points[landmarks])
-    for start in range(0, len(others), 65536):
-        chunk = others[start:start + 65536]
-        nearest[start:start + len(chunk)] = index.kneighbors(points[chunk], return_distance=False)
-    return LandmarkLayout(landmarks, others, nearest)
-
-
-def place_by_landmarks(points: np.ndarray, landmarks: np.ndarray, landmark_coords: np.ndarray, *,
-                       k: int = PLACEMENT_NEIGHBOURS, n_jobs: int | None = None) -> np.ndarray:
-    """Coordinates for every point: landmarks keep theirs, the others get the coordinate-wise
-    median of their ``k`` nearest landmarks' coordinates (neighbours in ``points``' space).
-    """
-    return nearest_landmarks(points, landmarks, k=k, n_jobs=n_jobs).place(landmark_coords)

@@ -36,26 +36,36 @@ def _image_root(bank: LikelihoodBank) -> Path | None:
     return Path(root) if root else None
 
 
-def load_thumbnail(root: Path | None, relpath, size: int):
-    """A JPEG thumbnail (bytes) of the bank row's image, or None if it cannot be read."""
+def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None = None):
+    """A JPEG thumbnail (bytes) of the bank row's image, or None if it cannot be read.
+
+    ``member`` is ``(row_group, row)`` for an image stored inside a Parquet file (Waymo);
+    banks of format 1 wrote that as ``"file.parquet#row_group:row"``, still read here.
+    """
     from ..decode import DecodeError, decode_image
 
     if relpath is None or (isinstance(relpath, float) and np.isnan(relpath)):
         return None
     relpath = str(relpath)
+
+    def resolve(name: str) -> Path:
+        return Path(name) if Path(name).is_absolute() or root is None else root / name
+
     try:
-        if "#" in relpath:  # an image inside a Parquet file: "file.parquet#row_group:row"
+        path = resolve(relpath)
+        if member is None and not path.exists() and "#" in relpath:
+            name, position = relpath.rsplit("#", 1)
+            if resolve(name).is_file() and ":" in position:
+                path, member = resolve(name), tuple(int(v) for v in position.split(":"))
+        if member is not None:
             import pyarrow.parquet as pq
 
-            name, position = relpath.rsplit("#", 1)
-            group, row = (int(v) for v in position.split(":"))
-            path = Path(name) if Path(name).is_absolute() or root is None else root / name
+            group, row = member
             with pq.ParquetFile(path) as handle:
                 column = next(c for c in handle.schema_arrow.names if c.endswith("].image"))
-                data = handle.read_row_group(group, columns=[column]).column(0)[row].as_py()
+                data = handle.read_row_group(int(group), columns=[column]).column(0)[int(row)].as_py()
             image = decode_image(data, draft_size=(size, size))
         else:
-            path = Path(relpath) if Path(relpath).is_absolute() or root is None else root / relpath
             image = decode_image(path, draft_size=(size, size))
     except (DecodeError, OSError, ValueError, StopIteration, IndexError):
         return None
@@ -63,6 +73,13 @@ def load_thumbnail(root: Path | None, relpath, size: int):
     buffer = io.BytesIO()
     image.save(buffer, "JPEG", quality=72)
     return buffer.getvalue()
+
+
+def _member(table, i: int):
+    if "row_group" not in table or "row" not in table:
+        return None
+    group, row = table["row_group"].iloc[i], table["row"].iloc[i]
+    return None if pd.isna(group) or pd.isna(row) else (int(group), int(row))
 
 
 def _data_uri(data: bytes | None) -> str | None:
@@ -131,7 +148,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
     for i in keep.tolist():
         thumb = -1
         if thumbnails and i in hover:
-            uri = _data_uri(load_thumbnail(root, table["path"].iloc[i], 64))
+            uri = _data_uri(load_thumbnail(root, table["path"].iloc[i], 64, _member(table, i)))
             if uri:
                 thumb = len(thumbs)
                 thumbs.append(uri)
@@ -147,9 +164,9 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
         for cluster_id, size, likelihood in rows:
             members = table[table["cluster_id"] == cluster_id] if cluster_id is not None else noise
             images = []
-            for row in members.head(limits.gallery_images).itertuples():
-                images.append({"id": str(row.sample_id), "likelihood": float(row.likelihood),
-                               "src": _data_uri(load_thumbnail(root, row.path, 112)) if thumbnails else None})
+            for i in members.head(limits.gallery_images).index:
+                images.append({"id": str(table["sample_id"].iloc[i]), "likelihood": float(table["likelihood"].iloc[i]),
+                               "src": _data_uri(load_thumbnail(root, table["path"].iloc[i], 112, _member(table, i))) if thumbnails else None})
             out.append({"cluster": cluster_id, "size": int(size), "likelihood": float(likelihood), "label": label, "images": images})
         return out
     rare_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.head(limits.gallery_clusters).itertuples()]

@@ -12,6 +12,9 @@ __all__ = ["BDD100KSource"]
 
 _SPLITS = ("train", "val", "test")
 _CATEGORIES = ("car", "pedestrian", "rider", "truck", "bus", "train", "motorcycle", "bicycle", "traffic light", "traffic sign")
+# The 2018 label files name three classes differently; the official toolkit's detection
+# config (bdd100k/configs/det.toml, its name mapping) reads them as these.
+_OLD_NAMES = {"person": "pedestrian", "bike": "bicycle", "motor": "motorcycle"}
 
 
 @register_source("bdd100k")
@@ -25,7 +28,7 @@ class BDD100KSource(Source):
 
     name = "bdd100k"
 
-    def __init__(self, root, split: str = "train", **_ignored):
+    def __init__(self, root, split: str = "train"):
         super().__init__(root)
         if split not in _SPLITS:
             raise ValueError(f"BDD100K split must be one of {_SPLITS}, got {split!r}")
@@ -54,7 +57,8 @@ class BDD100KSource(Source):
         for frame in frames:
             stem = Path(frame["name"]).stem
             attributes = frame.get("attributes") or {}
-            counts = Counter(label.get("category") for label in frame.get("labels") or [])
+            categories = (label.get("category") for label in frame.get("labels") or [])
+            counts = Counter(_OLD_NAMES.get(c, c) for c in categories)
             out[stem] = {
                 "weather": attributes.get("weather"),
                 "scene": attributes.get("scene"),

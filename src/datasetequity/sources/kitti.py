@@ -44,7 +44,7 @@ class KittiSource(Source):
 
     name = "kitti"
 
-    def __init__(self, root, split: str = "train", split_file=None, **_ignored):
+    def __init__(self, root, split: str = "train", split_file=None):
         super().__init__(root)
         if split not in _SPLITS and split_file is None:
             raise ValueError(f"KITTI split must be one of {_SPLITS}, got {split!r} (or pass split_file)")

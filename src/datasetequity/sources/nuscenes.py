@@ -90,7 +90,7 @@ class NuScenesSource(Source):
     name = "nuscenes"
 
     def __init__(self, root, version: str = "v1.0-trainval", split: str = "train", split_file=None,
-                 cameras=("CAM_FRONT",), **_ignored):
+                 cameras=("CAM_FRONT",)):
         super().__init__(root)
         if isinstance(cameras, str):
             cameras = [c.strip() for c in cameras.split(",") if c.strip()]

@@ -7,7 +7,7 @@ from typing import Callable
 
 from .base import Source
 
-__all__ = ["available_sources", "create_source", "register_source", "resolve_source"]
+__all__ = ["available_sources", "create_source", "register_source", "resolve_source", "source_options"]
 
 _REGISTRY: dict[str, Callable[..., Source]] = {}
 
@@ -32,7 +32,27 @@ def create_source(name: str, root, **options) -> Source:
         factory = _REGISTRY[name]
     except KeyError:
         raise ValueError(f"unknown dataset {name!r}; expected one of {available_sources()}") from None
+    accepted = source_options(name)
+    unknown = [key for key in options if key not in accepted]
+    if unknown:
+        # An option the source would not read must not be dropped without a word.
+        flags = ", ".join(_flag(key) for key in unknown)
+        takes = ", ".join(_flag(key) for key in accepted) or "no options"
+        raise ValueError(f"{flags} does not apply to the {name} source (it takes {takes})")
     return factory(root, **options)
+
+
+def source_options(name: str) -> list[str]:
+    """The options (keyword arguments besides ``root``) the source ``name`` takes."""
+    import inspect
+
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    parameters = inspect.signature(_REGISTRY[name]).parameters
+    return [key for key, p in list(parameters.items())[1:] if p.kind in kinds]
+
+
+def _flag(option: str) -> str:
+    return "--" + option.replace("_", "-")
 
 
 def resolve_source(location, dataset: str | None = None, **options) -> Source:

@@ -8,7 +8,6 @@ stable per-image id of its own.
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from .base import ParquetImage, Sample, Source
 from .registry import register_source
@@ -40,7 +39,7 @@ class WaymoSource(Source):
 
     name = "waymo"
 
-    def __init__(self, root, split: str = "training", cameras=("FRONT",), **_ignored):
+    def __init__(self, root, split: str = "training", cameras=("FRONT",)):
         super().__init__(root)
         split = {"train": "training", "val": "validation", "test": "testing"}.get(split, split)
         if split not in _SPLITS:
@@ -94,14 +93,33 @@ class WaymoSource(Source):
                 for group in range(handle.num_row_groups):
                     keys = handle.read_row_group(group, columns=list(_KEYS)).to_pydict()
                     for row, (segment, timestamp, camera) in enumerate(zip(*(keys[k] for k in _KEYS))):
-                        if int(camera) not in wanted:
+                        camera = _camera_number(camera, path)
+                        if camera not in wanted:
                             continue
                         if stats is None:
                             stats = self._stats(segment)
-                        sample_id = f"{segment}_{int(timestamp)}_{int(camera)}"
-                        metadata = {"segment": segment, "timestamp": int(timestamp), "camera": names.get(int(camera), str(camera)),
-                                    **stats.get(int(timestamp), {})}
+                        sample_id = f"{segment}_{int(timestamp)}_{camera}"
+                        # Where the image sits is typed columns (row_group, row), not a "file#g:r" string.
+                        metadata = {"segment": segment, "timestamp": int(timestamp), "camera": names.get(camera, str(camera)),
+                                    **stats.get(int(timestamp), {}), "row_group": group, "row": row}
                         member = ParquetImage(group, row, IMAGE_COLUMN)
-                        relpath = f"{self._relpath(path)}#{group}:{row}"
-                        samples.append(Sample(sample_id, path, relpath, metadata, member=member))
+                        samples.append(Sample(sample_id, path, self._relpath(path), metadata, member=member))
         return sorted(samples, key=lambda s: s.sample_id)
+
+
+def _camera_number(value, path) -> int:
+    """``key.camera_name`` as Waymo's camera number: an integer (the v2 schema), or the same
+    stored as text (``"1"``) or as the camera's name (``"FRONT"``)."""
+    if isinstance(value, bool) or value is None:
+        raise ValueError(f"{path}: key.camera_name must be a camera number 1-5 or name, got {value!r}")
+    if isinstance(value, str):
+        text = value.strip()
+        if text.upper() in WAYMO_CAMERAS:
+            return WAYMO_CAMERAS[text.upper()]
+        if text.isdigit():
+            return int(text)
+        raise ValueError(f"{path}: key.camera_name {value!r} is neither a camera number 1-5 nor one of {sorted(WAYMO_CAMERAS)}")
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: key.camera_name must be a camera number 1-5 or name, got {value!r}") from None

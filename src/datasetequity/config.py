@@ -1,0 +1,278 @@
+"""The embedding options, defined once: :class:`EmbedConfig`.
+
+The Python API takes one ``EmbedConfig``; the command line builds its flags from the
+fields below (their ``metadata`` holds the help text), and ``bank.json`` records the fields
+that change an embedding (:meth:`EmbedConfig.record`) so that ``score`` rebuilds exactly
+the model a bank was made with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass, field, fields
+
+from .engines import ENGINES
+
+__all__ = ["DEPRECATED_NAMES", "EmbedConfig", "VIEW_COMBINE"]
+
+VIEW_COMBINE = ("mean", "concat")
+ENGINE_NAMES = tuple(ENGINES)
+STORE_DTYPES = ("float32", "float16")
+RUNTIMES = ("torch", "onnx")
+DEFAULT_MODEL = "efficientnet-lite0"
+MAX_IMAGE_SIZE = 4096
+# Old option names users may have in scripts and config files: accepted for one release.
+DEPRECATED_NAMES = {"weights": "checkpoint"}
+
+
+def _option(default, help: str, **cli):
+    return field(default=default, metadata={"help": help, **cli})
+
+
+def _models() -> list[str]:
+    from .embedding.registry import available_embeddings
+
+    return available_embeddings()
+
+
+@dataclass(frozen=True)
+class EmbedConfig:
+    """How images become embeddings: model, checkpoint, preprocessing, device, engine.
+
+    Every field is checked when the config is made (``ValueError``/``TypeError`` naming
+    the field and what was expected), before any image is read.
+
+    Examples
+    --------
+    >>> config = EmbedConfig(batch_size=16)
+    >>> config.model, config.batch_size
+    ('efficientnet-lite0', 16)
+    >>> EmbedConfig(image_size=100000)
+    Traceback (most recent call last):
+    ...
+    ValueError: image_size must be an integer in [8, 4096], got 100000
+    """
+
+    model: str = _option(DEFAULT_MODEL, "embedding backend: {models} (default: %(default)s); all but "
+                         "efficientnet-lite0 need an extra, see docs/backends.md")
+    checkpoint: str | None = _option(None, "network weights to load instead of the backend's own (a state-dict file; "
+                                     "resnet101 also 'imagenet'/'random', timm 'pretrained'/'random'); its content is "
+                                     "part of the model id", type=str)
+    runtime: str | None = _option(None, "efficientnet-lite0 on ONNX Runtime: about 1.7x eager PyTorch on CPU "
+                                  "(extra 'onnx'); default torch", choices=RUNTIMES)
+    preset: str | None = _option(None, "resnet101 preprocessing preset: imagenet (default) or authors "
+                                 "(384x384, Normalize(0.5, 0.5))", choices=("imagenet", "authors"))
+    resize: str = _option("squash", "efficientnet-lite0 input: squash the whole frame to a square, or center-crop "
+                          "as ImageNet (default: %(default)s)", choices=("squash", "center-crop"))
+    image_size: int = _option(224, f"efficientnet-lite0 input side in pixels, 8-{MAX_IMAGE_SIZE} (default: %(default)s)", type=int)
+    draft: bool = _option(True, "decode JPEGs at full size instead of letting the decoder downscale in the DCT domain",
+                          flag="--no-draft")
+    device: str = _option("cpu", "torch device: cpu, cuda, cuda:1, mps (default: %(default)s)")
+    batch_size: int | None = _option(None, "images per inference batch (default: 8 on CPU, where larger batches run "
+                                     "slower, 64 on CUDA)", type=int)
+    workers: int | None = _option(None, "DataLoader decode workers (default: 0 for small inputs, else up to 4)", type=int)
+    max_pixels: int | None = _option(None, "refuse images with more pixels (default: 178,956,970, as Pillow)", type=int)
+    store_dtype: str = _option("float32", "embedding storage type (default: %(default)s)", choices=STORE_DTYPES)
+    shard_size: int = _option(1024, "embeddings per store shard, the most a kill can lose (default: %(default)s)", type=int)
+    view_combine: str = _option("mean", "how a sample's several camera embeddings become one: their mean, or "
+                                "concatenation (default: %(default)s)", choices=VIEW_COMBINE)
+    engine: str = _option("local", "local: DataLoader workers and this process; ray: Ray Data tasks and model "
+                          "actors (extra 'ray') (default: %(default)s)", choices=ENGINE_NAMES)
+    ray_address: str | None = _option(None, "Ray cluster to join (default: $RAY_ADDRESS, else a local Ray instance)", type=str)
+    ray_actors: int | None = _option(None, "model actors (default: one per GPU, else half the CPUs)", type=int)
+
+    def __post_init__(self):
+        _check_str(self.model, "model")
+        if self.model not in _models():
+            prefix, _, rest = self.model.partition(":")
+            if not (rest and f"{prefix}:<name>" in _models()):
+                raise ValueError(f"unknown embedding model {self.model!r}; expected one of {_models()}")
+        if self.checkpoint is not None:
+            _check_str(self.checkpoint, "checkpoint", allow_path=True)
+            object.__setattr__(self, "checkpoint", str(self.checkpoint))
+        _check_choice(self.runtime, "runtime", RUNTIMES, optional=True)
+        _check_choice(self.preset, "preset", ("imagenet", "authors"), optional=True)
+        _check_choice(self.resize, "resize", ("squash", "center-crop"))
+        _check_int(self.image_size, "image_size", 8, MAX_IMAGE_SIZE)
+        if not isinstance(self.draft, bool):
+            raise TypeError(f"draft must be true or false, got {self.draft!r}")
+        _check_device(self.device)
+        _check_int(self.batch_size, "batch_size", 1, optional=True)
+        _check_int(self.workers, "workers", 0, optional=True)
+        _check_int(self.max_pixels, "max_pixels", 1, optional=True)
+        _check_choice(self.store_dtype, "store_dtype", STORE_DTYPES)
+        _check_int(self.shard_size, "shard_size", 1)
+        _check_choice(self.view_combine, "view_combine", VIEW_COMBINE)
+        _check_choice(self.engine, "engine", ENGINE_NAMES)
+        if self.ray_address is not None:
+            _check_str(self.ray_address, "ray_address")
+        _check_int(self.ray_actors, "ray_actors", 1, optional=True)
+        # Options that only one backend or engine reads are refused elsewhere, not dropped.
+        if self.runtime == "onnx" and self.model != DEFAULT_MODEL:
+            raise ValueError(f"runtime 'onnx' is available for {DEFAULT_MODEL} only, not {self.model!r}")
+        if self.preset is not None and self.model != "resnet101":
+            raise ValueError(f"preset applies to resnet101 only; {self.model!r} brings its own preprocessing")
+        if self.model != DEFAULT_MODEL:
+            changed = [name for name in ("resize", "image_size", "draft") if getattr(self, name) != _DEFAULTS[name]]
+            if changed:
+                raise ValueError(f"{', '.join(changed)} shape(s) the {DEFAULT_MODEL} input only; {self.model!r} brings its own "
+                                 "preprocessing")
+        if self.engine != "ray":
+            given = [name for name in ("ray_address", "ray_actors") if getattr(self, name) is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} need(s) engine 'ray', got engine {self.engine!r}")
+
+    def resolved_batch_size(self) -> int:
+        """``batch_size``, or 8 on CPU and 64 on a GPU.
+
+        EfficientNet-Lite0 on 2 CPU threads runs 72 img/s at batch 4-8 but 46 img/s at batch
+        32 (its depthwise convolutions stop fitting in cache;
+        benchmarks/results/embedding_throughput.md); embeddings do not depend on it.
+        """
+        if self.batch_size is not None:
+            return self.batch_size
+        return 8 if self.device.startswith("cpu") else 64
+
+    # -- building -------------------------------------------------------------------------
+    @classmethod
+    def from_options(cls, options: dict, *, base: "EmbedConfig | None" = None) -> "EmbedConfig":
+        """A config from keyword options (old names accepted with a DeprecationWarning);
+        an unknown key is a TypeError naming it."""
+        options = dict(options)
+        for old, new in DEPRECATED_NAMES.items():
+            if old in options:
+                warnings.warn(f"the embedding option {old!r} is now {new!r}; {old!r} will be removed in the next release",
+                              DeprecationWarning, stacklevel=3)
+                value = options.pop(old)
+                options.setdefault(new, value)
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - names)
+        if unknown:
+            raise TypeError(f"unknown embedding option(s) {unknown}; expected some of {sorted(names)}")
+        return dataclasses.replace(base or cls(), **options)
+
+    def backend_options(self) -> dict:
+        """Keyword arguments of the backend's constructor that this config sets."""
+        from .embedding.base import Preprocess
+
+        options: dict = {"device": self.device}
+        if self.model == DEFAULT_MODEL:
+            options["preprocess"] = Preprocess(size=self.image_size, resize=self.resize, draft=self.draft)
+        if self.checkpoint is not None:
+            options["checkpoint"] = self.checkpoint
+        if self.runtime is not None:
+            options["runtime"] = self.runtime
+        if self.preset is not None:
+            options["preset"] = self.preset
+        return options
+
+    def create_backend(self, **overrides):
+        """The embedding backend this config describes."""
+        from .embedding.registry import create_embedding
+
+        return create_embedding(self.model, **{**self.backend_options(), **overrides})
+
+    def record(self, backend) -> dict:
+        """What ``bank.json`` keeps of the model: the id, the backend's config, and every
+        field that rebuilds it (:meth:`from_record`)."""
+        from pathlib import Path
+
+        rebuild = {name: getattr(self, name) for name in _MODEL_FIELDS}
+        if self.checkpoint is not None and Path(self.checkpoint).is_file():
+            rebuild["checkpoint"] = str(Path(self.checkpoint).resolve())
+        return {"id": backend.model_id, **backend.config(), "view_combine": self.view_combine, "embed": rebuild}
+
+    @classmethod
+    def from_record(cls, record: dict, **overrides) -> "EmbedConfig":
+        """The config a bank's model was made with (``bank.json``'s ``model``), with
+        ``overrides`` (device, batch size, ...: what does not change an embedding)."""
+        rebuild = dict(record.get("embed") or {})
+        if not rebuild:
+            # Banks written before the record kept every field: name and preprocessing only.
+            preprocess = record.get("preprocess") or {}
+            rebuild = {"model": record.get("model", DEFAULT_MODEL)}
+            if rebuild["model"] == DEFAULT_MODEL:
+                rebuild.update({k: preprocess[k] for k in ("resize", "draft") if k in preprocess})
+                if "size" in preprocess:
+                    rebuild["image_size"] = preprocess["size"]
+            if record.get("runtime"):
+                rebuild["runtime"] = record["runtime"]
+        rebuild["view_combine"] = record.get("view_combine", "mean")
+        unchanging = {name for name in _MODEL_FIELDS} | {"view_combine"}
+        changed = sorted(set(overrides) & unchanging)
+        if changed:
+            raise ValueError(f"{', '.join(changed)} change(s) the embeddings; a bank is scored with its own settings")
+        return cls(**rebuild, **overrides)
+
+    # -- command line ---------------------------------------------------------------------
+    @classmethod
+    def add_arguments(cls, group) -> None:
+        """Add one flag per field to an argparse group, with the fields' help text."""
+        for spec in fields(cls):
+            meta = spec.metadata
+            flag = meta.get("flag") or "--" + spec.name.replace("_", "-")
+            help_text = meta["help"].replace("{models}", ", ".join(_models()))
+            if spec.default is True:
+                group.add_argument(flag, dest=spec.name, action="store_false", default=None, help=help_text)
+                continue
+            kwargs = {"dest": spec.name, "default": None, "help": help_text.replace("%(default)s", str(spec.default))}
+            if "choices" in meta:
+                kwargs["choices"] = meta["choices"]
+            if "type" in meta:
+                kwargs["type"] = meta["type"]
+            group.add_argument(flag, **kwargs)
+
+    @classmethod
+    def from_namespace(cls, args) -> "EmbedConfig":
+        """A config from parsed flags: the fields that were given, defaults for the rest."""
+        given = {f.name: getattr(args, f.name) for f in fields(cls) if getattr(args, f.name, None) is not None}
+        return cls(**given)
+
+
+_MODEL_FIELDS = ("model", "checkpoint", "runtime", "preset", "resize", "image_size", "draft")
+_DEFAULTS = {f.name: f.default for f in fields(EmbedConfig)}
+
+
+def _check_str(value, name: str, allow_path: bool = False) -> None:
+    import os
+
+    if allow_path and isinstance(value, os.PathLike):
+        return
+    if not isinstance(value, str) or not value:
+        raise TypeError(f"{name} must be a non-empty string, got {value!r}")
+
+
+def _check_choice(value, name: str, allowed, optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+def _check_int(value, name: str, minimum: int, maximum: int | None = None, optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    bounds = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum or (maximum is not None and value > maximum):
+        raise ValueError(f"{name} must be an integer {bounds}, got {value!r}")
+
+
+def _check_device(device) -> None:
+    import re
+
+    if not isinstance(device, str) or not re.fullmatch(r"cpu|mps|cuda(:\d+)?", device):
+        raise ValueError(f"device must be cpu, cuda, cuda:N or mps, got {device!r}")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} was asked for, but this torch ({torch.__version__}) sees no CUDA device; use --device cpu")
+        index = int(device.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r} does not exist: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if device == "mps":
+        import torch
+
+        if not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+            raise ValueError("device 'mps' was asked for, but this torch sees no Apple GPU; use --device cpu")

@@ -1,0 +1,140 @@
+"""The package's shape: imports run one way (no cycle between modules, lazy imports included)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "src" / "datasetequity"
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+
+
+def _resolve(current: str, is_package: bool, node) -> list[str]:
+    """The package modules an import statement loads (relative and absolute)."""
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names if alias.name.startswith("datasetequity")]
+    if node.level:
+        base = current.split(".")
+        if not is_package:
+            base = base[:-1]
+        base = base[: len(base) - (node.level - 1)]
+        module = ".".join(base + ([node.module] if node.module else []))
+    else:
+        module = node.module or ""
+    if not module.startswith("datasetequity"):
+        return []
+    return [module] + [f"{module}.{alias.name}" for alias in node.names]
+
+
+def import_graph() -> dict[str, set[str]]:
+    modules = _modules()
+    graph: dict[str, set[str]] = {name: set() for name in modules}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                for target in _resolve(name, path.name == "__init__.py", node):
+                    if target in modules and target != name:
+                        graph[name].add(target)
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on_stack, found = {}, {}, [], set(), []
+    counter = [0]
+
+    def visit(node):
+        index[node] = low[node] = counter[0]
+        counter[0] += 1
+        stack.append(node)
+        on_stack.add(node)
+        for target in graph[node]:
+            if target not in index:
+                visit(target)
+                low[node] = min(low[node], low[target])
+            elif target in on_stack:
+                low[node] = min(low[node], index[target])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in graph:
+        if node not in index:
+            visit(node)
+    return found
+
+
+def _package_inits(graph):
+    return {name for name in graph if (PACKAGE.parent / name.replace(".", "/") / "__init__.py").is_file()}
+
+
+def module_graph() -> dict[str, set[str]]:
+    """Module -> the modules importing it loads. Importing a package runs its ``__init__``,
+    which imports its modules: an edge to another package's ``__init__`` becomes edges to
+    what that ``__init__`` loads. A module's own ancestors' ``__init__`` always runs before
+    it, so edges to them are not edges of the graph."""
+    graph = import_graph()
+    inits = _package_inits(graph)
+
+    def ancestors(name):
+        parts = name.split(".")
+        return {".".join(parts[:k]) for k in range(1, len(parts))}
+
+    def loads(name, seen):
+        out = set()
+        for target in graph[name]:
+            if target in ancestors(name) or target in seen:
+                continue
+            if target in inits:
+                out |= loads(target, seen | {target}) | {target}
+            else:
+                out.add(target)
+        return out
+
+    return {name: {t for t in loads(name, {name}) if t not in inits} for name in graph if name not in inits}
+
+
+def test_no_import_cycle_between_modules():
+    assert _cycles(module_graph()) == []
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_imports_run_pipeline_to_engines_to_embedding_decode_store():
+    graph = module_graph()
+    below_engines = [m for m in graph if m.startswith(("datasetequity.embedding", "datasetequity.decode", "datasetequity.store"))]
+    for module in below_engines:
+        assert not any(t.startswith("datasetequity.engines") for t in graph[module]), module
+    for module in (m for m in graph if m.startswith("datasetequity.engines")):
+        assert "datasetequity.pipeline" not in graph[module], module
+
+
+def test_private_helpers_are_not_imported_across_modules():
+    modules = _modules()
+    offenders = []
+    for name, path in modules.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.module not in (None, "__future__"):
+                for alias in node.names:
+                    if alias.name.startswith("_") and not alias.name.startswith("__"):
+                        target = _resolve(name, path.name == "__init__.py", node)[0]
+                        offenders.append(f"{name} imports {alias.name} from {target}")
+    assert offenders == []
