@@ -166,6 +166,7 @@ def test_bad_options_are_refused_before_any_image_is_read(sample_folder, tmp_pat
         (["--eps-quantile", "5"], "eps_quantile must be a number in (0, 1]"),
         (["--image-size", "100000"], "image_size must be an integer in [8, 4096]"),
         (["--device", "bogus"], "device must be cpu, cuda, cuda:N or mps"),
+        (["--device", "cuda"], "sees no CUDA device; use --device cpu"),
         (["--preset", "authors"], "preset applies to resnet101 only"),
         (["--ray-actors", "2"], "need(s) engine 'ray'"),
         (["--checkpoint", str(tmp_path / "none.pth")], "none.pth' does not exist"),
@@ -178,8 +179,12 @@ def test_bad_options_are_refused_before_any_image_is_read(sample_folder, tmp_pat
     for text, message in [("batch-size = 8.5\n", "batch_size must be an integer"), ('draft = "false"\n', "draft must be true or false"),
                           ("model = 5\n", "model must be a non-empty string"), ("seed = 1.5\n", "seed must be an integer")]:
         config.write_text(text)
-        assert main(["analyze", str(sample_folder), "--out", str(out), "--quiet", "--config", str(config)]) == 2, text
-        assert message in capsys.readouterr().err, text
+        try:
+            rc = main(["analyze", str(sample_folder), "--out", str(out), "--quiet", "--config", str(config)])
+            printed = capsys.readouterr().err
+        except SystemExit as exit_:  # caught while reading the file: argparse's way out, with the message
+            rc, printed = 2, str(exit_)
+        assert rc == 2 and message in printed, (text, printed)
     from datasetequity import analyze
 
     with pytest.raises(TypeError, match=r"unknown option\(s\) \['bogus'\]"):

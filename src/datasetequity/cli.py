@@ -246,13 +246,24 @@ def _load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as error:
         raise SystemExit(f"datasetequity: error: {path} is not valid TOML: {error}")
+    except UnicodeDecodeError as error:
+        raise SystemExit(f"datasetequity: error: {path} is not UTF-8 text (TOML files are): {error}")
     data = data.get("datasetequity", data)
-    valid = {a.dest for a in parser._actions if a.dest not in ("help", "config", "out")}
+    if not isinstance(data, dict):
+        raise SystemExit(f"datasetequity: error: {path}: [datasetequity] must be a table of settings")
+    actions = {a.dest: a for a in parser._actions if a.dest not in ("help", "config", "out")}
     config = {}
     for key, value in data.items():
         dest = key.replace("-", "_")
-        if dest not in valid:
-            raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(valid)}")
+        if dest not in actions:
+            raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(actions)}")
+        action = actions[dest]
+        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)) and not isinstance(value, bool):
+            raise SystemExit(f"datasetequity: error: {path}: {key} must be true or false, got {value!r}")
+        if action.choices is not None and value not in action.choices:
+            raise SystemExit(f"datasetequity: error: {path}: {key} must be one of {list(action.choices)}, got {value!r}")
+        if isinstance(value, (dict, list)):
+            raise SystemExit(f"datasetequity: error: {path}: {key} must be a single value, got {value!r}")
         config[dest] = value
     return config
 
@@ -283,7 +294,7 @@ def _save_config(out: Path, args: argparse.Namespace, config=None) -> None:
         elif isinstance(value, (int, float)):
             text = repr(value)
         else:
-            text = '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+            text = '"' + _printable(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
         lines.append(f"{key} = {text}")
     write_text_atomic(out / "config.toml", "\n".join(lines) + "\n")
 
@@ -487,7 +498,8 @@ def _run_weights(args) -> int:
             table.to_parquet(tmp, index=False)
         else:
             table.to_csv(tmp, index=False)
-    print(f"wrote {len(table)} weights (eta={args.eta}, gamma={args.gamma}; range {table['weight'].min():.4f}-{table['weight'].max():.4f}) to {args.out}")
+    spread = f"; range {table['weight'].min():.4f}-{table['weight'].max():.4f}" if len(table) else "; the bank is empty"
+    print(f"wrote {len(table)} weights (eta={args.eta}, gamma={args.gamma}{spread}) to {args.out}")
     return 0
 
 
@@ -527,8 +539,11 @@ def _split_ids(split_file, folder: Path, bank) -> list[str]:
 def _run_import(args) -> int:
     from .export import import_authors_pickle
 
+    from ._lock import RunLock
+
     bank = import_authors_pickle(args.pickle, trust_pickle=args.trust_pickle)
-    bank.save(args.out)
+    with RunLock(args.out):  # the folder may be a run's, in use by an analyze
+        bank.save(args.out)
     counts = bank.counts()
     print(f"imported {counts['samples']} samples in {counts['clusters']} clusters into {args.out / 'bank.parquet'}")
     return 0
@@ -640,8 +655,24 @@ def main(argv=None) -> int:
         return runner(args)
     except (ValueError, TypeError, FileNotFoundError, NotADirectoryError, KeyError, ImportError, RunLockedError, MemoryError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
-        print(f"datasetequity: error: {message}", file=sys.stderr)
+        print(f"datasetequity: error: {_printable(message)}", file=sys.stderr)
         return 2
+    except OSError as error:
+        # An output that cannot be written: --out a file, a read-only folder, a full disk.
+        where = f"{_printable(error.filename)}: " if error.filename else ""
+        print(f"datasetequity: error: {where}{error.strerror or error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        out = getattr(args, "out", None)
+        kept = f"; what was embedded is kept in {_printable(out)}, run the same command to resume" if out else ""
+        print(f"datasetequity: interrupted{kept}", file=sys.stderr)
+        return 130
+
+
+def _printable(value) -> str:
+    from .sources.base import printable_name
+
+    return printable_name(str(value))
 
 
 if __name__ == "__main__":

@@ -80,29 +80,37 @@ def decode_image(source, *, max_pixels: int = DEFAULT_MAX_PIXELS, draft_size: tu
     DecodeError
         Empty, truncated, unreadable, unknown-format or too-large input.
     """
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
     if isinstance(source, (bytes, bytearray, memoryview)):
         label = name or "<bytes>"
         if len(source) == 0:
             raise DecodeError(f"{label}: empty image data (0 bytes)")
-        stream = io.BytesIO(source)
-    else:
-        path = Path(os.fsdecode(source))
-        label = name or str(path)
+        return _decode_stream(io.BytesIO(source), label, max_pixels, draft_size)
+    path = Path(os.fsdecode(source))
+    label = name or str(path)
+    try:
+        # The file is read as the decoder asks, never whole: a multi-GB file that is no
+        # image costs its header, not its size in memory.
+        handle = open(path, "rb")
+    except FileNotFoundError:
+        raise DecodeError(f"{label}: file not found (broken symbolic link?)") from None
+    except PermissionError:
+        raise DecodeError(f"{label}: permission denied") from None
+    except IsADirectoryError:
+        raise DecodeError(f"{label}: is a directory, expected an image file") from None
+    except OSError as error:
+        raise DecodeError(f"{label}: cannot be read: {error.strerror or error}") from None
+    with handle:
         try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise DecodeError(f"{label}: file not found (broken symbolic link?)") from None
-        except PermissionError:
-            raise DecodeError(f"{label}: permission denied") from None
-        except IsADirectoryError:
-            raise DecodeError(f"{label}: is a directory, expected an image file") from None
+            empty = os.fstat(handle.fileno()).st_size == 0
         except OSError as error:
             raise DecodeError(f"{label}: cannot be read: {error.strerror or error}") from None
-        if not data:
+        if empty:
             raise DecodeError(f"{label}: empty file (0 bytes)")
-        stream = io.BytesIO(data)
+        return _decode_stream(handle, label, max_pixels, draft_size)
+
+
+def _decode_stream(stream, label: str, max_pixels: int, draft_size):
+    from PIL import Image, ImageOps, UnidentifiedImageError
 
     previous_limit = Image.MAX_IMAGE_PIXELS
     try:
@@ -114,6 +122,8 @@ def decode_image(source, *, max_pixels: int = DEFAULT_MAX_PIXELS, draft_size: tu
                 image = Image.open(stream)
             except UnidentifiedImageError:
                 raise DecodeError(f"{label}: not a recognised image format") from None
+            except OSError as error:
+                raise DecodeError(f"{label}: cannot be read: {error.strerror or error}") from None
             width, height = image.size
             if width * height > max_pixels:
                 raise DecodeError(

@@ -117,7 +117,10 @@ def _untrusted(path: Path, trust_pickle: bool):
     if not path.is_file():
         raise FileNotFoundError(f"pickle {str(path)!r} does not exist")
     with open(path, "rb") as handle:
-        return pickle.load(handle)  # noqa: S301 - the caller vouched for the file
+        try:
+            return pickle.load(handle)  # noqa: S301 - the caller vouched for the file
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as error:
+            raise ValueError(f"{path} is not a readable pickle (truncated or damaged?): {type(error).__name__}: {error}") from None
 
 
 def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle: bool = False, split_ids=None,

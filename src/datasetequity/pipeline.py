@@ -207,18 +207,22 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         self.timings_["project"] = time.perf_counter() - start
         start = time.perf_counter()
         layout = projected.layout
+        distinct = projected.points if projected.unique_index is None else projected.points[projected.unique_index]
         # With landmarks, cluster the embedded points only and let the others vote: placed
         # points sit at medians of landmark coordinates, denser than any embedded point, and
         # shifted DBSCAN's eps (docs/method.md).
         clustering = cluster_points(
-            projected.points if layout is None else projected.points[layout.landmarks],
+            projected.points if layout is None else distinct[layout.landmarks],
             method=self.cluster, eps=self.eps, min_samples=self.min_samples, eps_method=self.eps_method,
             eps_quantile=self.eps_quantile, min_cluster_size=self.min_cluster_size, hdbscan_backend=self.hdbscan_backend,
             **({"max_dbscan_bytes": self.max_dbscan_bytes} if self.max_dbscan_bytes else {}),
         )
         if layout is not None:
+            labels = layout.spread_labels(clustering.labels)
+            if projected.inverse is not None:
+                labels = labels[projected.inverse]
             clustering = replace(
-                clustering, labels=layout.spread_labels(clustering.labels),
+                clustering, labels=labels,
                 params={**clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
         result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
         self.timings_["cluster"] = time.perf_counter() - start
@@ -488,8 +492,13 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
 
     start = time.perf_counter()
     samples = source.samples()
+    result.errors.extend(getattr(source, "skipped", []))
     if not samples:
-        raise ValueError(f"no images found in {source.root} (looked for {', '.join(getattr(source, 'extensions', ()))})")
+        looked = f" (looked for {', '.join(source.extensions)})" if getattr(source, "extensions", None) else ""
+        unlisted = f"; {len(result.errors)} folder(s) could not be listed, see {out / errors_file}" if result.errors else ""
+        if result.errors:
+            _write_errors(out / errors_file, result.errors)
+        raise ValueError(f"no images found in {source.root}{looked}{unlisted}")
     cache = FingerprintCache(out / "store" / "fingerprints.parquet")
     file_fps: dict[str, str | None] = {}
 

@@ -52,6 +52,9 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     from .weights import check_gfl_parameters
 
     check_gfl_parameters(eta, gamma)
+    _check_k(k)
+    if not (isinstance(novelty_quantile, (int, float)) and 0 < novelty_quantile <= 1):
+        raise ValueError(f"novelty_quantile must be in (0, 1], got {novelty_quantile!r}")
     folder = resolve_bank_folder(bank_folder)
     bank = LikelihoodBank.load(folder)
     info = bank.meta.get("model") or {}
@@ -87,12 +90,20 @@ def knn_agreement(embeddings, labels, k: int = 10) -> dict:
     from sklearn.neighbors import NearestNeighbors
 
     X = check_embeddings(embeddings)
+    _check_k(k)
     labels = pd.Series(labels).astype("string").fillna("<missing>").to_numpy()
     if len(labels) != X.shape[0]:
         raise ValueError(f"Expected {X.shape[0]} labels, got {len(labels)}")
-    k = max(1, min(int(k), X.shape[0] - 1))
+    if X.shape[0] < 2:
+        raise ValueError("neighbourhood agreement needs at least 2 samples")
+    k = min(int(k), X.shape[0] - 1)
     _, neighbours = NearestNeighbors(n_neighbors=k + 1).fit(X).kneighbors(X)
     agreement = float(np.mean(labels[neighbours[:, 1:]] == labels[:, None]))
     _, counts = np.unique(labels, return_counts=True)
     chance = float(np.sum((counts / counts.sum()) ** 2))
     return {"k": k, "agreement": agreement, "chance": chance, "lift": agreement / chance if chance else float("nan")}
+
+
+def _check_k(k) -> None:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k (--k) must be an integer >= 1, got {k!r}")

@@ -2,7 +2,7 @@
 
 Layout under the run's output folder::
 
-    store/fingerprints.parquet          path, size, mtime_ns -> fingerprint (saves re-hashing)
+    store/fingerprints.parquet          path, size, mtime_ns, ctime_ns, inode -> fingerprint (saves re-hashing)
     store/<model_id>/store.json         model config, dim, dtype, format version
     store/<model_id>/shard-*.parquet    sample_id, fingerprint, embedding (fixed-size list)
 
@@ -35,14 +35,18 @@ def file_fingerprint(path) -> str:
 
 
 class FingerprintCache:
-    """Remembers each file's fingerprint with its size and mtime, as git's index does.
+    """Remembers each file's fingerprint with its stat, as git's index does.
 
-    A file whose path, size and modification time are unchanged is not read again.
+    A file whose path, size, modification time, status-change time and inode are all
+    unchanged is not read again. The status-change time (ctime) is what makes this safe:
+    writing a file sets it, and no user call can set it back, so a file rewritten with new
+    content of the same size and its old mtime restored (``touch -d``, ``os.utime``,
+    ``rsync -t``) is hashed again. A cache written before ctime was kept is not trusted.
     """
 
     def __init__(self, path):
         self.path = Path(path)
-        self._entries: dict[str, tuple[int, int, str]] = {}
+        self._entries: dict[str, tuple[int, int, int, int, str]] = {}
         self._dirty = False
         if self.path.is_file():
             import pyarrow.parquet as pq
@@ -50,10 +54,11 @@ class FingerprintCache:
             try:
                 table = pq.read_table(self.path).to_pydict()
                 self._entries = {
-                    p: (s, m, f) for p, s, m, f in zip(table["path"], table["size"], table["mtime_ns"], table["fingerprint"])
+                    p: (s, m, c, i, f) for p, s, m, c, i, f in
+                    zip(table["path"], table["size"], table["mtime_ns"], table["ctime_ns"], table["inode"], table["fingerprint"])
                 }
             except Exception:
-                # A damaged cache only costs re-hashing.
+                # A damaged (or older, ctime-less) cache only costs re-hashing.
                 self._entries = {}
 
     def fingerprint(self, path) -> str:
@@ -66,10 +71,11 @@ class FingerprintCache:
             # A FIFO or device would block or never end; a folder is not an image.
             raise OSError(f"not a regular file ({'directory' if stat_kind.S_ISDIR(stat.st_mode) else 'special file'})")
         cached = self._entries.get(key)
-        if cached and cached[0] == stat.st_size and cached[1] == stat.st_mtime_ns:
-            return cached[2]
+        current = (stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino)
+        if cached and cached[:4] == current:
+            return cached[4]
         value = file_fingerprint(path)
-        self._entries[key] = (stat.st_size, stat.st_mtime_ns, value)
+        self._entries[key] = (*current, value)
         self._dirty = True
         return value
 
@@ -85,7 +91,9 @@ class FingerprintCache:
                 "path": [p.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace") for p in paths],
                 "size": pa.array([self._entries[p][0] for p in paths], pa.int64()),
                 "mtime_ns": pa.array([self._entries[p][1] for p in paths], pa.int64()),
-                "fingerprint": [self._entries[p][2] for p in paths],
+                "ctime_ns": pa.array([self._entries[p][2] for p in paths], pa.int64()),
+                "inode": pa.array([self._entries[p][3] for p in paths], pa.uint64()),
+                "fingerprint": [self._entries[p][4] for p in paths],
             }
         )
         with atomic_path(self.path) as tmp:

@@ -35,13 +35,21 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
         raise FileNotFoundError(f"embeddings file {str(path)!r} does not exist")
     suffix = path.suffix.lower()
     if suffix == ".parquet":
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pq.read_table(path)
+        try:
+            table = pq.read_table(path)
+        except Exception as error:  # pyarrow raises several types for a damaged file
+            raise ValueError(f"{path} is not a readable Parquet file: {error}") from None
         for column in ("sample_id", "embedding"):
             if column not in table.column_names:
                 raise ValueError(f"{path}: expected columns 'sample_id' and 'embedding', got {table.column_names}")
         sample_ids = [str(s) for s in table.column("sample_id").to_pylist()]
+        kind = table.schema.field("embedding").type
+        lists = pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind)
+        if not lists or not (pa.types.is_floating(kind.value_type) or pa.types.is_integer(kind.value_type)):
+            raise TypeError(f"{path}: the 'embedding' column must hold lists of numbers (one vector per row), got {kind}")
         column = table.column("embedding").combine_chunks()
         lengths = np.asarray(column.value_lengths() if hasattr(column, "value_lengths") else [len(v) for v in column.to_pylist()])
         if len(column) and (lengths != lengths[0]).any():
@@ -51,7 +59,14 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
             raise ValueError(f"{path}: {column.null_count} embedding(s) are null")
         matrix = column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), -1) if len(column) else np.empty((0, 0))
     elif suffix == ".npy":
-        matrix = np.load(path, allow_pickle=allow_pickle)
+        try:
+            matrix = np.load(path, allow_pickle=allow_pickle)
+        except (ValueError, OSError, EOFError) as error:
+            raise ValueError(f"{path} is not a readable .npy matrix of numbers: {error}") from None
+        if not isinstance(matrix, np.ndarray) or matrix.ndim != 2:
+            raise ValueError(f"{path}: expected a 2-D (n_samples, n_features) matrix, got shape {getattr(matrix, 'shape', None)}")
+        if not np.issubdtype(matrix.dtype, np.number) or np.issubdtype(matrix.dtype, np.complexfloating):
+            raise TypeError(f"{path}: expected real numbers, got dtype {matrix.dtype}")
         if ids is None:
             sample_ids = [str(i) for i in range(len(matrix))]
         elif isinstance(ids, (str, Path)):

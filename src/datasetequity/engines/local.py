@@ -20,6 +20,12 @@ def _collate(items):
     return [i for i, _ in good], batch, bad
 
 
+def _worker_init(worker_id: int) -> None:
+    from .._lock import detach_from_parent
+
+    detach_from_parent()
+
+
 def local_batches(items, backend, config, max_pixels: int):
     """Yield ``(indices, vectors, bad)`` per batch: decode in workers, embed here."""
     from torch.utils.data import DataLoader
@@ -36,6 +42,7 @@ def local_batches(items, backend, config, max_pixels: int):
         collate_fn=_collate,
         persistent_workers=False,
         prefetch_factor=2 if workers > 0 else None,
+        worker_init_fn=_worker_init if workers > 0 else None,
     )
     for indices, batch, bad in loader:
         yield indices, backend.embed(batch) if batch is not None else None, bad

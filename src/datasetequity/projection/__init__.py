@@ -37,7 +37,12 @@ class Projection:
         The points in the space where neighbours are found: the PCA output for t-SNE and
         ``"pca"``, the embeddings themselves for ``"none"``.
     layout : LandmarkLayout or None
-        The landmarks when t-SNE embedded a subset.
+        The landmarks when t-SNE embedded a subset. With exact duplicates among the samples,
+        its indices are positions in ``unique_index``.
+    unique_index, inverse : ndarray of int or None
+        Set when some samples are exact duplicates: t-SNE ran on the distinct rows
+        (``space[unique_index]``) and ``points = points[unique_index][inverse]``, so copies
+        of one image share one place.
     """
 
     points: np.ndarray
@@ -45,6 +50,8 @@ class Projection:
     pca: PCAFit | None = None
     space: np.ndarray | None = None
     layout: LandmarkLayout | None = None
+    unique_index: np.ndarray | None = None
+    inverse: np.ndarray | None = None
 
     def __iter__(self):
         # ``points, params = project(...)`` kept working for one release.
@@ -117,14 +124,43 @@ def project(
     if method == "pca":
         fit, reduced = fit_pca(embeddings, 3, seed)
         params["pca_components"] = reduced.shape[1]
+        unique_index, inverse = _duplicate_rows(embeddings)
+        if unique_index is not None:  # copies of one image in one place, to the last bit
+            reduced = reduced[unique_index][inverse]
         return Projection(reduced, params, fit, reduced)
     fit, reduced = fit_pca(embeddings, pca_components, seed)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = max_samples
     options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof}
-    if max_samples and reduced.shape[0] > max_samples:
-        coords, used, layout = landmark_tsne(reduced, TSNE_DIMS[method], max_samples, seed=seed, n_jobs=n_jobs, **options)
+    # Exact duplicates (copies of one image) would be pulled apart by t-SNE's repulsion and
+    # scattered into noise: embed each distinct row once and give every copy its place.
+    unique_index, inverse = _duplicate_rows(embeddings)
+    distinct = reduced if unique_index is None else reduced[unique_index]
+    if unique_index is not None:
+        params["duplicates_merged"] = int(reduced.shape[0] - distinct.shape[0])
+    if max_samples and distinct.shape[0] > max_samples:
+        coords, used, layout = landmark_tsne(distinct, TSNE_DIMS[method], max_samples, seed=seed, n_jobs=n_jobs, **options)
     else:
-        (coords, used), layout = tsne(reduced, TSNE_DIMS[method], seed=seed, n_jobs=n_jobs, **options), None
+        (coords, used), layout = tsne(distinct, TSNE_DIMS[method], seed=seed, n_jobs=n_jobs, **options), None
     params.update(used)
-    return Projection(coords, params, fit, reduced, layout)
+    if unique_index is not None:
+        coords = coords[inverse]
+    return Projection(coords, params, fit, reduced, layout, unique_index, inverse)
+
+
+def _duplicate_rows(embeddings: np.ndarray):
+    """(first index of each distinct row, in first-seen order; each row's position among
+    them) for exact duplicates among the input rows, or (None, None) when there are none.
+
+    Rows are compared as bytes, before PCA: PCA's output for two equal rows can differ in
+    the last bits, and that would hide the copies from t-SNE's point of view.
+    """
+    rows = np.ascontiguousarray(embeddings)
+    keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    if len(first) == rows.shape[0]:
+        return None, None
+    order = np.argsort(first)  # first-seen order keeps the seeded steps independent of sorting
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order], rank[inverse.ravel()]

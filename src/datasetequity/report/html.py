@@ -45,8 +45,11 @@ def render_report(bank: LikelihoodBank, *, folder=None, limits: ReportLimits | N
                   gamma: float = 5.0, thumbnails: bool = True) -> str:
     """The report as an HTML string."""
     data = report_data(bank, folder=Path(folder) if folder else None, limits=limits, eta=eta, gamma=gamma, thumbnails=thumbnails)
-    # "</" inside a script element would end it early; JSON allows the escaped form.
-    payload = json.dumps(data, separators=(",", ":"), allow_nan=False, default=str).replace("</", "<\\/")
+    # Whatever a file name or id holds must stay data: "</script>" would end the element and
+    # "<!--<script>" would make the parser swallow its end tag, so no "<", ">" or "&" is left
+    # in the payload (JSON's \\u escapes read back as the same characters).
+    payload = (json.dumps(data, separators=(",", ":"), allow_nan=False, default=str)
+               .replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026"))
     return _PAGE.format(title=_html.escape(data["title"]), css=_asset("report.css"), js=_asset("report.js"), data=payload)
 
 

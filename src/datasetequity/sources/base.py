@@ -92,12 +92,18 @@ def read_json_list(path, what: str = "records") -> list:
 
 
 class Source(abc.ABC):
-    """A list of samples from somewhere. Subclasses set ``name`` and implement ``samples``."""
+    """A list of samples from somewhere. Subclasses set ``name`` and implement ``samples``.
+
+    What a source could not list (a folder it may not read, a name over the OS limit) goes
+    into ``skipped`` as ``(id, path, stage, reason)`` rows while ``samples`` runs; the
+    pipeline writes them to ``errors.csv`` and counts them, so nothing is left out unsaid.
+    """
 
     name = "source"
 
     def __init__(self, root):
         self.root = Path(root)
+        self.skipped: list[tuple[str, str, str, str]] = []
 
     @abc.abstractmethod
     def samples(self) -> list[Sample]:

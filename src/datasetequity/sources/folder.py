@@ -32,7 +32,20 @@ class FolderSource(Source):
 
     def samples(self) -> list[Sample]:
         found: dict[str, Sample] = {}
-        for directory, subdirs, files in os.walk(self.root, followlinks=False):
+        self.skipped = []
+
+        def unlisted(error: OSError) -> None:
+            # os.walk passes over a folder it cannot list unless told; say which and why.
+            where = Path(error.filename) if error.filename else self.root
+            try:
+                relpath = printable_name(where.relative_to(self.root).as_posix())
+            except ValueError:
+                relpath = printable_name(str(where))
+            if where == self.root:
+                raise PermissionError(f"cannot list the image folder {str(self.root)!r}: {error.strerror or error}") from None
+            self.skipped.append((relpath + "/", relpath + "/", "list", f"folder not listed: {error.strerror or error}"))
+
+        for directory, subdirs, files in os.walk(self.root, followlinks=False, onerror=unlisted):
             subdirs[:] = [d for d in subdirs if not d.startswith(".")]
             for name in files:
                 if name.startswith(".") or os.path.splitext(name)[1].lower() not in self.extensions:

@@ -38,11 +38,24 @@ class ManifestSource(Source):
 
     def _records(self):
         suffix = self.manifest.suffix.lower()
-        with open(self.manifest, encoding="utf-8", newline="") as handle:
+        # utf-8-sig: a byte-order mark (Excel writes one) is not part of the first column's name.
+        with open(self.manifest, encoding="utf-8-sig", newline="") as handle:
             if suffix == ".csv":
-                reader = csv.DictReader(handle)
-                for line, row in enumerate(reader, start=2):
-                    yield line, row
+                reader = csv.reader(handle)
+                header = next(reader, None)
+                if header is None:
+                    return
+                header = [name.strip() for name in header]
+                repeated = sorted({name for name in header if header.count(name) > 1})
+                if repeated:
+                    raise ValueError(f"{self.manifest}:1: column(s) {repeated} appear more than once in the header; "
+                                     "which one holds the value would be a guess")
+                for line, values in enumerate(reader, start=2):
+                    if not values:
+                        continue
+                    if len(values) > len(header):
+                        raise ValueError(f"{self.manifest}:{line}: {len(values)} fields, the header has {len(header)}")
+                    yield line, dict(zip(header, values + [""] * (len(header) - len(values))))
             else:
                 for line, text in enumerate(handle, start=1):
                     if not text.strip():
@@ -63,9 +76,15 @@ class ManifestSource(Source):
             key = next((c for c in _ID_COLUMNS if c in row), None)
             if key is None or "path" not in row:
                 raise ValueError(f"{self.manifest}:{line}: expected columns 'id' and 'path', got {sorted(row)}")
+            for column in (key, "path"):
+                value = row[column]
+                if value is None or isinstance(value, (bool, float, list, dict)):
+                    # JSON null would become the id "None", a float id "1.0": refuse, do not guess.
+                    raise ValueError(f"{self.manifest}:{line}: {column!r} must be a non-empty string"
+                                     f"{' or integer' if column == key else ''}, got {value!r}")
             sample_id, raw_path = str(row[key]).strip(), str(row["path"]).strip()
             if not sample_id or not raw_path:
-                raise ValueError(f"{self.manifest}:{line}: empty id or path")
+                raise ValueError(f"{self.manifest}:{line}: empty {'id' if not sample_id else 'path'}")
             if sample_id in seen:
                 raise ValueError(f"{self.manifest}:{line}: duplicate sample id {sample_id!r} (first on line {seen[sample_id]})")
             seen[sample_id] = line
@@ -80,4 +99,6 @@ class ManifestSource(Source):
                 )
             metadata = {k: v for k, v in row.items() if k not in (key, "path")}
             samples.append(Sample(sample_id, path, self._relpath(path), metadata))
+        if not samples:
+            raise ValueError(f"manifest {str(self.manifest)!r} lists no samples (expected a header and one row per image)")
         return samples
