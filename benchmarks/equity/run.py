@@ -40,6 +40,10 @@ from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
 from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402
 
 STYLES = ("invert", "blur", "night")
+# Rare kinds of another nature, for the likelihood benchmark (benchmarks/likelihoods.py):
+# scattered (each rare image unlike the others: rotated a random quarter turn, or speckled),
+# and bursts of jittered near-duplicate frames (driving data's rare scenes).
+EXTRA_STYLES = ("rotate", "speckle")
 GFL_GRID = [(eta, gamma) for eta in (0.3, 0.5, 1.0, 3.0) for gamma in (2.0, 5.0)]
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
 CLUSTERINGS = (("dbscan", {}), ("hdbscan", {}))
@@ -55,6 +59,12 @@ def stylise_digits(images: np.ndarray, style: str, rng) -> np.ndarray:
         return 16.0 - images
     if style == "blur":
         return np.stack([gaussian_filter(im, sigma=1.1) for im in images]) * 1.6
+    if style == "rotate":
+        turns = rng.integers(1, 4, size=len(images))
+        return np.stack([np.rot90(im, k) for im, k in zip(images, turns)])
+    if style == "speckle":
+        mask = rng.random(images.shape) < 0.25
+        return np.where(mask, rng.choice([0.0, 16.0], size=images.shape), images)
     # "night": low contrast, lifted black level, sensor noise
     return np.clip(images * 0.25 + 2.0 + rng.normal(0, 0.6, images.shape), 0, 16)
 
@@ -243,15 +253,23 @@ def train_and_test(task, method: str, weights: np.ndarray | None, seed: int, epo
     return {"method": method, "seed": seed, "common": common_acc, "rare": rare_acc, "worst": min(common_acc, rare_acc)}
 
 
-def methods(task, likelihood: np.ndarray, quick: bool):
+# GFL on the other estimators' likelihoods: the paper's setting, and stronger ones (a lower eta
+# lets the rarest sample weigh up to (eta + 1) / eta times the commonest).
+ESTIMATOR_GRID = [(1.0, 5.0), (0.3, 5.0), (0.1, 2.0)]
+
+
+def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = None):
     ytr = task["train"][1].numpy()
     rare = task["rare_train"]
     oracle = np.where(rare, (~rare).sum() / max(rare.sum(), 1), 1.0)
     inverse = 1.0 / likelihood
     out = [("plain CE", None, None, False), ("focal (γ=2)", None, None, True),
            ("class-balanced (Cui 2019)", class_balanced_weights(ytr), None, False)]
-    grid = [(1.0, 5.0)] if quick else GFL_GRID
+    grid = [(1.0, 5.0)] if quick else GFL_GRID + [(0.1, 2.0)]
     out += [(f"GFL η={eta:g} γ={gamma:g}", generalized_focal_weight(likelihood, eta=eta, gamma=gamma), None, False) for eta, gamma in grid]
+    for name, values in (others or {}).items():
+        out += [(f"GFL η={eta:g} γ={gamma:g} on {name}", generalized_focal_weight(values, eta=eta, gamma=gamma), None, False)
+                for eta, gamma in ESTIMATOR_GRID]
     if not quick:
         out += [("equity sampling (η=1 γ=5)", None, generalized_focal_weight(likelihood, eta=1.0, gamma=5.0), False),
                 ("inverse likelihood", inverse / inverse.mean(), None, False)]
@@ -267,24 +285,29 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--rare", type=float, default=0.03, help="rare-style share of the training set")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--no-sweep", dest="sweep", action="store_false",
+                        help="skip section 1's projection x clustering x policy sweep (benchmarks/likelihoods.py measures the estimators)")
+    parser.add_argument("--styles", nargs="+", default=None, help=f"digit styles (default: {' '.join(STYLES + EXTRA_STYLES)})")
     args = parser.parse_args()
     torch.set_num_threads(2)
     seeds = list(range(2 if args.quick else args.seeds))
     epochs = 8 if args.quick else args.epochs
-    tasks = [("digits", s) for s in (STYLES[:1] if args.quick else STYLES)] + ([] if args.quick else [("photos", "night")])
+    styles = args.styles or (STYLES[:1] if args.quick else STYLES + EXTRA_STYLES)
+    tasks = [("digits", s) for s in styles] + ([] if args.quick else [("photos", "night")])
     started = time.perf_counter()
     auroc_rows, train_rows, timing = [], [], {}
     for kind, style in tasks:
         for seed in seeds:
             t0 = time.perf_counter()
-            task = digits_task(style, seed, args.rare, with_embeddings=not args.quick) if kind == "digits" else photo_task(seed, args.rare)
+            rare_share = 0.02 if style in EXTRA_STYLES else args.rare
+            task = digits_task(style, seed, rare_share, with_embeddings=not args.quick) if kind == "digits" else photo_task(seed, rare_share)
             features = {"raw pixels": task["raw"]}
             if not args.quick:
                 features["efficientnet-lite0"] = task["embeddings"] if "embeddings" in task else efficientnet_embeddings(task["images"])
             timing.setdefault("embed", 0.0)
             timing["embed"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            if seed < (1 if args.quick else 2):
+            if args.sweep and seed < (1 if args.quick else 2):
                 for row in likelihood_sweep(features, task["rare_train"], seed):
                     auroc_rows.append({"task": task["name"], "seed": seed, **row})
             # The likelihood a user gets by default: the default pipeline on the default embeddings.
@@ -294,11 +317,14 @@ def main() -> None:
                 default = DatasetEquity(seed=seed).fit(default_features)
             timing["likelihood"] = timing.get("likelihood", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
-            for name, weights, sampler_weights, focal in methods(task, default.likelihood_, args.quick):
+            from sklearn.metrics import roc_auc_score
+
+            others = {k: v for k, v in default.likelihoods_.items() if k != "cluster"} if not args.quick else {}
+            aurocs = {k: float(roc_auc_score(task["rare_train"], 1 - v)) for k, v in default.likelihoods_.items()}
+            for name, weights, sampler_weights, focal in methods(task, default.likelihood_, args.quick, others):
                 row = train_and_test(task, name, weights, seed, epochs, sampler_weights, focal)
                 train_rows.append({"task": task["name"], "likelihood_from": "efficientnet-lite0" if not args.quick else "raw pixels",
-                                   "default_auroc": float(__import__("sklearn.metrics").metrics.roc_auc_score(task["rare_train"], 1 - default.likelihood_)),
-                                   **row})
+                                   "default_auroc": aurocs["cluster"], **{f"auroc_{k}": v for k, v in aurocs.items()}, **row})
             timing["train"] = timing.get("train", 0.0) + time.perf_counter() - t0
             print(f"{task['name']} seed {seed} done ({time.perf_counter() - started:.0f}s)", flush=True)
     write(args, auroc_rows, train_rows, timing, seeds, epochs)
@@ -321,9 +347,11 @@ def _aggregate(rows, keys, metrics):
 
 def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
     auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
-    training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"])
+    training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"]
+                          + [f"auroc_{k}" for k in ("cluster", "density", "multiscale", "combined")])
     payload = {"machine": machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
                "seconds": timing, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
+    sweep = bool(auroc)
     lines = [
         "# Evidence: appearance likelihood and loss weighting on rare styles\n",
         f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}, {payload['machine']['cpu_count']} cores; "
@@ -331,20 +359,23 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
         f"Rare style on {args.rare:.0%} of the training images; test sets half common, half rare. "
         f"Seeds {seeds}, {epochs} epochs. Time: " + ", ".join(f"{k} {v:.0f}s" for k, v in timing.items()) + ".\n",
         "## 1. Do the likelihoods find the rare-style samples? (AUROC of 1 - L, mean over seeds)\n",
-        "Best settings per task and features, and the default setting (tsne3d + dbscan + singleton):\n",
+        "Best settings per task and features, and the default setting (tsne3d + dbscan + singleton):\n" if sweep else
+        "Not swept in this run (--no-sweep): benchmarks/results/likelihoods.md measures every estimator, projection and "
+        "clustering on these kinds and more; each task below gives the default pipeline's AUROC per estimator.\n",
     ]
     best_rows = []
-    for task in sorted({r["task"] for r in auroc}):
+    for task in sorted({r["task"] for r in auroc}) if sweep else []:
         for features in sorted({r["features"] for r in auroc if r["task"] == task}):
             subset = [r for r in auroc if r["task"] == task and r["features"] == features]
             best = max(subset, key=lambda r: r["auroc"])
             default = next(r for r in subset if (r["projection"], r["clustering"], r["noise_policy"]) == ("tsne3d", "dbscan", "singleton"))
             best_rows.append([task, features, f"{best['projection']} + {best['clustering']} + {best['noise_policy']}", best["auroc"], default["auroc"],
                               default["mean_l_rare"], default["mean_l_common"]])
-    lines.append(markdown_table(["task", "features", "best setting", "best AUROC", "default AUROC", "default mean L rare", "default mean L common"], best_rows))
-    lines.append("\nEvery setting (AUROC ± std over seeds):\n")
-    lines.append(markdown_table(["task", "features", "projection", "clustering", "noise policy", "AUROC", "±", "noise"],
-                                [[r["task"], r["features"], r["projection"], r["clustering"], r["noise_policy"], r["auroc"], r["auroc_std"], r["noise"]] for r in auroc]))
+    if sweep:
+        lines.append(markdown_table(["task", "features", "best setting", "best AUROC", "default AUROC", "default mean L rare", "default mean L common"], best_rows))
+        lines.append("\nEvery setting (AUROC ± std over seeds):\n")
+        lines.append(markdown_table(["task", "features", "projection", "clustering", "noise policy", "AUROC", "±", "noise"],
+                                    [[r["task"], r["features"], r["projection"], r["clustering"], r["noise_policy"], r["auroc"], r["auroc_std"], r["noise"]] for r in auroc]))
     lines.append("\n## 2. Training a small CNN (test accuracy, mean ± std over seeds)\n")
     lines.append("GFL, sampling and inverse-likelihood use the likelihoods of the default pipeline "
                  + ("(raw pixels in --quick mode)" if args.quick else "on EfficientNet-Lite0 embeddings") + "; the oracle knows the style labels.\n")
@@ -352,9 +383,21 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
         rows = [r for r in training if r["task"] == task]
         auroc_default = rows[0]["default_auroc"]
         lines.append(f"\n### {task} (default likelihood AUROC on the training set {auroc_default:.3f})\n")
-        lines.append(markdown_table(["method", "common", "rare", "worst group", "n"],
+        lines.append("Likelihood AUROC on the training set, per estimator (the default pipeline, on the features named above): "
+                     + ", ".join(f"{k} {rows[0][f'auroc_{k}']:.3f}" for k in ("cluster", "density", "multiscale", "combined")) + ".\n")
+        plain = next(r for r in rows if r["method"] == "plain CE")
+        oracle = next(r for r in rows if r["method"] == "oracle style weights")
+        gain = oracle["rare"] - plain["rare"]
+
+        def share(r):
+            return f"{(r['rare'] - plain['rare']) / gain:.2f}" if gain > 1e-9 else "-"
+
+        lines.append(f"Oracle gain in rare accuracy over plain training: {gain:+.3f}. 'share': the part of it each method wins; "
+                     "'common Δ': its common accuracy minus plain's.\n")
+        lines.append(markdown_table(["method", "common", "rare", "worst group", "share of the oracle's gain", "common Δ", "n"],
                                     [[r["method"], f"{r['common']:.3f} ± {r['common_std']:.3f}", f"{r['rare']:.3f} ± {r['rare_std']:.3f}",
-                                      f"{r['worst']:.3f} ± {r['worst_std']:.3f}", r["n"]] for r in rows]))
+                                      f"{r['worst']:.3f} ± {r['worst_std']:.3f}", share(r), f"{r['common'] - plain['common']:+.3f}",
+                                      r["n"]] for r in rows]))
     name = "equity-quick" if args.quick else "equity"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{name}.json").write_text(__import__("json").dumps(payload, indent=1) + "\n")

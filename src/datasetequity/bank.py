@@ -41,7 +41,8 @@ BANK_COLUMNS = (
     "z",
 )
 # Columns every bank row has (BANK_COLUMNS) plus those analyze adds; anything else is metadata.
-CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint", "row_group", "row"}
+ESTIMATOR_COLUMNS = ("likelihood_cluster", "likelihood_density", "likelihood_multiscale", "likelihood_combined")
+CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint", "row_group", "row"} | set(ESTIMATOR_COLUMNS)
 _MISSING = object()
 
 
@@ -411,12 +412,13 @@ class LikelihoodBank:
         return {"samples": int(len(t)), "clusters": int(clustered.nunique()), "noise": noise}
 
     def cluster_table(self) -> pd.DataFrame:
-        """One row per cluster: id, size, likelihood, noise flag; rarest first."""
+        """One row per cluster: id, size, its cluster-size likelihood (eq. 3); rarest first."""
         t = self._table
         clustered = t[t["cluster_id"] >= 0]
+        column = "likelihood_cluster" if "likelihood_cluster" in t else "likelihood"
         table = (
             clustered.groupby("cluster_id")
-            .agg(size=("sample_id", "size"), likelihood=("likelihood", "first"))
+            .agg(size=("sample_id", "size"), likelihood=(column, "first"))
             .reset_index()
             .sort_values(["size", "cluster_id"])
             .reset_index(drop=True)

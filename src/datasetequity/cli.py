@@ -33,7 +33,8 @@ def _dof(text: str):
 
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
-    from .likelihood import NOISE_POLICIES
+    from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES
+    from .neighbors import KNN_BACKENDS
     from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
 
     g = parser.add_argument_group("projection and clustering")
@@ -64,6 +65,14 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
                    help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
                         "nearest: noise joins its nearest cluster (default: %(default)s)")
+    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="cluster",
+                   help="the estimator in the bank's likelihood column (every one gets a column of its own): cluster, the "
+                        "paper's |C_i|/max|C|; density, k-NN distance in the PCA space; multiscale, k-NN distance at "
+                        "several data-chosen scales; combined, the lower of cluster and multiscale (docs/method.md) (default: %(default)s)")
+    g.add_argument("--density-k", type=int, default=10, help="k of the density likelihood (default: %(default)s)")
+    g.add_argument("--knn-backend", choices=KNN_BACKENDS, default="auto",
+                   help="nearest neighbours for density and multiscale: auto is faiss when installed (pip install "
+                        "'datasetequity[density]'), else scikit-learn (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed for every random step (default: %(default)s)")
     g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
     g.add_argument("--max-dbscan-gb", dest="max_dbscan_bytes", type=lambda v: int(float(v) * 1e9), default=None,

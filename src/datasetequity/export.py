@@ -24,19 +24,41 @@ FILL_MISSING = ("refuse", "common")
 _PICKLE_PROTOCOL = 3
 
 
+def likelihood_fraction(likelihood: float) -> tuple[int, int]:
+    """Integers ``(a, b)`` with ``a / b == likelihood`` in Python's float division.
+
+    A float in (0, 1] is an exact binary fraction; with a power-of-two denominator up to
+    2**62 (an int64, whatever the reader stores it in) the quotient is exact for every
+    likelihood above 2**-10 and within 2**-62 of it below.
+    """
+    from fractions import Fraction
+
+    exact = Fraction(float(likelihood))
+    if exact.denominator <= 2**62:
+        return exact.numerator, exact.denominator
+    return max(1, round(exact * 2**62)), 2**62
+
+
 def cluster_info(bank: LikelihoodBank) -> dict:
     """``{sample_id: {'cluster_id', 'cluster_size', 'largest_cluster_size'}}`` with Python ints.
 
-    The authors' forks read ``cluster_size / largest_cluster_size``, which equals the
-    bank's likelihood for every sample.
+    The authors' forks read ``cluster_size / largest_cluster_size``. For the paper's
+    estimator that is the cluster's size over the largest's, the bank's likelihood; for any
+    other estimator (``--likelihood density|multiscale|combined``) the two integers are chosen so
+    that the forks' expression gives the bank's likelihood exactly
+    (:func:`likelihood_fraction`).
     """
     table = bank.to_pandas()
     if table["cluster_size"].isna().any():
         raise ValueError("this bank holds likelihoods without cluster sizes; the dd3d/bevformer formats need cluster sizes")
-    return {
-        sid: {"cluster_id": int(cid), "cluster_size": int(size), "largest_cluster_size": int(largest)}
-        for sid, cid, size, largest in zip(table["sample_id"], table["cluster_id"], table["cluster_size"], table["largest_cluster_size"])
-    }
+    estimator = (bank.meta.get("parameters") or {}).get("likelihood", "cluster")
+    info = {}
+    for sid, cid, size, largest, likelihood in zip(table["sample_id"], table["cluster_id"], table["cluster_size"],
+                                                   table["largest_cluster_size"], table["likelihood"]):
+        if estimator != "cluster" or int(size) / int(largest) != float(likelihood):
+            size, largest = likelihood_fraction(likelihood)
+        info[sid] = {"cluster_id": int(cid), "cluster_size": int(size), "largest_cluster_size": int(largest)}
+    return info
 
 
 def _fill_missing(info: dict, split_ids, policy: str) -> tuple[dict, list[str]]:
@@ -54,10 +76,9 @@ def _fill_missing(info: dict, split_ids, policy: str) -> tuple[dict, list[str]]:
             f"{len(missing)} id(s) of the split are not in the bank (skipped inputs, see errors.csv): {shown}. DD3D's loader "
             "stops with a KeyError at the first of them; pass --fill-missing common (fill_missing='common') to give them "
             "likelihood 1, the lowest weight")
-    largest = max(entry["largest_cluster_size"] for entry in info.values())
     filled = dict(info)
     for sid in missing:
-        filled[sid] = {"cluster_id": -1, "cluster_size": largest, "largest_cluster_size": largest}
+        filled[sid] = {"cluster_id": -1, "cluster_size": 1, "largest_cluster_size": 1}
     return filled, missing
 
 

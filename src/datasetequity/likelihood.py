@@ -199,3 +199,142 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
         out_cluster[row] = best
         out_likelihood[row] = likelihood[members[0]]
     return Placement(nearest, distances, out_cluster, out_likelihood, distances[:, 0] > threshold, threshold)
+
+
+# -- likelihoods from neighbourhoods (no clustering) ---------------------------------------------
+LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "combined")
+MULTISCALE_SHARES = (0.01, 0.03, 0.06)
+
+
+def density_likelihood(distances: np.ndarray, k: int = 10) -> np.ndarray:
+    """k-nearest-neighbour density likelihood, in (0, 1]; 1 = the most typical samples.
+
+    With ``d_k(i)`` the distance from sample ``i`` to its ``k``-th nearest neighbour (in
+    the PCA space), the k-NN density is proportional to ``1 / d_k(i)^m``; here
+
+    .. math:: L_i = \\min\\left(1, \\frac{\\operatorname{median}_j d_k(j)}{d_k(i)}\\right)
+
+    so the denser half of the samples gets 1 and a sample ``s`` times farther from its
+    neighbours than the median sample gets ``1/s``. It finds scattered rare samples; a
+    compact rare style, denser than anything common, gets 1 (docs/method.md).
+
+    ``distances``: each sample's nearest-neighbour distances, nearest first, itself left
+    out, at least ``k`` columns.
+    """
+    distances = np.asarray(distances, dtype=np.float64)
+    if distances.ndim != 2 or distances.shape[1] < k:
+        raise ValueError(f"Expected neighbour distances of shape (n, >= {k}), got {distances.shape}")
+    d_k = distances[:, k - 1]
+    reference = float(np.median(d_k))
+    if reference <= 0:  # more than half the samples have k exact duplicates
+        return np.where(d_k <= 0, 1.0, np.finfo(float).tiny / np.maximum(d_k, np.finfo(float).tiny)).clip(0, 1)
+    return np.minimum(1.0, reference / np.maximum(d_k, reference * 1e-12))
+
+
+def multiscale_likelihood(distances: np.ndarray, reference_distances: np.ndarray | None = None, scales=MULTISCALE_SHARES,
+                          n_reference: int | None = None) -> tuple[np.ndarray, dict]:
+    """Multi-scale k-NN density likelihood, in (0, 1]; 1 = typical.
+
+    For each scale ``q`` (a share of the data) take ``K = round(q m)`` (at least 5; ``m``
+    the number of reference samples) and each sample's distance ``d_K(i)`` to its ``K``-th
+    nearest reference sample; then
+
+    .. math:: L_i = \\min_q \\min\\left(1, \\frac{\\operatorname{median}_{j \\in R} d_K(j)}{d_K(i)}\\right)
+
+    A sample is as rare as its emptiest scale. A scattered outlier is far from its
+    neighbours at every scale. A compact rare style, or a burst of near-duplicate frames, is
+    dense at small scales but, at a scale larger than its whole group, its ``K``-th
+    neighbour lies outside the group, far away. A common sample stays near the median at
+    every scale (distances, unlike counts within a radius, change gently at a group's edge).
+    Groups larger than ``max(scales)`` of the data are not rare at any scale.
+
+    ``distances``: each sample's distances to its nearest reference samples (itself left
+    out), nearest first, at least ``K`` columns for the largest scale;
+    ``reference_distances``: the same for the reference samples among themselves (default:
+    ``distances``, when every sample is a reference). Returns the likelihoods and what was
+    used.
+    """
+    distances = np.asarray(distances, dtype=np.float64)
+    reference = distances if reference_distances is None else np.asarray(reference_distances, dtype=np.float64)
+    m = int(n_reference or reference.shape[0])
+    columns = min(distances.shape[1], reference.shape[1])
+    likelihood = np.ones(distances.shape[0])
+    used = {"scales": [], "k": [], "median_distance": []}
+    for q in scales:
+        k = int(min(columns, max(5, round(q * m))))
+        typical = float(np.median(reference[:, k - 1]))
+        d_k = distances[:, k - 1]
+        if typical > 0:
+            likelihood = np.minimum(likelihood, np.minimum(1.0, typical / np.maximum(d_k, typical * 1e-12)))
+        used["scales"].append(float(q))
+        used["k"].append(k)
+        used["median_distance"].append(typical)
+    return likelihood, used
+
+
+def neighbours_needed(n_reference: int, density_k: int = 10, scales=MULTISCALE_SHARES) -> int:
+    """How many reference neighbours the density and multi-scale likelihoods need."""
+    largest = max(5, round(max(scales) * n_reference))
+    return int(max(1, min(n_reference - 1, max(density_k, largest))))
+
+
+@dataclass(frozen=True)
+class NeighbourhoodLikelihoods:
+    """The density and multi-scale likelihoods of every sample, and how they were computed."""
+
+    density: np.ndarray
+    multiscale: np.ndarray
+    params: dict
+
+
+def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=MULTISCALE_SHARES, reference_size: int = 5000,
+                              seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None
+                              ) -> NeighbourhoodLikelihoods:
+    """:func:`density_likelihood` and :func:`multiscale_likelihood` of every row of ``space``
+    (or of ``queries``, new samples measured against ``space`` without refitting).
+
+    Neighbours are counted among a seeded reference subset of ``reference_size`` samples
+    (every sample when there are fewer), so memory and time grow linearly with N: each
+    sample's ``K`` nearest references are found in chunks and only the counts are kept.
+    The reference radii and the typical density come from the reference samples alone, so a
+    new sample gets what it would have got as one of the fitted ones.
+    """
+    from .neighbors import knn
+
+    space = np.ascontiguousarray(space, dtype=np.float32)
+    n = space.shape[0]
+    if n < 2:
+        ones = np.ones(n)
+        return NeighbourhoodLikelihoods(ones, ones, {"skipped": f"only {n} samples"})
+    m = min(n, int(reference_size))
+    reference = np.arange(n) if m == n else np.sort(np.random.default_rng(seed).choice(n, size=m, replace=False))
+    k_needed = neighbours_needed(m, density_k, scales)
+    density_k = min(density_k, k_needed)
+    ref_points = space[reference]
+    ref_distances, _, used_backend = knn(ref_points, k_needed, backend=backend)
+    density_reference = float(np.median(ref_distances[:, density_k - 1]))
+    if m == n and queries is None:
+        density = density_likelihood(ref_distances, density_k)
+        multiscale, multiscale_params = multiscale_likelihood(ref_distances, scales=scales, n_reference=m)
+    else:
+        targets = space if queries is None else np.ascontiguousarray(queries, dtype=np.float32)
+        position = np.full(n, -1, dtype=np.int64)
+        position[reference] = np.arange(m)
+        density = np.empty(len(targets))
+        multiscale = np.empty(len(targets))
+        for start in range(0, len(targets), chunk):
+            rows = np.arange(start, min(len(targets), start + chunk))
+            if queries is None:  # fitted samples: leave each reference sample's own entry out
+                distances, indices, _ = knn(ref_points, k_needed + 1, backend=backend, queries=targets[rows])
+                own = indices == position[rows][:, None]
+                keep = ~own
+                keep[own.sum(axis=1) == 0, -1] = False
+                distances = distances[keep].reshape(len(rows), k_needed)
+            else:
+                distances, _, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
+            d_k = distances[:, density_k - 1].astype(np.float64)
+            density[rows] = np.minimum(1.0, density_reference / np.maximum(d_k, max(density_reference, 1e-30) * 1e-12))
+            multiscale[rows], multiscale_params = multiscale_likelihood(distances, ref_distances, scales=scales, n_reference=m)
+    params = {"density_k": int(density_k), "multiscale": multiscale_params, "reference_samples": int(m), "knn_backend": used_backend,
+              "neighbours": int(k_needed)}
+    return NeighbourhoodLikelihoods(density, multiscale, params)

@@ -21,7 +21,8 @@ from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .config import DEPRECATED_NAMES, EmbedConfig
-from .likelihood import NOISE_POLICIES, cluster_likelihood, place_samples
+from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
+from .neighbors import KNN_BACKENDS
 from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project, resolve_dof
 from .weights import generalized_focal_weight
 
@@ -63,6 +64,17 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         HDBSCAN only: fast_hdbscan when installed (the ``hdbscan`` extra), else scikit-learn.
     noise_policy : {"singleton", "group", "nearest"}, default="singleton"
         What a noise sample's cluster is; see :func:`cluster_likelihood`.
+    likelihood : {"cluster", "density", "multiscale", "combined"}, default="cluster"
+        Which estimator ``likelihood_`` (and the bank's ``likelihood`` column) holds. Every
+        one is computed, each in ``likelihoods_`` and a bank column of its own:
+        ``cluster`` the paper's |C_i| / max |C|; ``density`` the k-NN distance in the PCA
+        space; ``multiscale`` the k-NN distance at several data-chosen scales; ``combined``
+        the lower of ``cluster`` and ``multiscale`` (docs/method.md has the formulas and
+        benchmarks/results/likelihoods.md where each wins and loses).
+    density_k : int, default=10
+        ``k`` of the density likelihood.
+    knn_backend : {"auto", "faiss", "faiss-hnsw", "sklearn"}, default="auto"
+        Nearest-neighbour search for ``density`` and ``multiscale`` (:mod:`datasetequity.neighbors`).
     seed : int, default=0
         Seeds every random step: the same inputs and seed give the same result.
     n_jobs : int, optional
@@ -83,7 +95,10 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     cluster_size_ : ndarray of int (n_samples,)
     largest_cluster_size_ : int
     likelihood_ : ndarray of float (n_samples,)
-        |C_i| / max_j |C_j| (eq. 3), in (0, 1]; 1 = most common appearance.
+        The chosen estimator's likelihood, in (0, 1]; 1 = most common appearance. With
+        ``likelihood="cluster"`` it is |C_i| / max_j |C_j| (eq. 3).
+    likelihoods_ : dict of str -> ndarray
+        Every estimator's likelihood.
     probability_ : ndarray of float (n_samples,)
         |C_i| / N (eq. 1).
     eps_ : float or None
@@ -124,6 +139,9 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         min_cluster_size: int | None = None,
         hdbscan_backend: str = "auto",
         noise_policy: str = "singleton",
+        likelihood: str = "cluster",
+        density_k: int = 10,
+        knn_backend: str = "auto",
         seed: int = 0,
         n_jobs: int | None = None,
         max_dbscan_bytes: int | None = None,
@@ -142,6 +160,9 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         self.min_cluster_size = min_cluster_size
         self.hdbscan_backend = hdbscan_backend
         self.noise_policy = noise_policy
+        self.likelihood = likelihood
+        self.density_k = density_k
+        self.knn_backend = knn_backend
         self.seed = seed
         self.n_jobs = n_jobs
         self.max_dbscan_bytes = max_dbscan_bytes
@@ -158,12 +179,15 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
             "eps_method": (self.eps_method, EPS_METHODS),
             "hdbscan_backend": (self.hdbscan_backend, HDBSCAN_BACKENDS),
             "noise_policy": (self.noise_policy, NOISE_POLICIES),
+            "likelihood": (self.likelihood, LIKELIHOOD_ESTIMATORS),
+            "knn_backend": (self.knn_backend, KNN_BACKENDS),
         }
         for name, (value, allowed) in choices.items():
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         check_positive_int(self.min_samples, "min_samples")
         check_positive_int(self.pca_components, "pca_components")
+        check_positive_int(self.density_k, "density_k")
         check_positive_int(self.seed, "seed", minimum=0)
         check_max_samples(self.tsne_max_samples)
         resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
@@ -226,6 +250,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
                 params={**clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
         result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
         self.timings_["cluster"] = time.perf_counter() - start
+        start = time.perf_counter()
+        neighbourhood = neighbourhood_likelihoods(projected.space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend)
+        self.timings_["density"] = time.perf_counter() - start
+        self.likelihoods_ = {"cluster": result.likelihood, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
+                             "combined": np.minimum(result.likelihood, neighbourhood.multiscale)}
         self.sample_ids_ = ids
         self.coordinates_ = projected.points
         self.pca_ = projected.pca
@@ -235,7 +264,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         self.is_noise_ = result.is_noise
         self.cluster_size_ = result.cluster_size
         self.largest_cluster_size_ = result.largest_cluster_size
-        self.likelihood_ = result.likelihood
+        self.likelihood_ = self.likelihoods_[self.likelihood]
         self.probability_ = result.probability
         self.eps_ = clustering.params.get("eps")
         self.n_clusters_ = clustering.n_clusters
@@ -245,6 +274,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
             "cluster": self.cluster,
             **clustering.params,
             "noise_policy": self.noise_policy,
+            "likelihood": self.likelihood,
+            "likelihood_estimators": {"density": {"k": neighbourhood.params.get("density_k")}, **{
+                k: v for k, v in neighbourhood.params.items() if k != "density_k"}},
+            "density_k": self.density_k,
+            "knn_backend": self.knn_backend,
             "seed": self.seed,
         }
         return self
@@ -264,8 +298,12 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         nearest fitted sample is farther than ``novelty_quantile`` of the fitted samples' own
         nearest-neighbour distances.
 
+        The density and multi-scale likelihoods of a new sample are measured against the fitted
+        samples (the same reference samples and radii as in fitting), without refitting.
+
         Returns one row per new sample: ``sample_id, nearest_id, nn_distance, novel,
-        cluster_id, likelihood, x, y, z``; the threshold is in ``attrs["novelty_threshold"]``.
+        cluster_id, likelihood`` (the chosen estimator's), ``likelihood_<estimator>`` for
+        each estimator, ``x, y, z``; the threshold is in ``attrs["novelty_threshold"]``.
         """
         self._check_fitted()
         ids = None if sample_ids is None else [str(s) for s in sample_ids]
@@ -274,7 +312,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         if X_new.shape[1] != n_features:
             raise ValueError(f"new embeddings have {X_new.shape[1]} features, the fitted ones {n_features}: not the same model")
         space = self.pca_.transform(X_new) if self.pca_ is not None else X_new.astype(np.float32)
-        placed = place_samples(self.space_, self.cluster_id_, self.likelihood_, space, k=k, novelty_quantile=novelty_quantile)
+        placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"], space, k=k, novelty_quantile=novelty_quantile)
+        neighbourhood = neighbourhood_likelihoods(self.space_, density_k=self.density_k, seed=self.seed, backend=self.knn_backend,
+                                                  queries=space)
+        likelihoods = {"cluster": placed.likelihood, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
+                       "combined": np.minimum(placed.likelihood, neighbourhood.multiscale)}
         if self.projection in ("pca", "none"):
             coords = space
         else:
@@ -286,7 +328,8 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
             "nn_distance": placed.distances[:, 0],
             "novel": placed.novel,
             "cluster_id": placed.cluster_id,
-            "likelihood": placed.likelihood,
+            "likelihood": likelihoods[self.likelihood],
+            **{f"likelihood_{name}": values for name, values in likelihoods.items()},
         })
         for axis, name in enumerate("xyz"):
             table[name] = coords[:, axis].astype(np.float64) if coords.shape[1] > axis and self.coordinates_.shape[1] > axis else np.nan
@@ -309,10 +352,13 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
                              "(row numbers would not be stable ids; pass [str(i) for i in range(n)] to use them anyway)")
         record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_}}
         record.update(meta or {})
+        estimators = pd.DataFrame({f"likelihood_{name}": values for name, values in self.likelihoods_.items()})
+        if metadata is not None:
+            estimators = pd.concat([estimators, metadata.reset_index(drop=True)], axis=1)
         return LikelihoodBank.from_columns(
             ids, cluster_id=self.cluster_id_, cluster_size=self.cluster_size_, largest_cluster_size=self.largest_cluster_size_,
             likelihood=self.likelihood_, probability=self.probability_, is_noise=self.is_noise_, coordinates=self.coordinates_,
-            paths=paths, metadata=metadata, meta=record,
+            paths=paths, metadata=estimators, meta=record,
         )
 
     # -- what place() needs, kept beside the bank ---------------------------------------------
@@ -366,6 +412,10 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
         model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
         model.likelihood_ = table["likelihood"].to_numpy(dtype=np.float64)
+        model.likelihoods_ = {name: table[f"likelihood_{name}"].to_numpy(dtype=np.float64) if f"likelihood_{name}" in table
+                              else model.likelihood_ for name in LIKELIHOOD_ESTIMATORS}
+        if "likelihood_cluster" not in table:  # banks of format 1: the cluster likelihood only
+            model.likelihoods_["cluster"] = (model.cluster_size_ / model.largest_cluster_size_).astype(np.float64)
         model.probability_ = table["probability"].to_numpy(dtype=np.float64)
         model.eps_ = params.get("eps")
         model.params_ = dict(params)

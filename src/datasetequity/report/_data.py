@@ -75,6 +75,34 @@ def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None =
     return buffer.getvalue()
 
 
+def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float = 0.05) -> dict:
+    """Where the computed estimators disagree: samples one calls rare (its lowest
+    ``rare_share``) and another calls common (at or above its median), rarest first."""
+    from ..bank import ESTIMATOR_COLUMNS
+
+    names = [c[len("likelihood_"):] for c in ESTIMATOR_COLUMNS if c in table]
+    out = {"computed": names, "groups": []}
+    if len(names) < 2 or len(table) < 4:
+        return out
+    values = {name: table[f"likelihood_{name}"].to_numpy(dtype=float) for name in names}
+    rare = {name: v <= np.quantile(v, rare_share) for name, v in values.items()}
+    common = {name: v >= np.median(v) for name, v in values.items()}
+    for a in names:
+        for b in names:
+            if a == b or {a, b} == {"multiscale", "combined"}:
+                continue
+            chosen = np.flatnonzero(rare[a] & common[b])
+            if not chosen.size:
+                continue
+            chosen = chosen[np.argsort(values[a][chosen], kind="stable")]
+            images = [{"id": str(table["sample_id"].iloc[i]),
+                       "values": {name: round(float(values[name][i]), 4) for name in names},
+                       "src": _data_uri(load_thumbnail(root, table["path"].iloc[i], 112, _member(table, i))) if per_group else None}
+                      for i in chosen[: max(per_group, 8)]]
+            out["groups"].append({"rare_by": a, "common_by": b, "count": int(chosen.size), "images": images})
+    return out
+
+
 def _member(table, i: int):
     if "row_group" not in table or "row" not in table:
         return None
@@ -175,6 +203,9 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
     if len(noise):
         galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
 
+    estimators = _disagreements(table, root, limits.gallery_images if thumbnails else 0)
+    estimators["chosen"] = params.get("likelihood", "cluster")
+
     edges = np.linspace(0, 1, 21)
     hist, _ = np.histogram(table["likelihood"], bins=edges)
     sizes = clusters["size"].to_numpy() if len(clusters) else np.array([], dtype=int)
@@ -198,6 +229,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
         "weights": {"chosen": [eta, gamma], "curves": [{"eta": e, "gamma": g, "p": p.round(3).tolist(),
                                                         "w": generalized_focal_weight(p, eta=e, gamma=g).round(5).tolist()} for e, g in curves]},
         "galleries": galleries,
+        "estimators": estimators,
         "attributes": _attribute_tables(bank),
         "errors": {"total": len(errors), "rows": errors[:200]},
     }

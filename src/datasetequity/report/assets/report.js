@@ -23,7 +23,8 @@
   function summary() {
     const s = D.summary, cards = document.getElementById("cards");
     const items = [["samples", s.samples], ["clusters", s.clusters], ["noise", `${s.noise} (${(100 * s.noise_fraction).toFixed(1)}%)`],
-                   ["eps", s.eps === null || s.eps === undefined ? "-" : `${fmt(s.eps)}`], ["skipped inputs", s.skipped]];
+                   ["eps", s.eps === null || s.eps === undefined ? "-" : `${fmt(s.eps)}`], ["skipped inputs", s.skipped],
+                   ["likelihood", D.estimators ? D.estimators.chosen : "cluster"]];
     for (const [k, v] of items) { const c = el("div", { class: "card" }); c.append(el("b", {}, String(v)), el("span", {}, k)); cards.append(c); }
     const params = document.getElementById("params");
     const rows = Object.entries(s.parameters || {});
@@ -146,6 +147,25 @@
           const fig = el("figure");
           fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: "image not readable" }));
           fig.append(el("figcaption", {}, `L=${fmt(im.likelihood)}`));
+          strip.append(fig);
+        }
+        box.append(strip);
+        root.append(box);
+      }
+    }
+    const est = D.estimators || { groups: [] };
+    if (est.groups.length) {
+      root.append(el("h3", {}, "Where the estimators disagree"));
+      root.append(el("p", { class: "note" }, `likelihood column: ${est.chosen}; computed: ${est.computed.join(", ")}. ` +
+        "Each row: samples among one estimator's rarest 5% that another puts at or above its median."));
+      for (const g of est.groups) {
+        const box = el("div", { class: "gallery" });
+        box.append(el("div", { class: "note" }, `rare by ${g.rare_by}, common by ${g.common_by}: ${g.count} samples`));
+        const strip = el("div", { class: "strip" });
+        for (const im of g.images) {
+          const fig = el("figure");
+          fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: im.id }));
+          fig.append(el("figcaption", {}, Object.entries(im.values).map(([k, v]) => `${k[0]}=${fmt(v)}`).join(" ")));
           strip.append(fig);
         }
         box.append(strip);

@@ -1,0 +1,79 @@
+"""All-k-nearest-neighbours in the PCA space, for the density likelihoods.
+
+``faiss`` (``pip install 'datasetequity[density]'``) when installed: its flat index is exact
+and a BLAS brute force; above ``APPROXIMATE_ABOVE`` samples its HNSW graph, approximate, with
+the recall measured in ``benchmarks/results/knn_backends.md``. Without faiss, scikit-learn's
+exact search. The backend used is recorded in the bank's parameters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["KNN_BACKENDS", "APPROXIMATE_ABOVE", "knn"]
+
+KNN_BACKENDS = ("auto", "faiss", "faiss-hnsw", "sklearn")
+# Exact brute force costs N^2 * d: at 200,000 x 50 about 2e12 flops, still seconds with BLAS.
+APPROXIMATE_ABOVE = 250_000
+
+
+def _faiss_available() -> bool:
+    try:
+        import faiss  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_backend(backend: str, n: int) -> str:
+    if backend not in KNN_BACKENDS:
+        raise ValueError(f"knn backend must be one of {KNN_BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        if not _faiss_available():
+            return "sklearn"
+        return "faiss-hnsw" if n > APPROXIMATE_ABOVE else "faiss"
+    if backend.startswith("faiss") and not _faiss_available():
+        from ._optional import require
+
+        require("faiss", "density")
+    return backend
+
+
+def knn(points: np.ndarray, k: int, *, backend: str = "auto", queries: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+    """Distances and indices of each query's ``k`` nearest points, nearest first.
+
+    Without ``queries`` the points query themselves and each point's own entry is left out
+    (an exact duplicate still counts as a neighbour at distance 0). Returns
+    ``(distances (m, k) float32 Euclidean, indices (m, k) int64, backend used)``.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    n = points.shape[0]
+    self_query = queries is None
+    queries = points if self_query else np.ascontiguousarray(queries, dtype=np.float32)
+    wanted = min(k + (1 if self_query else 0), n)
+    used = resolve_backend(backend, n)
+    if used == "sklearn":
+        from sklearn.neighbors import NearestNeighbors
+
+        distances, indices = NearestNeighbors(n_neighbors=wanted).fit(points).kneighbors(queries)
+    else:
+        import faiss
+
+        if used == "faiss":
+            index = faiss.IndexFlatL2(points.shape[1])
+        else:
+            index = faiss.IndexHNSWFlat(points.shape[1], 32)
+            index.hnsw.efConstruction = 80
+            index.hnsw.efSearch = max(64, 2 * wanted)
+        index.add(points)
+        squared, indices = index.search(queries, wanted)
+        distances = np.sqrt(np.maximum(squared, 0.0))
+    distances, indices = np.asarray(distances, np.float32), np.asarray(indices, np.int64)
+    if self_query:
+        # Drop each point's own entry (not always first when it has exact duplicates).
+        own = indices == np.arange(len(queries))[:, None]
+        keep = ~own
+        keep[own.sum(axis=1) == 0, -1] = False  # self not found (approximate search): drop the farthest
+        distances = distances[keep].reshape(len(queries), wanted - 1)
+        indices = indices[keep].reshape(len(queries), wanted - 1)
+    return distances, indices, used

@@ -1,0 +1,154 @@
+"""The neighbourhood likelihoods (density, multiscale, combined): formulas against brute force,
+what each finds, and how they travel through the bank, the exports, score and the report."""
+
+import pickle
+
+import numpy as np
+import pytest
+from sklearn.datasets import make_blobs
+from sklearn.metrics import roc_auc_score
+from sklearn.neighbors import NearestNeighbors
+
+from datasetequity import DatasetEquity, LikelihoodBank
+from datasetequity.likelihood import density_likelihood, multiscale_likelihood, neighbourhood_likelihoods
+from datasetequity.neighbors import knn
+
+
+@pytest.fixture(scope="module")
+def planted():
+    """Three common blobs, one compact rare group of 12 and 8 scattered outliers."""
+    rng = np.random.default_rng(0)
+    common, _ = make_blobs([200, 150, 120], n_features=12, cluster_std=1.0, center_box=(-10, 10), random_state=3)
+    compact = rng.normal(size=(12, 12)) * 0.1 + 25.0
+    scattered = rng.uniform(-30, 30, size=(8, 12))
+    X = np.vstack([common, compact, scattered]).astype(np.float32)
+    kind = np.array(["common"] * len(common) + ["compact"] * 12 + ["scattered"] * 8)
+    return X, kind
+
+
+def test_density_likelihood_is_the_median_k_distance_over_its_own(planted):
+    X, _ = planted
+    distances, _ = NearestNeighbors(n_neighbors=11).fit(X).kneighbors(X)
+    d10 = distances[:, 10]
+    expected = np.minimum(1.0, np.median(d10) / d10)
+    found = neighbourhood_likelihoods(X, density_k=10, backend="sklearn").density
+    np.testing.assert_allclose(found, expected, rtol=1e-5)
+    np.testing.assert_allclose(density_likelihood(distances[:, 1:], 10), expected, rtol=1e-6)
+
+
+def test_multiscale_likelihood_is_the_lowest_k_distance_ratio_over_scales(planted):
+    X, _ = planted
+    n = len(X)
+    full = np.linalg.norm(X[:, None] - X[None], axis=-1)
+    np.fill_diagonal(full, np.inf)
+    ordered = np.sort(full, axis=1)[:, : n - 1]
+    found, used = multiscale_likelihood(ordered, scales=(0.02, 0.08))
+    expected = np.ones(n)
+    for q in (0.02, 0.08):
+        d_k = ordered[:, max(5, round(q * n)) - 1]
+        expected = np.minimum(expected, np.minimum(1.0, np.median(d_k) / d_k))
+    np.testing.assert_allclose(found, expected)
+    assert used["k"] == [max(5, round(0.02 * n)), max(5, round(0.08 * n))]
+    through, _ = multiscale_likelihood(ordered[:, :60], ordered, scales=(0.02, 0.08))  # against a reference set
+    np.testing.assert_allclose(through, expected)
+
+
+def test_each_estimator_finds_what_it_should(planted):
+    X, kind = planted
+    model = DatasetEquity(projection="none", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))])
+    L = model.likelihoods_
+    scattered, compact, rare = kind == "scattered", kind == "compact", kind != "common"
+    # density finds the scattered outliers, and calls the compact group as common as anything
+    assert roc_auc_score(scattered[~compact], 1 - L["density"][~compact]) > 0.99
+    assert L["density"][compact].min() == 1.0
+    # multiscale finds both kinds
+    assert roc_auc_score(rare, 1 - L["multiscale"]) > 0.99
+    assert L["multiscale"][rare].max() < L["multiscale"][~rare].min()
+    np.testing.assert_array_equal(L["combined"], np.minimum(L["cluster"], L["multiscale"]))
+    for values in L.values():
+        assert ((values > 0) & (values <= 1)).all() and values.max() == 1.0
+
+
+def test_every_estimator_is_a_bank_column_and_the_chosen_one_is_the_likelihood(planted, tmp_path):
+    X, _ = planted
+    ids = [f"s{i}" for i in range(len(X))]
+    model = DatasetEquity(projection="none", likelihood="multiscale", seed=0).fit(X, sample_ids=ids)
+    bank = model.to_bank()
+    table = bank.to_pandas()
+    for name in ("cluster", "density", "multiscale", "combined"):
+        np.testing.assert_array_equal(table[f"likelihood_{name}"], model.likelihoods_[name])
+    np.testing.assert_array_equal(table["likelihood"], table["likelihood_multiscale"])
+    np.testing.assert_array_equal(table["cluster_size"] / table["largest_cluster_size"], table["likelihood_cluster"])
+    params = bank.meta["parameters"]
+    assert params["likelihood"] == "multiscale" and params["likelihood_estimators"]["density"]["k"] == 10
+    assert params["likelihood_estimators"]["knn_backend"] in ("faiss", "sklearn")
+    # The forks' own expression gives the chosen likelihood, exactly.
+    from datasetequity.export import export_bank
+
+    bank.save(tmp_path / "bank")
+    export_bank(bank, "dd3d", tmp_path / "dd3d.pkl")
+    with open(tmp_path / "dd3d.pkl", "rb") as handle:
+        info = pickle.load(handle)
+    for sid, likelihood in zip(table["sample_id"], table["likelihood"]):
+        assert info[sid]["cluster_size"] / info[sid]["largest_cluster_size"] == likelihood
+        assert info[sid]["largest_cluster_size"] <= 2**62
+    infos = [{"token": sid} for sid in ids]
+    with open(tmp_path / "infos.pkl", "wb") as handle:
+        pickle.dump({"infos": infos}, handle)
+    export_bank(bank, "bevformer", tmp_path / "bev.pkl", infos=tmp_path / "infos.pkl", trust_pickle=True)
+    with open(tmp_path / "bev.pkl", "rb") as handle:
+        for entry, likelihood in zip(pickle.load(handle)["infos"], table["likelihood"]):
+            assert entry["cluster_info"]["cluster_size"] / entry["cluster_info"]["largest_cluster_size"] == likelihood
+
+
+def test_new_samples_get_every_likelihood_without_refitting(planted):
+    X, kind = planted
+    model = DatasetEquity(projection="none", likelihood="combined", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))])
+    rng = np.random.default_rng(5)
+    near_common = X[:5] + rng.normal(0, 0.05, (5, X.shape[1]))
+    far = rng.uniform(40, 60, (3, X.shape[1]))
+    table = model.place(np.vstack([near_common, far]).astype(np.float32))
+    assert (table["likelihood_density"][:5] > 0.5).all() and (table["likelihood_density"][5:] < 0.2).all()
+    assert (table["likelihood_multiscale"][5:] < table["likelihood_multiscale"][:5].min()).all()
+    np.testing.assert_array_equal(table["likelihood"], table["likelihood_combined"])
+
+
+def test_knn_backends_agree_with_scikit_learn(planted):
+    pytest.importorskip("faiss", reason="faiss-cpu (the density extra) is not installed")
+    X, _ = planted
+    exact, index_exact, _ = knn(X, 10, backend="sklearn")
+    flat, index_flat, used = knn(X, 10, backend="faiss")
+    assert used == "faiss"
+    np.testing.assert_allclose(flat, exact, rtol=1e-4, atol=1e-4)
+    hnsw, _, _ = knn(X, 10, backend="faiss-hnsw")
+    assert np.mean(np.abs(hnsw - exact) < 1e-3) > 0.95  # approximate, but close on 500 points
+
+
+def test_report_shows_the_estimator_and_where_they_disagree(planted, tmp_path):
+    from datasetequity.report import report_data
+
+    X, _ = planted
+    bank = DatasetEquity(projection="none", likelihood="multiscale", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))]).to_bank()
+    data = report_data(bank)
+    assert data["estimators"]["chosen"] == "multiscale"
+    assert data["estimators"]["computed"] == ["cluster", "density", "multiscale", "combined"]
+    groups = {(g["rare_by"], g["common_by"]) for g in data["estimators"]["groups"]}
+    assert ("multiscale", "density") in groups  # the compact group: rare by multiscale, dense to density
+    sample = next(g for g in data["estimators"]["groups"] if (g["rare_by"], g["common_by"]) == ("multiscale", "density"))
+    assert set(sample["images"][0]["values"]) == {"cluster", "density", "multiscale", "combined"}
+
+
+def test_cli_likelihood_flag(sample_folder, tmp_path):
+    from datasetequity.cli import main
+
+    assert main(["analyze", str(sample_folder), "--out", str(tmp_path / "r"), "--quiet", "--no-report", "--likelihood", "multiscale"]) == 0
+    bank = LikelihoodBank.load(tmp_path / "r")
+    assert bank.meta["parameters"]["likelihood"] == "multiscale"
+    table = bank.to_pandas()
+    np.testing.assert_array_equal(table["likelihood"], table["likelihood_multiscale"])
+    scored = tmp_path / "s.parquet"
+    assert main(["score", str(tmp_path / "r"), str(sample_folder / "night"), "--out", str(scored), "--quiet"]) == 0
+    import pandas as pd
+
+    scores = pd.read_parquet(scored).set_index("sample_id")
+    np.testing.assert_array_equal(scores["likelihood"], scores["likelihood_multiscale"])
