@@ -149,3 +149,21 @@ def test_bad_checkpoints_are_named(tmp_path):
     torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), tmp_path / "script.pt")
     with pytest.raises(ValueError, match="TorchScript archive"):
         EfficientNetLite0(checkpoint=tmp_path / "script.pt").network
+
+
+def test_model_id_does_not_change_when_the_network_reveals_its_size():
+    from datasetequity.embedding.base import EmbeddingBackend
+
+    class Learns(EmbeddingBackend):
+        name = "learns"
+
+        def _build(self):
+            self.dim = 7  # as timm and open_clip backends learn it from the model
+            return torch.nn.Identity()
+
+        def _forward(self, batch):
+            return batch.flatten(1)[:, :7]
+
+    backend = Learns(checkpoint=None)
+    before = backend.model_id
+    assert backend.resolve_dim() == 7 and backend.model_id == before  # the store and the bank must agree on it

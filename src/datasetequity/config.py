@@ -181,7 +181,8 @@ class EmbedConfig:
         rebuild = {name: getattr(self, name) for name in _MODEL_FIELDS}
         if self.checkpoint is not None and Path(self.checkpoint).is_file():
             rebuild["checkpoint"] = str(Path(self.checkpoint).resolve())
-        return {"id": backend.model_id, **backend.config(), "view_combine": self.view_combine, "embed": rebuild}
+        return {"id": backend.model_id, **backend.config(), "dim": backend.resolve_dim(), "view_combine": self.view_combine,
+                "embed": rebuild}
 
     @classmethod
     def from_record(cls, record: dict, **overrides) -> "EmbedConfig":

@@ -138,6 +138,9 @@ class EmbeddingBackend(abc.ABC):
                 checkpoint = weights
         self.preprocess = preprocess or Preprocess()
         self.device = device
+        # The size as known before the network is built: the model id must not change when a
+        # backend that learns its size from the network (timm, open_clip) builds it.
+        self._id_dim = self.dim or None
         self.checkpoint = self.default_checkpoint if checkpoint is None else checkpoint
         if self.checkpoint is not None and not self.checkpoint_file() and not self._is_tag(str(self.checkpoint)):
             expected = f" or one of {list(self.checkpoint_tags)}" if self.checkpoint_tags else ""
@@ -170,7 +173,7 @@ class EmbeddingBackend(abc.ABC):
     def config(self) -> dict:
         """Everything that changes the numbers an image maps to: model, preprocessing, and
         the checkpoint's content (its BLAKE2b, not its path)."""
-        return {"model": self.name, "dim": self.dim, "preprocess": asdict(self.preprocess), **self._checkpoint_record()}
+        return {"model": self.name, "dim": self._id_dim, "preprocess": asdict(self.preprocess), **self._checkpoint_record()}
 
     @property
     def model_id(self) -> str:
@@ -241,6 +244,12 @@ def load_state_dict(network, path, model: str) -> None:
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"checkpoint {path} does not hold a state dict of tensors (got {type(state).__name__})")
     own = network.state_dict()
+    # Checkpoints saved before PyTorch 0.4.1 (torchvision's ResNet files among them) have no
+    # BatchNorm step counters; they do not change what the network computes in eval mode.
+    state = dict(state)
+    for key in own:
+        if key.endswith("num_batches_tracked") and key not in state:
+            state[key] = torch.zeros((), dtype=torch.long)
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
     shapes = [f"{k} {tuple(state[k].shape)} (expected {tuple(own[k].shape)})" for k in own if k in state and state[k].shape != own[k].shape]

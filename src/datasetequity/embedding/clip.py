@@ -30,10 +30,10 @@ class OpenCLIP(EmbeddingBackend):
     def __init__(self, architecture: str = "ViT-B-32", *, checkpoint=None, preprocess: Preprocess | None = None,
                  device: str = "cpu", weights=None, image_size: int = 224, pretrained=None):
         preprocess = preprocess or Preprocess(size=image_size, resize="center-crop", mean=CLIP_MEAN, std=CLIP_STD, crop_fraction=1.0)
-        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights)
         self.architecture = architecture
         self.name = f"open_clip:{architecture}"
         self.dim = _KNOWN_DIMS.get(architecture)  # otherwise read from the model when it is built
+        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights)
 
     def _is_tag(self, text: str) -> bool:
         # open_clip names its pretrained weights freely ("openai", "laion2b_s34b_b79k");

@@ -157,15 +157,17 @@
     if (est.groups.length) {
       root.append(el("h3", {}, "Where the estimators disagree"));
       root.append(el("p", { class: "note" }, `likelihood column: ${est.chosen}; computed: ${est.computed.join(", ")}. ` +
-        "Each row: samples among one estimator's rarest 5% that another puts at or above its median."));
+        "Each row: samples among one estimator's rarest 5% that another puts at or above its median " +
+        "(cl = cluster, de = density, ms = multiscale, co = combined)."));
       for (const g of est.groups) {
         const box = el("div", { class: "gallery" });
-        box.append(el("div", { class: "note" }, `rare by ${g.rare_by}, common by ${g.common_by}: ${g.count} samples`));
+        box.append(el("div", { class: "note" }, `rare by ${g.rare_by}, common by ${g.common_by}: ${g.count} sample${g.count === 1 ? "" : "s"}`));
         const strip = el("div", { class: "strip" });
         for (const im of g.images) {
           const fig = el("figure");
           fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: im.id }));
-          fig.append(el("figcaption", {}, Object.entries(im.values).map(([k, v]) => `${k[0]}=${fmt(v)}`).join(" ")));
+          const short = { cluster: "cl", density: "de", multiscale: "ms", combined: "co" };
+          fig.append(el("figcaption", {}, Object.entries(im.values).map(([k, v]) => `${short[k] || k}=${fmt(v)}`).join(" ")));
           strip.append(fig);
         }
         box.append(strip);
