@@ -1,0 +1,127 @@
+"""What each embedding backend costs on this machine: images per second and peak memory.
+
+Every backend embeds the same preprocessed real photos (scikit-learn's and scikit-image's
+bundled ones, cycled) in batches of 8, inference only (decoding is the same for all and is
+measured in embedding_throughput.md), each in a fresh process so that peak RSS is its own;
+every backend once per round, side by side, medians of --repeats rounds. Weights are random,
+saved to a local checkpoint and loaded through the backend's own code (what it costs does not
+depend on the values). Run it with the second environment's Python (.ci/vision-env), where
+every backend imports:
+
+    .venv-vision/bin/python benchmarks/backend_throughput.py [--images 32] [--repeats 3]
+
+Writes benchmarks/results/backend_throughput.md and .json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, write_results  # noqa: E402
+
+BACKENDS = [
+    ("efficientnet-lite0", {}),
+    ("resnet101", {"preset": "imagenet"}),
+    ("resnet101", {"preset": "authors"}),
+    ("clip-vit-b32", {}),
+    ("timm:resnet50", {}),
+    ("dinov2-small", {}),
+]
+
+
+def _checkpoint(model: str, folder: Path) -> str | None:
+    import torch
+
+    torch.manual_seed(0)
+    if model == "efficientnet-lite0":
+        return None  # the bundled weights
+    path = folder / f"{model.replace(':', '_')}.pth"
+    if model == "resnet101":
+        from datasetequity.embedding.resnet import _build_network
+
+        torch.save(_build_network().state_dict(), path)
+    elif model.startswith("clip"):
+        import open_clip
+
+        torch.save(open_clip.create_model("ViT-B-32", pretrained=None).state_dict(), path)
+    else:
+        import timm
+
+        name = "vit_small_patch14_dinov2.lvd142m" if model == "dinov2-small" else model.split(":")[1]
+        torch.save(timm.create_model(name, pretrained=False, num_classes=0).state_dict(), path)
+    return str(path)
+
+
+def child(model: str, options: dict, images: int) -> None:
+    import resource
+
+    import numpy as np
+    import torch
+    from PIL import Image
+    from skimage import data
+    from sklearn.datasets import load_sample_image
+
+    from datasetequity.config import EmbedConfig
+
+    torch.set_num_threads(2)
+    with tempfile.TemporaryDirectory() as tmp:
+        checkpoint = _checkpoint(model, Path(tmp))
+        backend = EmbedConfig(model=model, checkpoint=checkpoint, **options).create_backend()
+        photos = [load_sample_image("china.jpg"), load_sample_image("flower.jpg"), data.astronaut(), data.coffee()]
+        batch = np.stack([backend.preprocess(Image.fromarray(np.asarray(photos[k % 4])[..., :3])) for k in range(images)])
+        backend.embed(batch[:8])  # build and warm up
+        start = time.perf_counter()
+        for begin in range(0, images, 8):
+            backend.embed(batch[begin:begin + 8])
+        seconds = time.perf_counter() - start
+    print(json.dumps({"images_per_second": images / seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "input": backend.preprocess.size, "dim": backend.resolve_dim()}))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=int, default=32)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        child(args.child[0], json.loads(args.child[1]), int(args.child[2]))
+        return
+    runs: dict[str, list[dict]] = {}
+    for _ in range(args.repeats):
+        for model, options in BACKENDS:  # side by side: every backend once per round
+            label = model + (f" --preset {options['preset']}" if "preset" in options else "")
+            done = subprocess.run([sys.executable, __file__, "--child", model, json.dumps(options), str(args.images)],
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                raise SystemExit(f"{label} failed: {done.stderr[-2000:]}")
+            runs.setdefault(label, []).append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(label, runs[label][-1], flush=True)
+    import numpy as np
+
+    rows = []
+    base = float(np.median([r["images_per_second"] for r in runs["efficientnet-lite0"]]))
+    for label, results in runs.items():
+        speed = float(np.median([r["images_per_second"] for r in results]))
+        rows.append({"backend": label, "input": results[0]["input"], "dim": results[0]["dim"], "images_per_second": speed,
+                     "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in results])), "vs_default": speed / base, "runs": results})
+    lines = ["# Embedding backends: speed and memory (inference only, 2 threads)", "",
+             f"Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`. {args.images} preprocessed real photos per run in "
+             f"batches of 8, each backend in a fresh process, every backend once per round, medians of {args.repeats} rounds; "
+             "random weights loaded from a local checkpoint through each backend's own code.", "",
+             "| backend | input px | dim | images/s | vs efficientnet-lite0 | peak RSS MB |", "|---|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(f"| {row['backend']} | {row['input']} | {row['dim']} | {row['images_per_second']:.1f} | {row['vs_default']:.2f}x | "
+                     f"{row['peak_rss_mb']:.0f} |")
+    write_results("backend_throughput", {"machine": machine(), "rows": rows}, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
