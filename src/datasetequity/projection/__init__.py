@@ -152,12 +152,15 @@ def _duplicate_rows(embeddings: np.ndarray):
     """(first index of each distinct row, in first-seen order; each row's position among
     them) for exact duplicates among the input rows, or (None, None) when there are none.
 
-    Rows are compared as bytes, before PCA: PCA's output for two equal rows can differ in
-    the last bits, and that would hide the copies from t-SNE's point of view.
+    Rows are compared by a BLAKE2b-128 digest of their bytes, before PCA: PCA's output for two
+    equal rows can differ in the last bits, and that would hide the copies from t-SNE. Digests
+    keep the memory small (16 bytes a row, where sorting the rows themselves copied them all).
     """
+    import hashlib
+
     rows = np.ascontiguousarray(embeddings)
-    keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    digests = np.array([hashlib.blake2b(row.tobytes(), digest_size=16).digest() for row in rows], dtype="S16")
+    _, first, inverse = np.unique(digests, return_index=True, return_inverse=True)
     if len(first) == rows.shape[0]:
         return None, None
     order = np.argsort(first)  # first-seen order keeps the seeded steps independent of sorting
