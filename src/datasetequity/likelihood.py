@@ -206,7 +206,7 @@ LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "combined")
 MULTISCALE_SHARES = (0.01, 0.03, 0.06)
 
 
-def density_likelihood(distances: np.ndarray, k: int = 10) -> np.ndarray:
+def density_likelihood(distances: np.ndarray, k: int = 10, reference: float | None = None) -> np.ndarray:
     """k-nearest-neighbour density likelihood, in (0, 1]; 1 = the most typical samples.
 
     With ``d_k(i)`` the distance from sample ``i`` to its ``k``-th nearest neighbour (in
@@ -219,13 +219,14 @@ def density_likelihood(distances: np.ndarray, k: int = 10) -> np.ndarray:
     compact rare style, denser than anything common, gets 1 (docs/method.md).
 
     ``distances``: each sample's nearest-neighbour distances, nearest first, itself left
-    out, at least ``k`` columns.
+    out, at least ``k`` columns. ``reference``: the typical ``d_k`` to compare with (default:
+    the median of these samples'; new or non-reference samples pass the reference set's).
     """
     distances = np.asarray(distances, dtype=np.float64)
     if distances.ndim != 2 or distances.shape[1] < k:
         raise ValueError(f"Expected neighbour distances of shape (n, >= {k}), got {distances.shape}")
     d_k = distances[:, k - 1]
-    reference = float(np.median(d_k))
+    reference = float(np.median(d_k)) if reference is None else float(reference)
     if reference <= 0:  # more than half the samples have k exact duplicates
         return np.where(d_k <= 0, 1.0, np.finfo(float).tiny / np.maximum(d_k, np.finfo(float).tiny)).clip(0, 1)
     return np.minimum(1.0, reference / np.maximum(d_k, reference * 1e-12))
@@ -299,7 +300,7 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
     The reference radii and the typical density come from the reference samples alone, so a
     new sample gets what it would have got as one of the fitted ones.
     """
-    from .neighbors import knn
+    from .neighbors import drop_own, knn
 
     space = np.ascontiguousarray(space, dtype=np.float32)
     n = space.shape[0]
@@ -326,14 +327,10 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
             rows = np.arange(start, min(len(targets), start + chunk))
             if queries is None:  # fitted samples: leave each reference sample's own entry out
                 distances, indices, _ = knn(ref_points, k_needed + 1, backend=backend, queries=targets[rows])
-                own = indices == position[rows][:, None]
-                keep = ~own
-                keep[own.sum(axis=1) == 0, -1] = False
-                distances = distances[keep].reshape(len(rows), k_needed)
+                distances, _ = drop_own(distances, indices, position[rows])
             else:
                 distances, _, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
-            d_k = distances[:, density_k - 1].astype(np.float64)
-            density[rows] = np.minimum(1.0, density_reference / np.maximum(d_k, max(density_reference, 1e-30) * 1e-12))
+            density[rows] = density_likelihood(distances, density_k, reference=density_reference)
             multiscale[rows], multiscale_params = multiscale_likelihood(distances, ref_distances, scales=scales, n_reference=m)
     params = {"density_k": int(density_k), "multiscale": multiscale_params, "reference_samples": int(m), "knn_backend": used_backend,
               "neighbours": int(k_needed)}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["KNN_BACKENDS", "APPROXIMATE_ABOVE", "knn"]
+__all__ = ["KNN_BACKENDS", "APPROXIMATE_ABOVE", "drop_own", "knn"]
 
 KNN_BACKENDS = ("auto", "faiss", "faiss-hnsw", "sklearn")
 # Exact brute force costs N^2 * d: at 200,000 x 50 about 2e12 flops, still seconds with BLAS.
@@ -70,10 +70,17 @@ def knn(points: np.ndarray, k: int, *, backend: str = "auto", queries: np.ndarra
         distances = np.sqrt(np.maximum(squared, 0.0))
     distances, indices = np.asarray(distances, np.float32), np.asarray(indices, np.int64)
     if self_query:
-        # Drop each point's own entry (not always first when it has exact duplicates).
-        own = indices == np.arange(len(queries))[:, None]
-        keep = ~own
-        keep[own.sum(axis=1) == 0, -1] = False  # self not found (approximate search): drop the farthest
-        distances = distances[keep].reshape(len(queries), wanted - 1)
-        indices = indices[keep].reshape(len(queries), wanted - 1)
+        distances, indices = drop_own(distances, indices, np.arange(len(queries)))
     return distances, indices, used
+
+
+def drop_own(distances: np.ndarray, indices: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Leave each query's own entry out of its neighbours (``own[i]`` is query i's index among
+    the points, -1 for none). It is not always first when it has exact duplicates; where it was
+    not found (approximate search, or no own entry) the farthest neighbour is dropped instead,
+    so every row keeps one column fewer."""
+    is_own = indices == np.asarray(own)[:, None]
+    keep = ~is_own
+    keep[is_own.sum(axis=1) == 0, -1] = False
+    rows, columns = indices.shape
+    return distances[keep].reshape(rows, columns - 1), indices[keep].reshape(rows, columns - 1)
