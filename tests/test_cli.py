@@ -204,3 +204,31 @@ def test_old_names_still_work_with_a_warning(sample_folder, tmp_path, capsys):
 
     with pytest.warns(DeprecationWarning, match="'weights' is now 'checkpoint'"):
         analyze(night, tmp_path / "b", progress=False, projection="pca", weights=efficientnet_lite0_weights())
+
+
+def test_defaults_paper_is_the_papers_pipeline_and_explicit_options_win(tmp_path):
+    from sklearn.datasets import make_blobs
+
+    from datasetequity.weights import generalized_focal_weight
+
+    X, _ = make_blobs([80, 30, 6], n_features=16, random_state=0)
+    np.save(tmp_path / "emb.npy", X.astype(np.float32))
+    emb = str(tmp_path / "emb.npy")
+    assert main(["cluster", emb, "--out", str(tmp_path / "tuned"), "--quiet"]) == 0
+    assert main(["cluster", emb, "--out", str(tmp_path / "paper"), "--defaults", "paper", "--quiet"]) == 0
+    (tmp_path / "c.toml").write_text('defaults = "paper"\nnoise_policy = "nearest"\n')
+    assert main(["cluster", emb, "--out", str(tmp_path / "mixed"), "--config", str(tmp_path / "c.toml"),
+                 "--likelihood", "density", "--quiet"]) == 0
+    params = {name: LikelihoodBank.load(tmp_path / name).meta["parameters"] for name in ("tuned", "paper", "mixed")}
+    assert (params["tuned"]["likelihood"], params["tuned"]["cluster"], params["tuned"]["noise_policy"]) == ("multiscale", "auto", "singleton")
+    assert (params["paper"]["likelihood"], params["paper"]["cluster"], params["paper"]["noise_policy"]) == ("cluster", "dbscan", "group")
+    # The config's key beats the preset, the flag beats both; the preset's other settings stay.
+    assert (params["mixed"]["likelihood"], params["mixed"]["cluster"], params["mixed"]["noise_policy"]) == ("density", "dbscan", "nearest")
+    paper = LikelihoodBank.load(tmp_path / "paper").to_pandas()
+    assert (paper["likelihood"] == paper["cluster_size"] / paper["largest_cluster_size"]).all()
+    # weights: the tuned eta 0.1, gamma 2 by default, the paper's 1 and 5 with --defaults paper
+    for flags, (eta, gamma) in (([], (0.1, 2.0)), (["--defaults", "paper"], (1.0, 5.0)), (["--defaults", "paper", "--eta", "0.3"], (0.3, 5.0))):
+        out = tmp_path / f"w{len(flags)}.csv"
+        assert main(["weights", str(tmp_path / "paper"), "--out", str(out), *flags]) == 0
+        table = pd.read_csv(out)
+        np.testing.assert_allclose(table["weight"], generalized_focal_weight(table["likelihood"].to_numpy(), eta, gamma))

@@ -142,3 +142,14 @@ def test_dbscan_memory_is_estimated_and_refused_above_the_limit():
         cluster_points(X, eps=1.0, max_dbscan_bytes=1_000_000)
     result = cluster_points(X, eps=0.3)
     assert result.params["dbscan_memory_estimate_bytes"] > 0
+
+
+def test_auto_is_hdbscan_from_400_points_and_dbscan_below():
+    from datasetequity.clustering import AUTO_HDBSCAN_FROM
+
+    for n, expected in ((AUTO_HDBSCAN_FROM - 1, "dbscan"), (AUTO_HDBSCAN_FROM, "hdbscan")):
+        X, _ = make_blobs(n, centers=4, n_features=3, cluster_std=0.4, random_state=1)
+        auto = cluster_points(X, method="auto")
+        explicit = cluster_points(X, method=expected)
+        assert auto.params["cluster_used"] == expected
+        np.testing.assert_array_equal(auto.labels, explicit.labels)

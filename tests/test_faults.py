@@ -131,7 +131,7 @@ def test_edge_cases_single_sample_and_fewer_than_min_samples(sample_folder, tmp_
 
 def test_all_noise_is_warned_and_recorded(sample_folder, tmp_path):
     with pytest.warns(UserWarning, match="all 12 samples are noise"):
-        result = analyze(sample_folder / "flower", tmp_path / "r", progress=False, eps=1e-9)
+        result = analyze(sample_folder / "flower", tmp_path / "r", progress=False, eps=1e-9, likelihood="cluster")
     assert result.bank.likelihood(result.bank.sample_ids).tolist() == [1.0] * 12
     assert any("noise" in w for w in result.bank.meta["warnings"])
 

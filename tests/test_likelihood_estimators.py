@@ -152,3 +152,18 @@ def test_cli_likelihood_flag(sample_folder, tmp_path):
 
     scores = pd.read_parquet(scored).set_index("sample_id")
     np.testing.assert_array_equal(scores["likelihood"], scores["likelihood_multiscale"])
+
+
+@pytest.mark.parametrize("backend", ["sklearn", "faiss"])
+def test_copies_of_one_sample_get_one_likelihood(backend):
+    # PCA's output for equal rows differed in the last bits (row order in BLAS blocks), and with
+    # many copies the typical neighbour distance was that round-off: copies got 0.19-1.0.
+    if backend == "faiss":
+        pytest.importorskip("faiss", reason="faiss-cpu (the density extra) is not installed")
+    X, _ = make_blobs([200, 100], n_features=1280, cluster_std=3.0, random_state=0)
+    X = np.vstack([X, np.repeat(X[:1], 60, axis=0)]).astype(np.float32) + 5.0
+    distances, _, _ = knn(X, 12, backend=backend)
+    assert (distances[-60:, :12] == 0).all()  # 59 other copies, each at exactly 0
+    model = DatasetEquity(projection="tsne3d", knn_backend=backend).fit(X)
+    for name, values in model.likelihoods_.items():
+        assert np.unique(np.append(values[-60:], values[0])).size == 1, name  # row 0: the original of the copies

@@ -95,7 +95,7 @@ def test_estimator_matches_scikit_learn_dbscan_and_the_papers_formula():
 
     X, _ = make_blobs([150, 40, 10], n_features=8, cluster_std=0.6, random_state=1)
     ids = [f"s{i}" for i in range(len(X))]
-    model = DatasetEquity(projection="none", min_samples=5).fit(X, sample_ids=ids)
+    model = DatasetEquity(projection="none", min_samples=5, cluster="dbscan", likelihood="cluster").fit(X, sample_ids=ids)
     # eps: the 0.9 quantile of each point's distance to its 5th nearest (itself included).
     distances, _ = NearestNeighbors(n_neighbors=5).fit(X).kneighbors(X)
     assert model.eps_ == pytest.approx(np.quantile(distances[:, -1], 0.9), rel=1e-5)
@@ -105,8 +105,8 @@ def test_estimator_matches_scikit_learn_dbscan_and_the_papers_formula():
     sizes = np.where(reference >= 0, np.bincount(reference[reference >= 0])[np.maximum(reference, 0)], 1)
     np.testing.assert_allclose(model.likelihood_, sizes / sizes.max())
     np.testing.assert_allclose(model.probability_, sizes / len(X))
-    weights = model.to_bank().weights(ids)
-    np.testing.assert_allclose(weights, (1.0 + (1 - sizes / sizes.max()) ** 5.0) / 2.0)
+    weights = model.to_bank().weights(ids)  # eq. 4 at the default eta 0.1, gamma 2
+    np.testing.assert_allclose(weights, (0.1 + (1 - sizes / sizes.max()) ** 2.0) / 1.1)
 
 
 def test_fit_keeps_the_sample_ids_for_the_bank():
@@ -135,7 +135,7 @@ def test_estimator_is_a_scikit_learn_estimator():
 def test_place_puts_new_samples_in_their_clusters_without_refitting(tmp_path):
     X, truth = make_blobs([120, 40, 12], n_features=16, cluster_std=0.4, random_state=3)
     ids = [str(i) for i in range(len(X))]
-    model = DatasetEquity(seed=0).fit(X, sample_ids=ids)
+    model = DatasetEquity(seed=0, likelihood="cluster").fit(X, sample_ids=ids)
     new = X[[0, 130, 165]] + 0.01
     table = model.place(new, sample_ids=["a", "b", "c"])
     assert table["cluster_id"].tolist() == model.cluster_id_[[0, 130, 165]].tolist()

@@ -117,3 +117,24 @@ def test_bad_embeddings():
         project(np.zeros((0, 4)))
     with pytest.raises(ValueError, match="must be finite; 1 row"):
         project(np.array([[1.0, np.inf], [0.0, 0.0]]))
+
+
+def test_large_inputs_take_pca_from_the_covariance_equal_to_scikit_learn(tmp_path, monkeypatch):
+    # Above GRAM_MIN_VALUES PCA is read in blocks from a (memory-mapped) matrix; it must equal
+    # scikit-learn's exact PCA, signs included, so that a bank does not change with the input size.
+    from sklearn.datasets import load_digits
+
+    import importlib
+
+    pca_module = importlib.import_module("datasetequity.projection.pca")
+
+    X = load_digits().data.astype(np.float32)
+    exact_fit, exact = pca_module.fit_pca(X, 10)
+    assert PCA(10, svd_solver="full").fit(X).components_ == pytest.approx(exact_fit.components, abs=1e-5)
+    np.save(tmp_path / "x.npy", X)
+    mapped = np.load(tmp_path / "x.npy", mmap_mode="r")
+    monkeypatch.setattr(pca_module, "GRAM_MIN_VALUES", 0)
+    monkeypatch.setattr(pca_module, "_BLOCK", 500)  # several blocks, the last one short
+    gram_fit, gram = pca_module.fit_pca(mapped, 10)
+    assert np.abs(gram_fit.components - exact_fit.components).max() < 1e-4
+    assert np.abs(gram - exact).max() < 1e-3 * np.abs(exact).max()

@@ -129,16 +129,17 @@ def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
     sizes = [3000, 1800, 900, 300, 40, 25]
     x, truth = make_blobs(sizes, n_features=50, cluster_std=1.0, center_box=(-8, 8), random_state=1)
     assert len(x) > DEFAULT_MAX_SAMPLES
-    model = DatasetEquity(seed=0).fit(x)
+    model = DatasetEquity(seed=0, cluster="dbscan").fit(x)  # the landmarks' DBSCAN (auto would run HDBSCAN here)
     assert model.params_["tsne_landmarks"] == DEFAULT_MAX_SAMPLES
     for group in (4, 5):
         ids, counts = np.unique(model.cluster_id_[truth == group], return_counts=True)
         mode = ids[counts.argmax()]
         assert counts.max() >= 0.9 * sizes[group]  # the group stays together...
         assert abs(int((model.cluster_id_ == mode).sum()) - sizes[group]) <= 2  # ...and alone
-        assert np.median(model.likelihood_[truth == group]) < 0.03  # planted: 0.013 and 0.008
+        assert np.median(model.likelihoods_["cluster"][truth == group]) < 0.03  # planted: 0.013 and 0.008
+        assert np.median(model.likelihood_[truth == group]) < 0.5  # the default, multiscale, ranks them rare too
+    assert np.median(model.likelihoods_["cluster"][truth == 0]) > 0.9
     assert np.median(model.likelihood_[truth == 0]) > 0.9
-    # DBSCAN's automatic eps splits the largest blob into pieces (measured 0.79); the rare ones matter here
     assert adjusted_rand_score(truth, model.cluster_id_) > 0.7
 
 

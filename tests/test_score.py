@@ -31,7 +31,7 @@ def test_training_images_scored_as_new_get_their_own_cluster_and_likelihood(scor
     shift = np.linalg.norm(table[["x", "y", "z"]].to_numpy() - bank.loc[table.index, ["x", "y", "z"]].to_numpy(), axis=1)
     spread = bank[["x", "y", "z"]].to_numpy().std()
     assert np.median(shift) < 0.5 * spread
-    assert pd.read_parquet(tmp_path / "scores.parquet")["weight"].between(0.5, 1.0).all()
+    assert pd.read_parquet(tmp_path / "scores.parquet")["weight"].between(0.1 / 1.1 - 1e-9, 1.0).all()  # [eta / (eta + 1), 1]
     # The bank's own errors.csv was not touched by scoring.
     assert (scored_run / "errors.csv").read_text().count("\n") == 1
 

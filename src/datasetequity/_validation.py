@@ -57,7 +57,8 @@ def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarr
     if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
         raise TypeError(f"Expected real-valued {name}, got dtype {array.dtype}")
     array = array.astype(np.float32 if array.dtype == np.float16 else np.result_type(array.dtype, np.float32), copy=False)
-    finite = np.isfinite(array).all(axis=1)
+    # In blocks: a boolean copy of a 1,000,000 x 1280 (memory-mapped) matrix would be 1.3 GB.
+    finite = np.concatenate([np.isfinite(array[i:i + 65536]).all(axis=1) for i in range(0, array.shape[0], 65536)])
     if not finite.all():
         row = int(np.flatnonzero(~finite)[0])
         label = f"sample {ids[row]!r}" if ids is not None else f"row {row}"

@@ -18,7 +18,7 @@ import pandas as pd
 
 from ._io import atomic_path, file_blake2b, write_json_atomic
 from ._validation import check_probability_array
-from .weights import generalized_focal_weight
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "BankMeta", "LikelihoodBank", "resolve_bank_folder"]
 
@@ -387,7 +387,7 @@ class LikelihoodBank:
         out = np.where(rows >= 0, values[np.maximum(rows, 0)], default if default is not _MISSING else np.nan)
         return float(out[0]) if scalar else out
 
-    def weights(self, ids, eta: float = 1.0, gamma: float = 5.0, default=_MISSING):
+    def weights(self, ids, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, default=_MISSING):
         """Generalized Focal Loss weight (eq. 4) of each id; see :func:`generalized_focal_weight`.
 
         ``default`` is a default *likelihood* for unknown ids (1.0 gives the lowest

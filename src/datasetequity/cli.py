@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["main"]
 
@@ -52,7 +53,9 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tsne-dof", type=_dof, default="auto",
                    help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
                         "(1 with --tsne-backend fft) (default: %(default)s)")
-    g.add_argument("--cluster", choices=CLUSTER_METHODS, default="dbscan", help="clustering method (default: %(default)s)")
+    g.add_argument("--cluster", choices=CLUSTER_METHODS, default="auto",
+                   help="clustering method; auto: HDBSCAN from 400 clustered points, DBSCAN below (the paper: dbscan) "
+                        "(default: %(default)s)")
     g.add_argument("--eps", type=float, default=None,
                    help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")
     g.add_argument("--eps-method", choices=EPS_METHODS, default="quantile",
@@ -65,7 +68,7 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
                    help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
                         "nearest: noise joins its nearest cluster (default: %(default)s)")
-    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="cluster",
+    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="multiscale",
                    help="the estimator in the bank's likelihood column (every one gets a column of its own): cluster, the "
                         "paper's |C_i|/max|C|; density, k-NN distance in the PCA space; multiscale, k-NN distance at "
                         "several data-chosen scales; combined, the lower of cluster and multiscale (docs/method.md) (default: %(default)s)")
@@ -77,6 +80,17 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
     g.add_argument("--max-dbscan-gb", dest="max_dbscan_bytes", type=lambda v: int(float(v) * 1e9), default=None,
                    help="refuse a DBSCAN whose neighbourhoods are estimated above this many GB (default: 8.6, i.e. 8 GiB)")
+
+
+def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
+    from .presets import PRESETS
+
+    # Not --preset: that flag is resnet101's preprocessing preset (EmbedConfig).
+    parser.add_argument("--defaults", choices=tuple(PRESETS), default=None,
+                        help="a named set of defaults (datasetequity.presets): paper is the paper's --likelihood cluster "
+                             "--noise-policy group --eta 1 --gamma 5; flags and config keys given explicitly win "
+                             "(default: tuned, --likelihood multiscale --eta 0.1 --gamma 2, chosen by the benchmarks: "
+                             "docs/method.md#defaults)")
 
 
 def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
@@ -102,8 +116,8 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
 
 def _add_report_flags(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("report")
-    g.add_argument("--eta", type=float, default=1.0, help="η of the highlighted weight curve (default: %(default)s)")
-    g.add_argument("--gamma", type=float, default=5.0, help="γ of the highlighted weight curve (default: %(default)s)")
+    g.add_argument("--eta", type=float, default=DEFAULT_ETA, help="η of the highlighted weight curve (default: %(default)s)")
+    g.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="γ of the highlighted weight curve (default: %(default)s)")
     g.add_argument("--max-points", type=int, default=20_000, help="most points drawn in the scatter; the rarest are always kept (default: %(default)s)")
     g.add_argument("--thumbnails", type=int, default=400, help="most scatter points with a hover thumbnail (default: %(default)s)")
 
@@ -137,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, "output folder (bank, embedding store, errors, report.html)")
     _add_embed_flags(p)
     _add_fit_flags(p)
+    _add_preset_flag(p)
     p.add_argument("--no-report", dest="report", action="store_false", default=True, help="do not write report.html")
     _add_report_flags(p)
 
@@ -154,13 +169,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ids", type=Path, default=None, help="for .npy: text file with one sample id per line (default: row numbers)")
     _add_common(p, "output folder for the bank")
     _add_fit_flags(p)
+    _add_preset_flag(p)
 
     p = sub.add_parser("weights", help="per-sample Generalized Focal Loss weights from a bank",
                        description="Write sample_id, likelihood, weight with W = (eta + (1 - L)^gamma) / (eta + 1) (paper eq. 4).")
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
-    p.add_argument("--eta", type=float, default=1.0, help="weight floor; W >= eta/(eta+1); 0 gives the focal form (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=5.0, help="focusing exponent (default: %(default)s)")
+    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="weight floor; W >= eta/(eta+1); 0 gives the focal form (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="focusing exponent (default: %(default)s)")
     p.add_argument("--out", type=Path, required=True, help="CSV (or .parquet) file to write")
+    _add_preset_flag(p)
 
     from .export import EXPORT_FORMATS
 
@@ -205,8 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=5, help="training neighbours that vote on the cluster (default: %(default)s)")
     p.add_argument("--novelty-quantile", type=float, default=0.99,
                    help="novel = nearest training distance above this quantile of the training samples' own (default: %(default)s)")
-    p.add_argument("--eta", type=float, default=1.0, help="GFL η for the weight column (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=5.0, help="GFL γ for the weight column (default: %(default)s)")
+    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="GFL η for the weight column (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="GFL γ for the weight column (default: %(default)s)")
+    _add_preset_flag(p)
     p.add_argument("--model", default=None, help="refuse to run unless this is the bank's model")
     p.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, 64 on CUDA)")
     p.add_argument("--workers", type=int, default=None, help="DataLoader decode workers")
@@ -229,13 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
     p.add_argument("--out", type=Path, default=None, help="HTML file to write (default: report.html beside the bank)")
     _add_report_flags(p)
+    _add_preset_flag(p)
 
     p = sub.add_parser("figures", help="write static PNG/PDF figures of a bank (matplotlib)",
                        description="projection, likelihood_histogram, cluster_sizes, weight_curves and gallery, as PNG and PDF.")
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
     p.add_argument("--out", type=Path, required=True, help="folder for the figures")
-    p.add_argument("--eta", type=float, default=1.0, help="η of the highlighted weight curve (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=5.0, help="γ of the highlighted weight curve (default: %(default)s)")
+    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="η of the highlighted weight curve (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="γ of the highlighted weight curve (default: %(default)s)")
+    _add_preset_flag(p)
 
     p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
                        description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
@@ -650,9 +670,16 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "config", None):
+    config = _load_config(args.config, _subparser(parser, args.command)) if getattr(args, "config", None) else {}
+    preset = args.defaults if getattr(args, "defaults", None) is not None else config.get("defaults")
+    if config or preset is not None:
+        # A preset changes defaults only: config keys override it, command-line flags override both.
+        from .presets import preset_options
+
         sub = _subparser(parser, args.command)
-        sub.set_defaults(**_load_config(args.config, sub))
+        dests = {a.dest for a in sub._actions}
+        defaults = {k: v for k, v in preset_options(preset).items() if k in dests} if preset is not None else {}
+        sub.set_defaults(**{**defaults, **config})
         args = parser.parse_args(argv)
     runner = {
         "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,

@@ -23,7 +23,11 @@ __all__ = [
     "k_distances",
 ]
 
-CLUSTER_METHODS = ("dbscan", "hdbscan")
+CLUSTER_METHODS = ("auto", "dbscan", "hdbscan")
+# "auto": HDBSCAN from this many clustered points, DBSCAN below. benchmarks/results/cluster_by_size.md:
+# on subsampled digits HDBSCAN was better in 5 of 6 comparisons at 400-1,000 images and worse at
+# 50-100, where a rare group is about min_cluster_size and HDBSCAN merges it into a common one.
+AUTO_HDBSCAN_FROM = 400
 HDBSCAN_BACKENDS = ("auto", "fast_hdbscan", "sklearn")
 DEFAULT_MAX_DBSCAN_BYTES = 8 * 1024**3
 _BYTES_PER_NEIGHBOUR, _BYTES_PER_POINT = 8, 120  # int64 index per neighbour; a numpy array header per point
@@ -146,7 +150,9 @@ def cluster_points(
     Parameters
     ----------
     points : array-like of shape (n_samples, n_dims)
-    method : {"dbscan", "hdbscan"}, default="dbscan"
+    method : {"auto", "dbscan", "hdbscan"}, default="dbscan"
+        ``"auto"``: HDBSCAN from ``AUTO_HDBSCAN_FROM`` (400) points, DBSCAN below; the method
+        used is recorded in ``params["cluster_used"]``.
     eps : float, optional
         DBSCAN neighbourhood radius. When omitted it is chosen by :func:`auto_eps` and
         the chosen value is recorded in ``params``.
@@ -194,6 +200,9 @@ def cluster_points(
     if n == 1:
         # No neighbourhood to speak of: one sample is its own cluster.
         return ClusteringResult(np.zeros(1, dtype=np.int64), params)
+    if method == "auto":
+        method = "hdbscan" if n >= AUTO_HDBSCAN_FROM else "dbscan"
+        params["cluster_used"] = method
 
     if method == "dbscan":
         from sklearn.cluster import DBSCAN

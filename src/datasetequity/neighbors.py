@@ -55,7 +55,7 @@ def knn(points: np.ndarray, k: int, *, backend: str = "auto", queries: np.ndarra
     if used == "sklearn":
         from sklearn.neighbors import NearestNeighbors
 
-        distances, indices = NearestNeighbors(n_neighbors=wanted).fit(points).kneighbors(queries)
+        _, indices = NearestNeighbors(n_neighbors=wanted).fit(points).kneighbors(queries)
     else:
         import faiss
 
@@ -66,12 +66,27 @@ def knn(points: np.ndarray, k: int, *, backend: str = "auto", queries: np.ndarra
             index.hnsw.efConstruction = 80
             index.hnsw.efSearch = max(64, 2 * wanted)
         index.add(points)
-        squared, indices = index.search(queries, wanted)
-        distances = np.sqrt(np.maximum(squared, 0.0))
-    distances, indices = np.asarray(distances, np.float32), np.asarray(indices, np.int64)
+        _, indices = index.search(queries, wanted)
+    # Both searches compute |q|^2 + |p|^2 - 2 q.p: for equal rows that leaves round-off of about
+    # 1e-7 |q|^2, not 0, and copies of one image got unequal likelihoods. The found neighbours'
+    # distances are recomputed from the differences, and each row re-sorted.
+    distances, indices = _exact_distances(queries, points, np.asarray(indices, np.int64))
     if self_query:
         distances, indices = drop_own(distances, indices, np.arange(len(queries)))
     return distances, indices, used
+
+
+def _exact_distances(queries: np.ndarray, points: np.ndarray, indices: np.ndarray, rows: int = 1024):
+    """Euclidean distances from each query to its found neighbours, from the differences
+    (exactly 0 for equal rows), each row re-sorted nearest first. In blocks of ``rows`` queries."""
+    distances = np.empty(indices.shape, np.float32)
+    for start in range(0, len(indices), rows):
+        block = indices[start:start + rows]
+        found = np.where(block >= 0, block, 0)  # -1: fewer neighbours than asked (approximate search)
+        difference = points[found] - queries[start:start + rows, None, :]
+        distances[start:start + rows] = np.where(block >= 0, np.sqrt(np.einsum("ijk,ijk->ij", difference, difference)), np.inf)
+    order = np.argsort(distances, axis=1, kind="stable")
+    return np.take_along_axis(distances, order, axis=1), np.take_along_axis(indices, order, axis=1)
 
 
 def drop_own(distances: np.ndarray, indices: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

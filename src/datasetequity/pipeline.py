@@ -24,9 +24,13 @@ from .config import DEPRECATED_NAMES, EmbedConfig
 from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from .neighbors import KNN_BACKENDS
 from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project, resolve_dof
-from .weights import generalized_focal_weight
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
+
+
+# place(): a new sample this close to a fitted one, relative to the novelty threshold, is that one.
+SAME_SAMPLE_TOLERANCE = 1e-4
 
 
 class DatasetEquity(ClusterMixin, BaseEstimator):
@@ -51,7 +55,9 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
         ``max(1, dims - 1)``, 2 in 3-D (1 for the fft backend).
-    cluster : {"dbscan", "hdbscan"}, default="dbscan"
+    cluster : {"auto", "dbscan", "hdbscan"}, default="auto"
+        ``"auto"``: HDBSCAN from 400 clustered points, DBSCAN below (docs/method.md#defaults);
+        the paper used DBSCAN.
     eps : float, optional
         DBSCAN radius in projected units. When omitted it is chosen from the
         k-distance curve (``eps_method``); the chosen value is in ``eps_``.
@@ -64,8 +70,9 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         HDBSCAN only: fast_hdbscan when installed (the ``hdbscan`` extra), else scikit-learn.
     noise_policy : {"singleton", "group", "nearest"}, default="singleton"
         What a noise sample's cluster is; see :func:`cluster_likelihood`.
-    likelihood : {"cluster", "density", "multiscale", "combined"}, default="cluster"
-        Which estimator ``likelihood_`` (and the bank's ``likelihood`` column) holds. Every
+    likelihood : {"cluster", "density", "multiscale", "combined"}, default="multiscale"
+        Which estimator ``likelihood_`` (and the bank's ``likelihood`` column) holds (the paper's
+        is ``cluster``: ``DatasetEquity.from_preset("paper")``). Every
         one is computed, each in ``likelihoods_`` and a bank column of its own:
         ``cluster`` the paper's |C_i| / max |C|; ``density`` the k-NN distance in the PCA
         space; ``multiscale`` the k-NN distance at several data-chosen scales; ``combined``
@@ -114,7 +121,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     --------
     >>> from sklearn.datasets import make_blobs
     >>> X, _ = make_blobs([60, 20, 5], n_features=8, cluster_std=0.5, random_state=0)
-    >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3).fit(X)
+    >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3, likelihood="cluster").fit(X)
     >>> sorted(set(model.likelihood_.round(3).tolist()))
     [0.083, 0.333, 1.0]
     >>> placed = model.place(X[:3] + 0.01)  # new samples next to fitted ones
@@ -131,7 +138,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         tsne_backend: str = "opentsne",
         tsne_max_samples: int = DEFAULT_MAX_SAMPLES,
         tsne_dof: float | str = "auto",
-        cluster: str = "dbscan",
+        cluster: str = "auto",
         eps: float | None = None,
         eps_method: str = "quantile",
         eps_quantile: float = 0.9,
@@ -139,7 +146,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         min_cluster_size: int | None = None,
         hdbscan_backend: str = "auto",
         noise_policy: str = "singleton",
-        likelihood: str = "cluster",
+        likelihood: str = "multiscale",
         density_k: int = 10,
         knn_backend: str = "auto",
         seed: int = 0,
@@ -166,6 +173,19 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         self.seed = seed
         self.n_jobs = n_jobs
         self.max_dbscan_bytes = max_dbscan_bytes
+
+    @classmethod
+    def from_preset(cls, name: str, **params) -> "DatasetEquity":
+        """An estimator with preset ``name``'s settings (:data:`datasetequity.presets.PRESETS`);
+        ``params`` override them. ``from_preset("paper")`` is the paper's pipeline.
+
+        >>> DatasetEquity.from_preset("paper").get_params()["likelihood"]
+        'cluster'
+        """
+        from .presets import preset_options
+
+        settings = {k: v for k, v in preset_options(name).items() if k in cls._get_param_names()}
+        return cls(**{**settings, **params})
 
     def validate(self) -> "DatasetEquity":
         """Check every parameter (ValueError/TypeError naming it); returns ``self``.
@@ -317,6 +337,12 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
                                                   queries=space)
         likelihoods = {"cluster": placed.likelihood, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
                        "combined": np.minimum(placed.likelihood, neighbourhood.multiscale)}
+        # A fitted image scored again (its nearest fitted sample within float round-off of PCA's
+        # transform) is that sample: it keeps its fitted likelihoods. Measured as new, it would
+        # find itself among its own neighbours, which fitting left out.
+        same = placed.distances[:, 0] <= SAME_SAMPLE_TOLERANCE * placed.threshold
+        for name in likelihoods:
+            likelihoods[name] = np.where(same, self.likelihoods_[name][placed.nearest[:, 0]], likelihoods[name])
         if self.projection in ("pca", "none"):
             coords = space
         else:
@@ -336,7 +362,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         table.attrs["novelty_threshold"] = placed.threshold
         return table
 
-    def weights(self, eta: float = 1.0, gamma: float = 5.0) -> np.ndarray:
+    def weights(self, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
         """Generalized Focal Loss weight (eq. 4) of every fitted sample."""
         self._check_fitted()
         return generalized_focal_weight(self.likelihood_, eta=eta, gamma=gamma)

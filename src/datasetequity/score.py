@@ -17,7 +17,7 @@ import pandas as pd
 
 from ._validation import check_embeddings
 from .bank import LikelihoodBank, resolve_bank_folder
-from .weights import generalized_focal_weight
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["bank_embeddings", "knn_agreement", "score"]
 
@@ -36,7 +36,7 @@ def bank_embeddings(bank: LikelihoodBank, folder) -> np.ndarray:
     return store.combined([list(f) for f in table["fingerprint"]], model.get("view_combine", "mean"))
 
 
-def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, eta: float = 1.0, gamma: float = 5.0,
+def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA,
           batch_size: int | None = None, workers=None, device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
           model: str | None = None) -> pd.DataFrame:
     """Embed ``source`` with the bank's own model and place every image in the bank.

@@ -10,7 +10,16 @@ import numpy as np
 
 from ._validation import check_nonnegative, check_probability_array
 
-__all__ = ["check_gfl_parameters", "generalized_focal_weight", "weight_bounds"]
+__all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "PAPER_ETA", "PAPER_GAMMA", "check_gfl_parameters", "generalized_focal_weight",
+           "weight_bounds"]
+
+# The defaults, chosen by benchmarks/results/equity.md (docs/method.md#defaults): eta = 0.1 lets the
+# rarest sample weigh up to (0.1 + 1) / 0.1 = 11 times the commonest; the paper's eta = 1 allows 2.
+DEFAULT_ETA = 0.1
+DEFAULT_GAMMA = 2.0
+# The paper's values (``--preset paper``).
+PAPER_ETA = 1.0
+PAPER_GAMMA = 5.0
 
 
 def _is_torch_tensor(x) -> bool:
@@ -23,7 +32,7 @@ def check_gfl_parameters(eta, gamma) -> tuple[float, float]:
     return check_nonnegative(eta, "eta"), check_nonnegative(gamma, "gamma")
 
 
-def generalized_focal_weight(p, eta: float = 1.0, gamma: float = 5.0):
+def generalized_focal_weight(p, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA):
     r"""Generalized Focal Loss weight of the DatasetEquity paper (eq. 4).
 
     .. math:: W(p, \eta, \gamma) = \frac{\eta + (1 - p)^\gamma}{\eta + 1}
@@ -33,12 +42,12 @@ def generalized_focal_weight(p, eta: float = 1.0, gamma: float = 5.0):
     p : float, array-like or torch.Tensor
         Likelihood of each sample's appearance, in [0, 1]; 1 means the sample belongs to
         the most common appearance cluster, values near 0 mean a rare appearance.
-    eta : float, default=1.0
+    eta : float, default=0.1
         Floor of the weight, >= 0. The weight never falls below ``eta / (eta + 1)``;
-        ``eta = 0`` gives the focal form ``(1 - p) ** gamma``.
-    gamma : float, default=5.0
+        ``eta = 0`` gives the focal form ``(1 - p) ** gamma``. The paper used 1.0.
+    gamma : float, default=2.0
         Focusing exponent, >= 0. Larger values down-weight common samples harder;
-        ``gamma = 0`` gives weight 1 everywhere.
+        ``gamma = 0`` gives weight 1 everywhere. The paper used 5.0.
 
     Returns
     -------

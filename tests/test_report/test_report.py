@@ -41,7 +41,7 @@ def test_report_data_holds_every_section(analyzed):
     assert sum(data["cluster_sizes"]["sizes"]) == 45 - analyzed.bank.counts()["noise"]
     assert data["galleries"]["rarest"][0]["size"] <= data["galleries"]["largest"][0]["size"]
     assert all(im["src"].startswith("data:image/jpeg;base64,") for g in data["galleries"]["rarest"] for im in g["images"])
-    assert data["weights"]["curves"][0]["eta"] == 1.0 and data["weights"]["curves"][0]["w"][-1] == 0.5
+    assert data["weights"]["curves"][0]["eta"] == 0.1 and data["weights"]["curves"][0]["w"][-1] == pytest.approx(0.1 / 1.1, abs=1e-5)
 
 
 def test_downsampling_keeps_the_rarest_and_says_so(analyzed):

@@ -32,7 +32,7 @@ def test_dict_items_carry_likelihood_and_weight(bank):
     data = EquityDataset(Dicts(["d", "a", "b", "c"]), bank, eta=1.0, gamma=5.0)
     item = data[0]
     assert item["sample_likelihood"] == pytest.approx(1 / 3)
-    assert item["sample_weight"] == pytest.approx(generalized_focal_weight(1 / 3))
+    assert item["sample_weight"] == pytest.approx(generalized_focal_weight(1 / 3, eta=1.0, gamma=5.0))
     batch = next(iter(DataLoader(data, batch_size=4, collate_fn=equity_collate)))
     assert batch["image"].shape == (4, 3, 4, 4)
     assert batch["sample_weight"].dtype == torch.float32
@@ -60,6 +60,6 @@ def test_id_function_and_errors(bank):
         EquityDataset(Tuples(["?"]), bank)[0]
     with pytest.raises(KeyError, match="'zzz' is not in the bank"):
         EquityDataset(Dicts(["zzz"]), bank)[0]
-    assert EquityDataset(Dicts(["zzz"]), bank, default_likelihood=1.0)[0]["sample_weight"] == 0.5
+    assert EquityDataset(Dicts(["zzz"]), bank, default_likelihood=1.0)[0]["sample_weight"] == pytest.approx(0.1 / 1.1)  # the floor
     with pytest.raises(ValueError, match="expected a dict batch"):
         batch_weights([1, 2])

@@ -54,7 +54,7 @@ def test_normalize_makes_the_training_mean_weight_one(bank):
 
 
 def test_weights_likelihood_or_ids_agree(bank):
-    loss_fn = EquityWeightedLoss(nn.L1Loss(reduction="none"), bank, eta=1.0, gamma=5.0)
+    loss_fn = EquityWeightedLoss(nn.L1Loss(reduction="none"), bank)  # the defaults, as bank.weights' below
     pred, target = torch.randn(8, 2), torch.randn(8, 2)
     ids = bank.sample_ids
     a = loss_fn(pred, target, sample_ids=ids)
@@ -69,7 +69,8 @@ def test_unknown_ids(bank):
     with pytest.raises(KeyError, match="'new' is not in the bank"):
         loss_fn(torch.zeros(1), torch.zeros(1), sample_ids=["new"])
     lenient = EquityWeightedLoss(nn.L1Loss(reduction="none"), bank, default_likelihood=1.0)
-    assert float(lenient(torch.ones(1), torch.zeros(1), sample_ids=["new"])) == pytest.approx(0.5)
+    # likelihood 1 is the weight floor, eta / (eta + 1): 0.1 / 1.1 at the default eta
+    assert float(lenient(torch.ones(1), torch.zeros(1), sample_ids=["new"])) == pytest.approx(0.1 / 1.1)
 
 
 def test_bad_arguments(bank):

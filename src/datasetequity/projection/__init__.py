@@ -138,6 +138,7 @@ def project(
     distinct = reduced if unique_index is None else reduced[unique_index]
     if unique_index is not None:
         params["duplicates_merged"] = int(reduced.shape[0] - distinct.shape[0])
+        reduced = distinct[inverse]  # copies in one place in the PCA space too, to the last bit
     if max_samples and distinct.shape[0] > max_samples:
         coords, used, layout = landmark_tsne(distinct, TSNE_DIMS[method], max_samples, seed=seed, n_jobs=n_jobs, **options)
     else:

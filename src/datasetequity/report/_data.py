@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
-from ..weights import generalized_focal_weight
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
 
@@ -147,7 +147,7 @@ def _attribute_tables(bank: LikelihoodBank) -> list[dict]:
 
 
 def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: ReportLimits | None = None,
-                eta: float = 1.0, gamma: float = 5.0, seed: int = 0, thumbnails: bool = True) -> dict:
+                eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, seed: int = 0, thumbnails: bool = True) -> dict:
     """Everything a report shows, as JSON-ready Python data."""
     limits = limits or ReportLimits()
     table = bank.to_pandas()

@@ -10,6 +10,7 @@ import numpy as np
 from .._optional import require
 from ..bank import LikelihoodBank
 from ._data import ReportLimits, report_data
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["write_figures"]
 
@@ -21,7 +22,7 @@ def _colours(clusters: np.ndarray):
     return [(0.55, 0.55, 0.55, 0.7) if c < 0 else cmap(int(c) % 20) for c in clusters]
 
 
-def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = 1.0, gamma: float = 5.0,
+def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA,
                   formats=("png", "pdf"), limits: ReportLimits | None = None) -> list[Path]:
     """Write ``projection``, ``likelihood_histogram``, ``cluster_sizes``, ``weight_curves`` and
     ``gallery`` figures into ``out``; return the files written.

@@ -10,6 +10,7 @@ from pathlib import Path
 from .._io import write_text_atomic
 from ..bank import LikelihoodBank
 from ._data import ReportLimits, report_data
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["render_report", "write_report"]
 
@@ -41,8 +42,8 @@ def _asset(name: str) -> str:
     return resources.files("datasetequity.report").joinpath("assets", name).read_text(encoding="utf-8")
 
 
-def render_report(bank: LikelihoodBank, *, folder=None, limits: ReportLimits | None = None, eta: float = 1.0,
-                  gamma: float = 5.0, thumbnails: bool = True) -> str:
+def render_report(bank: LikelihoodBank, *, folder=None, limits: ReportLimits | None = None, eta: float = DEFAULT_ETA,
+                  gamma: float = DEFAULT_GAMMA, thumbnails: bool = True) -> str:
     """The report as an HTML string."""
     data = report_data(bank, folder=Path(folder) if folder else None, limits=limits, eta=eta, gamma=gamma, thumbnails=thumbnails)
     # Whatever a file name or id holds must stay data: "</script>" would end the element and

@@ -8,7 +8,7 @@ import torch
 from torch.utils.data import Dataset, default_collate
 
 from .._validation import check_nonnegative
-from ..weights import generalized_focal_weight
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["EquityDataset", "batch_weights", "equity_collate"]
 
@@ -35,7 +35,7 @@ class EquityDataset(Dataset):
         Multiplies every weight (e.g. ``1 / mean weight`` to normalise).
     """
 
-    def __init__(self, dataset, bank, sample_id: Callable | list | None = None, *, eta: float = 1.0, gamma: float = 5.0,
+    def __init__(self, dataset, bank, sample_id: Callable | list | None = None, *, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA,
                  default_likelihood: float | None = None, scale: float = 1.0):
         self.dataset, self.bank = dataset, bank
         self.sample_id = sample_id

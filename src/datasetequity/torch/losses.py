@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .._validation import check_nonnegative
-from ..weights import generalized_focal_weight
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["EquityWeightedLoss", "weighted_reduce"]
 
@@ -56,7 +56,7 @@ class EquityWeightedLoss(nn.Module):
         another ``reduction`` is refused, since its batch mean cannot be re-weighted.
     bank : LikelihoodBank, optional
         Where weights come from when ``forward`` gets ``sample_ids``.
-    eta, gamma : float, default=1.0, 5.0
+    eta, gamma : float, default=0.1, 2.0 (the paper: 1.0, 5.0)
         Generalized Focal Loss parameters (paper eq. 4).
     reduction : {"mean", "sum", "weighted_mean", "none"}, default="mean"
         See :func:`weighted_reduce`. ``"mean"`` with ``normalize=False`` reproduces the
@@ -79,7 +79,7 @@ class EquityWeightedLoss(nn.Module):
     0.824
     """
 
-    def __init__(self, criterion, bank=None, *, eta: float = 1.0, gamma: float = 5.0, reduction: str = "mean",
+    def __init__(self, criterion, bank=None, *, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, reduction: str = "mean",
                  normalize: bool = False, default_likelihood: float | None = None):
         super().__init__()
         if getattr(criterion, "reduction", "none") != "none":

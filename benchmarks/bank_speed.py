@@ -1,0 +1,215 @@
+"""Speed, memory and quality of the default bank build, side by side with the authors' stack.
+
+Data:
+- planted: 1280-d float32 points in 30 Gaussian clusters whose sizes follow a Pareto law (the
+  heavy tail of real appearance groups); rare = the samples of the 10 smallest clusters;
+- photos: EfficientNet-Lite0 embeddings of 32x32 crops of six real photos (scikit-learn's and the
+  equity benchmark's), 3% darkened to night (rare).
+Methods, each in a fresh process (its peak RSS is its own), wall time of DatasetEquity.fit:
+- default: ``DatasetEquity()`` as shipped;
+- scikit-learn: the authors' stack, PCA 50 -> scikit-learn 3-D t-SNE (PCA init) of every point ->
+  DBSCAN, the paper's cluster likelihood;
+- every point: openTSNE 3-D of every point -> DBSCAN (the paper's pipeline without landmarks).
+Quality: AUROC of (1 - L) for the rare samples, each method's own ``likelihood`` column; ARI of
+the cluster ids (noise as singletons) against the planted clusters.
+Large N (default only): 200,000 x 1280 in memory, 1,000,000 x 1280 memory-mapped from a .npy.
+
+    python benchmarks/bank_speed.py [--runs 3] [--sizes 5000 50000] [--large 200000 1000000]
+
+Writes benchmarks/results/bank_speed.md and .json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, markdown_table, write_results  # noqa: E402
+
+DIM, N_CLUSTERS, RARE_CLUSTERS = 1280, 30, 10
+METHODS = {
+    "default": {},
+    "scikit-learn 3-D t-SNE + DBSCAN (the authors' stack)": {
+        "likelihood": "cluster", "tsne_backend": "sklearn", "tsne_max_samples": 0},
+    "openTSNE 3-D t-SNE of every point + DBSCAN": {"likelihood": "cluster", "tsne_max_samples": 0},
+}
+DEFAULT, SKLEARN, ALL_POINTS = list(METHODS)
+CACHE = Path(tempfile.gettempdir()) / "datasetequity-bench"
+
+
+def pareto_labels(n: int, rng) -> np.ndarray:
+    """Cluster labels with Pareto(1.2) sizes, the smallest cluster at least 10 samples."""
+    share = np.sort(rng.pareto(1.2, N_CLUSTERS) + 1)[::-1]
+    sizes = np.maximum(10, np.floor(n * share / share.sum())).astype(int)
+    sizes[0] += n - sizes.sum()
+    return rng.permutation(np.repeat(np.arange(N_CLUSTERS), sizes))
+
+
+def planted(n: int, seed: int, out=None) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` planted points (into ``out`` when given, e.g. a memory map, in chunks) and labels."""
+    rng = np.random.default_rng(seed)
+    labels = pareto_labels(n, rng)
+    centres = rng.standard_normal((N_CLUSTERS, DIM), dtype=np.float32) * 0.35
+    points = np.empty((n, DIM), np.float32) if out is None else out
+    for start in range(0, n, 65536):
+        block = rng.standard_normal((min(65536, n - start), DIM), dtype=np.float32)
+        block += centres[labels[start:start + 65536]]
+        points[start:start + 65536] = block
+    return points, labels
+
+
+def photos(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Embeddings of about ``n`` photo crops (cached under the temp folder) and the night mask."""
+    CACHE.mkdir(exist_ok=True)
+    path = CACHE / f"photos-{n}-{seed}.npz"
+    if not path.exists():
+        sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
+        from run import efficientnet_embeddings, photo_task
+
+        task = photo_task(seed, 0.03, per_class=int(np.ceil(n / 0.6 / 6)))
+        np.savez(path, embeddings=efficientnet_embeddings(task["images"]), rare=task["rare_train"])
+    stored = np.load(path)
+    return stored["embeddings"], stored["rare"]
+
+
+def dataset(kind: str, n: int, seed: int):
+    """(embeddings, rare mask, planted labels or None)."""
+    if kind == "photos":
+        embeddings, rare = photos(n, seed)
+        return embeddings, rare, None
+    if kind == "planted-mmap":
+        path = CACHE / f"planted-{n}-{seed}.npy"
+        labels_path = path.with_suffix(".labels.npy")
+        if not labels_path.exists():
+            CACHE.mkdir(exist_ok=True)
+            out = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(n, DIM))
+            _, labels = planted(n, seed, out=out)
+            out.flush()
+            del out
+            np.save(labels_path, labels)
+        labels = np.load(labels_path)
+        embeddings = np.load(path, mmap_mode="r")
+    else:
+        embeddings, labels = planted(n, seed)
+    sizes = np.bincount(labels)
+    return embeddings, np.isin(labels, np.argsort(sizes)[:RARE_CLUSTERS]), labels
+
+
+def one_run(kind: str, method: str, n: int, seed: int) -> dict:
+    """In a child process: build the bank, report time, peak RSS and quality."""
+    from sklearn.metrics import adjusted_rand_score, roc_auc_score
+
+    from datasetequity import DatasetEquity
+
+    embeddings, rare, labels = dataset(kind, n, seed)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    start = time.perf_counter()
+    model = DatasetEquity(seed=seed, **METHODS[method]).fit(embeddings)
+    seconds = time.perf_counter() - start
+    return {
+        "kind": kind, "method": method, "n": int(len(rare)), "seed": seed, "seconds": seconds,
+        "timings": {k: round(v, 2) for k, v in model.timings_.items()},
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "rss_before_fit_gb": rss_before,
+        "auroc": float(roc_auc_score(rare, 1 - model.likelihood_)),
+        "auroc_per_estimator": {k: float(roc_auc_score(rare, 1 - v)) for k, v in model.likelihoods_.items()},
+        "ari": None if labels is None else float(adjusted_rand_score(labels, model.cluster_id_)),
+        "likelihood": model.likelihood,
+    }
+
+
+def child(kind: str, method: str, n: int, seed: int, timeout: float) -> dict:
+    command = [sys.executable, __file__, "--child", json.dumps([kind, method, n, seed])]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"kind": kind, "method": method, "n": n, "seed": seed, "error": f"over the {timeout:.0f} s budget"}
+    if done.returncode != 0:
+        return {"kind": kind, "method": method, "n": n, "seed": seed, "error": (done.stderr.strip().splitlines() or ["?"])[-1]}
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _median(runs, key):
+    values = [r[key] for r in runs if r.get(key) is not None]
+    return statistics.median(values) if values else None
+
+
+def write(runs: list[dict], notes: list[str]) -> None:
+    groups: dict[tuple, list] = {}
+    for r in runs:
+        groups.setdefault((r["kind"], r["n"], r["method"]), []).append(r)
+    rows = []
+    for (kind, n, method), mine in groups.items():
+        ok = [r for r in mine if "seconds" in r]
+        if not ok:
+            rows.append([kind, f"{n:,}", method, 0, mine[0].get("error"), "", "", "", "", ""])
+            continue
+        base = [r for r in groups.get((kind, n, SKLEARN), []) if "seconds" in r]
+        ratio = f"{_median(base, 'seconds') / _median(ok, 'seconds'):.1f}x" if base and method != SKLEARN else ""
+        ari = _median(ok, "ari")
+        rows.append([kind, f"{n:,}", method, len(ok), round(_median(ok, "seconds"), 1), ratio,
+                     round(max(r["peak_rss_gb"] for r in ok), 2), ok[0]["likelihood"], round(_median(ok, "auroc"), 3),
+                     "-" if ari is None else round(ari, 3)])
+    md = ["# Speed of the default bank build\n",
+          f"Command: `{machine()['command']}`. Each run a fresh process; seconds: wall time of `DatasetEquity.fit` "
+          "(PCA, projection, clustering, every likelihood), median over the runs column (seeds 0, 1, ...); "
+          "'vs scikit-learn': the authors' stack's median seconds over this row's, measured side by side in this run. "
+          "Peak RSS: the process's maximum resident set, data included (a memory map counts the pages it read). "
+          "AUROC: of (1 - L) for the rare samples, L the method's own `likelihood` column; ARI: cluster ids (noise as "
+          "singletons) against the planted clusters.\n",
+          *[f"- {note}\n" for note in notes], "\n",
+          markdown_table(["data", "N", "method", "runs", "seconds", "vs scikit-learn", "peak RSS GB", "likelihood", "AUROC",
+                          "ARI"], rows)]
+    detail = [[r["kind"], f"{r['n']:,}", r["method"], r["seed"], json.dumps(r.get("timings")),
+               json.dumps({k: round(v, 3) for k, v in (r.get("auroc_per_estimator") or {}).items()})]
+              for r in runs if "seconds" in r]
+    md += ["\n## Stages and every estimator's AUROC, per run\n\n",
+           markdown_table(["data", "N", "method", "seed", "stage seconds", "AUROC per estimator"], detail)]
+    write_results("bank_speed", {"machine": machine(), "notes": notes, "runs": runs}, "".join(md))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=3, help="runs per method at the compared sizes (default 3)")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[5000, 50_000], help="compared sizes (default 5000 50000)")
+    parser.add_argument("--photos", type=int, default=5000, help="photo crops (0: none; default 5000)")
+    parser.add_argument("--large", type=int, nargs="*", default=[200_000, 1_000_000],
+                        help="default-only sizes; the largest is memory-mapped (default 200000 1000000)")
+    parser.add_argument("--slow-runs", type=int, default=1, help="runs of the every-point methods above 5,000 (default 1)")
+    parser.add_argument("--budget", type=float, default=3600.0, help="seconds before a run is stopped (default 3600)")
+    parser.add_argument("--note", action="append", default=[], help="a sentence to keep with the results; repeatable")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(one_run(*json.loads(args.child))))
+        return
+    plan = [("planted", n) for n in args.sizes] + ([("photos", args.photos)] if args.photos else [])
+    runs: list[dict] = []
+    for kind, n in plan:
+        for method in METHODS:
+            repeats = args.runs if method == DEFAULT or n <= 5000 else args.slow_runs
+            for seed in range(repeats):
+                runs.append(child(kind, method, n, seed, args.budget))
+                print({k: runs[-1].get(k) for k in ("kind", "method", "n", "seconds", "peak_rss_gb", "auroc", "ari", "error")},
+                      flush=True)
+                write(runs, args.note)
+    for i, n in enumerate(args.large):
+        kind = "planted-mmap" if i == len(args.large) - 1 and n >= 1_000_000 else "planted"
+        if kind == "planted-mmap":
+            dataset(kind, n, 0)  # written here, so that the child's peak RSS holds only the pages the fit reads
+        runs.append(child(kind, DEFAULT, n, 0, args.budget))
+        print({k: runs[-1].get(k) for k in ("kind", "n", "seconds", "peak_rss_gb", "auroc", "ari", "error")}, flush=True)
+        write(runs, args.note)
+
+
+if __name__ == "__main__":
+    main()
