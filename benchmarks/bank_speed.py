@@ -184,6 +184,8 @@ def main() -> None:
     parser.add_argument("--photos", type=int, default=5000, help="photo crops (0: none; default 5000)")
     parser.add_argument("--large", type=int, nargs="*", default=[200_000, 1_000_000],
                         help="default-only sizes; the largest is memory-mapped (default 200000 1000000)")
+    parser.add_argument("--all-points-up-to", type=int, default=5000,
+                        help="run openTSNE of every point only up to this N (default 5000: about 30 min at 50,000)")
     parser.add_argument("--slow-runs", type=int, default=1, help="runs of the every-point methods above 5,000 (default 1)")
     parser.add_argument("--budget", type=float, default=3600.0, help="seconds before a run is stopped (default 3600)")
     parser.add_argument("--note", action="append", default=[], help="a sentence to keep with the results; repeatable")
@@ -196,6 +198,8 @@ def main() -> None:
     runs: list[dict] = []
     for kind, n in plan:
         for method in METHODS:
+            if method == ALL_POINTS and n > args.all_points_up_to:
+                continue
             repeats = args.runs if method == DEFAULT or n <= 5000 else args.slow_runs
             for seed in range(repeats):
                 runs.append(child(kind, method, n, seed, args.budget))

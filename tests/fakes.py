@@ -168,3 +168,37 @@ def make_bdd100k(root: Path, photos, seed=0) -> Path:
     for split, rows in frames.items():
         (bdd / "labels" / "det_20" / f"det_{split}.json").write_text(json.dumps(rows))
     return bdd, frames
+
+
+COCO_CATEGORIES = [{"id": 1, "name": "person", "supercategory": "person"}, {"id": 10, "name": "traffic light", "supercategory": "outdoor"}]
+
+
+def make_coco(root: Path, photos, count=10, seed=0) -> tuple[Path, Path, dict]:
+    """A COCO set: ``images/<file_name>`` and ``annotations/instances_train.json``. Image ids are
+    not file-name numbers (as in real COCO, where they only look alike); image k has k % 3 persons
+    and one traffic light when k is even; one image of the file is missing on disk and one is
+    not an image."""
+    rng = np.random.default_rng(seed)
+    images_dir = root / "images" / "train"
+    images_dir.mkdir(parents=True)
+    images, annotations = [], []
+    for k in range(count):
+        image_id = 1000 + 7 * k
+        name = f"{k:012d}.jpg"
+        size = (320, 240) if k % 2 else (240, 320)
+        if k == count - 1:
+            pass  # listed in the file, absent from the folder
+        elif k == count - 2:
+            (images_dir / name).write_bytes(b"not a jpeg at all")
+        else:
+            _crop(photos[k % len(photos)], size, rng, dark=k == 0).save(images_dir / name, quality=85)
+        images.append({"id": image_id, "file_name": name, "width": size[0], "height": size[1]})
+        for _ in range(k % 3):
+            annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": 1, "bbox": [0, 0, 5, 5], "iscrowd": 0})
+        if k % 2 == 0:
+            annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": 10, "bbox": [1, 1, 2, 2], "iscrowd": int(k == 4)})
+    data = {"info": {"description": "fake"}, "images": images, "annotations": annotations, "categories": COCO_CATEGORIES}
+    (root / "annotations").mkdir()
+    annotation_file = root / "annotations" / "instances_train.json"
+    annotation_file.write_text(json.dumps(data))
+    return images_dir, annotation_file, data

@@ -9,7 +9,7 @@ from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity
 from datasetequity.clustering import cluster_points
-from datasetequity.projection import DEFAULT_MAX_SAMPLES, landmark_tsne, nearest_landmarks, pca, project, tsne
+from datasetequity.projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, landmark_tsne, nearest_landmarks, pca, project, tsne
 from datasetequity.projection.tsne_fft import _attractive_forces, exact_repulsive_forces, fft_tsne, repulsive_forces
 
 openTSNE = pytest.importorskip("openTSNE")
@@ -129,7 +129,8 @@ def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
     sizes = [3000, 1800, 900, 300, 40, 25]
     x, truth = make_blobs(sizes, n_features=50, cluster_std=1.0, center_box=(-8, 8), random_state=1)
     assert len(x) > DEFAULT_MAX_SAMPLES
-    model = DatasetEquity(seed=0, cluster="dbscan").fit(x)  # the landmarks' DBSCAN (auto would run HDBSCAN here)
+    # The paper's estimator on the landmarks' DBSCAN (auto would run HDBSCAN here).
+    model = DatasetEquity(seed=0, cluster="dbscan", likelihood="cluster").fit(x)
     assert model.params_["tsne_landmarks"] == DEFAULT_MAX_SAMPLES
     for group in (4, 5):
         ids, counts = np.unique(model.cluster_id_[truth == group], return_counts=True)
@@ -137,10 +138,12 @@ def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
         assert counts.max() >= 0.9 * sizes[group]  # the group stays together...
         assert abs(int((model.cluster_id_ == mode).sum()) - sizes[group]) <= 2  # ...and alone
         assert np.median(model.likelihoods_["cluster"][truth == group]) < 0.03  # planted: 0.013 and 0.008
-        assert np.median(model.likelihood_[truth == group]) < 0.5  # the default, multiscale, ranks them rare too
+        assert np.median(model.likelihoods_["multiscale"][truth == group]) < 0.5  # the default estimator: rare too
     assert np.median(model.likelihoods_["cluster"][truth == 0]) > 0.9
-    assert np.median(model.likelihood_[truth == 0]) > 0.9
+    assert np.median(model.likelihoods_["multiscale"][truth == 0]) > 0.9
     assert adjusted_rand_score(truth, model.cluster_id_) > 0.7
+    # With the default estimator t-SNE only draws the picture, on fewer landmarks.
+    assert DatasetEquity(seed=0, cluster="dbscan").fit(x).params_["tsne_landmarks"] == PICTURE_MAX_SAMPLES
 
 
 def test_landmarks_off_and_small_data_embed_every_point(digits):

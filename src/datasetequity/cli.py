@@ -16,7 +16,18 @@ __all__ = ["main"]
 
 # Dataset flags -> the source option each sets (``--version`` is the nuScenes table version).
 _SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras"),
-                 ("allow_outside_root", "allow_outside_root"))
+                 ("allow_outside_root", "allow_outside_root"), ("annotations", "annotations"), ("images", "images"),
+                 ("image_column", "image_column"), ("id_column", "id_column"))
+
+
+def _max_samples(text: str):
+    """--tsne-max-samples: "auto" or an integer (checked with the other options)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer >= 0, got {text!r}") from None
 
 
 def _dof(text: str):
@@ -36,7 +47,7 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
     from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES
     from .neighbors import KNN_BACKENDS
-    from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
+    from .projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
 
     g = parser.add_argument_group("projection and clustering")
     g.add_argument("--projection", choices=PROJECTIONS, default="tsne3d",
@@ -46,10 +57,12 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne",
                    help="opentsne: Barnes-Hut; fft: our PyTorch FFT-interpolation gradient (uses a GPU when present); "
                         "sklearn: reference (default: %(default)s)")
-    g.add_argument("--tsne-max-samples", type=int, default=DEFAULT_MAX_SAMPLES,
+    g.add_argument("--tsne-max-samples", type=_max_samples, default="auto",
                    help="above this many samples t-SNE embeds a seeded random subset of this size, the subset is "
                         "clustered, and every other sample takes the majority label of its 5 nearest subset members "
-                        "(and the median of their coordinates); 0: embed all (default: %(default)s)")
+                        f"(and the median of their coordinates); 0: embed all; auto: {DEFAULT_MAX_SAMPLES} when "
+                        f"--likelihood is cluster or combined, else {PICTURE_MAX_SAMPLES} (t-SNE then only draws the "
+                        "picture and fills the cluster column) (default: %(default)s)")
     g.add_argument("--tsne-dof", type=_dof, default="auto",
                    help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
                         "(1 with --tsne-backend fft) (default: %(default)s)")
@@ -109,6 +122,11 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--version", dest="dataset_version", default=None, help="nuscenes table version, e.g. v1.0-trainval, v1.0-mini (default: v1.0-trainval)")
     g.add_argument("--cameras", default=None,
                    help="comma-separated cameras: nuscenes CAM_FRONT,CAM_BACK,... (default CAM_FRONT); waymo FRONT,SIDE_LEFT,... (default FRONT)")
+    g.add_argument("--annotations", default=None, help="coco: the annotation file (instances_train2017.json)")
+    g.add_argument("--images", default=None, help="coco: the folder its file_name entries are relative to (default: SOURCE)")
+    g.add_argument("--image-column", default=None, help="hf: the column holding the images (default: image)")
+    g.add_argument("--id-column", default=None,
+                   help="hf: the column holding the sample ids (default: id when there is one, else the row index, with a warning)")
     # One flag per EmbedConfig field, with the field's own help text.
     EmbedConfig.add_arguments(parser.add_argument_group("embedding"))
     parser.add_argument("--weights", dest="weights", default=None, help=argparse.SUPPRESS)  # deprecated: --checkpoint
@@ -181,10 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .export import EXPORT_FORMATS
 
-    p = sub.add_parser("export", help="write a bank in the form training code reads (dd3d, bevformer, csv, json, parquet)",
+    p = sub.add_parser("export", help="write a bank in the form training code reads (dd3d, bevformer, coco, csv, json, parquet)",
                        description="dd3d: the {id: {cluster_id, cluster_size, largest_cluster_size}} pickle DD3D reads "
                                    "(kitti_training_cluster_info.pkl); bevformer: a copy of an mmdetection3d/BEVFormer info pkl "
-                                   "whose infos carry cluster_info; csv, json, parquet: the bank table.")
+                                   "whose infos carry cluster_info; coco: a copy of a COCO annotation file whose images carry the likelihood and weight; csv, json, parquet: the bank table.")
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
     p.add_argument("--format", dest="fmt", choices=EXPORT_FORMATS, required=True, help="output format")
     p.add_argument("--out", type=Path, required=True, help="file to write")
@@ -194,8 +212,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dd3d: the training split's ids (e.g. mv3d_kitti_splits/train.txt), every one of which must be "
                         "in the export (default: the bank's ids and the ids it skipped, from errors.csv beside it)")
     p.add_argument("--fill-missing", choices=("refuse", "common"), default="refuse",
-                   help="dd3d: ids of the split that are not in the bank (skipped images): refuse and name them, or give "
-                        "them likelihood 1, the lowest weight, as the authors' code does for unknown samples (default: %(default)s)")
+                   help="dd3d, coco: ids of the split (or images of the annotation file) that are not in the bank (skipped "
+                        "images): refuse and name them, or give them likelihood 1, the lowest weight, as the authors' code "
+                        "does for unknown samples (default: %(default)s)")
+    p.add_argument("--annotations", type=Path, default=None,
+                   help="coco: the annotation file to copy, each image gaining datasetequity.likelihood and .weight")
+    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="coco: GFL η of the weight (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="coco: GFL γ of the weight (default: %(default)s)")
+    _add_preset_flag(p)
 
     p = sub.add_parser("import-pkl", help="turn the authors' cluster-info pickle into a bank, for comparison",
                        description="Read {id: {cluster_id, cluster_size, largest_cluster_size}} (the DatasetEquity authors' format) "
@@ -540,10 +564,14 @@ def _run_export(args) -> int:
     split_ids = None
     if args.fmt == "dd3d":
         split_ids = _split_ids(args.split_file, resolve_bank_folder(args.bank), bank)
-    elif args.split_file is not None or args.fill_missing != "refuse":
-        raise ValueError("--split-file and --fill-missing apply to --format dd3d only")
+    elif args.split_file is not None:
+        raise ValueError("--split-file applies to --format dd3d only")
+    elif args.fill_missing != "refuse" and args.fmt != "coco":
+        raise ValueError("--fill-missing applies to --format dd3d and coco only")
+    if args.annotations is not None and args.fmt != "coco":
+        raise ValueError("--annotations applies to --format coco only")
     summary = export_bank(bank, args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle, split_ids=split_ids,
-                          fill_missing=args.fill_missing)
+                          fill_missing=args.fill_missing, annotations=args.annotations, eta=args.eta, gamma=args.gamma)
     details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))
     print(f"wrote {args.fmt} export to {args.out} ({details})")
     return 0

@@ -14,10 +14,11 @@ import pandas as pd
 
 from ._io import atomic_path, write_json_atomic
 from .bank import LikelihoodBank
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["EXPORT_FORMATS", "FILL_MISSING", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals"]
 
-EXPORT_FORMATS = ("dd3d", "bevformer", "csv", "json", "parquet")
+EXPORT_FORMATS = ("dd3d", "bevformer", "coco", "csv", "json", "parquet")
 # What the dd3d export does with ids of the split that are not in the bank (skipped images).
 FILL_MISSING = ("refuse", "common")
 # The forks run Python 3.8 with numpy 1.x: protocol 3, and numpy's module paths of 1.x.
@@ -145,7 +146,7 @@ def _untrusted(path: Path, trust_pickle: bool):
 
 
 def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle: bool = False, split_ids=None,
-                fill_missing: str = "refuse") -> dict:
+                fill_missing: str = "refuse", annotations=None, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
     """Write ``bank`` as ``fmt`` to ``out``; return a summary of what was written.
 
     Formats
@@ -163,6 +164,12 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
 
     Both pickles are written with protocol 3 and numpy 1.x module paths, so the forks'
     environments (Python 3.8, numpy 1.x) load them.
+    coco
+        A copy of the COCO annotation file ``annotations`` in which every image carries
+        ``"datasetequity": {"likelihood", "weight"}`` (GFL weight at ``eta``, ``gamma``), matched
+        by image id, and the file a top-level ``"datasetequity"`` record of the estimator and
+        the weight's parameters. An image of the file that is not in the bank is refused by
+        name (``fill_missing="refuse"``) or gets likelihood 1, the lowest weight (``"common"``).
     csv, parquet
         The bank table.
     json
@@ -181,6 +188,8 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
         with atomic_path(out) as tmp:
             Path(tmp).write_bytes(data)
         return {"format": fmt, "samples": len(info), "filled": len(filled), "out": str(out)}
+    if fmt == "coco":
+        return _export_coco(bank, out, annotations, fill_missing, eta, gamma)
     if fmt == "bevformer":
         if infos is None:
             raise ValueError("the bevformer export needs the info pickle to annotate (--infos FILE.pkl)")
@@ -219,6 +228,31 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
             }
         write_json_atomic(out, records)
     return {"format": fmt, "samples": len(table), "out": str(out)}
+
+
+def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str, eta: float, gamma: float) -> dict:
+    from .sources.coco import read_coco
+    from .weights import check_gfl_parameters, generalized_focal_weight
+
+    if annotations is None:
+        raise ValueError("the coco export needs the annotation file to copy (--annotations instances_train.json)")
+    if fill_missing not in FILL_MISSING:
+        raise ValueError(f"fill_missing must be one of {FILL_MISSING}, got {fill_missing!r}")
+    eta, gamma = check_gfl_parameters(eta, gamma)
+    data = read_coco(annotations)
+    likelihood = dict(zip(bank.sample_ids, bank.likelihood(bank.sample_ids).tolist()))
+    missing = [str(image["id"]) for image in data["images"] if str(image["id"]) not in likelihood]
+    if missing and fill_missing == "refuse":
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise ValueError(f"{len(missing)} image(s) of {annotations} are not in the bank (skipped? see errors.csv): {shown}. "
+                         "Pass --fill-missing common to give them likelihood 1 (the lowest weight).")
+    for image in data["images"]:
+        value = likelihood.get(str(image["id"]), 1.0)
+        image["datasetequity"] = {"likelihood": float(value), "weight": float(generalized_focal_weight(value, eta=eta, gamma=gamma))}
+    data["datasetequity"] = {"estimator": (bank.meta.get("parameters") or {}).get("likelihood", "cluster"), "eta": eta,
+                             "gamma": gamma, "weight": "(eta + (1 - likelihood) ** gamma) / (eta + 1)", "filled": len(missing)}
+    write_json_atomic(out, data)
+    return {"format": "coco", "images": len(data["images"]), "filled": len(missing), "out": str(out)}
 
 
 def import_authors_pickle(path, *, trust_pickle: bool = False) -> LikelihoodBank:

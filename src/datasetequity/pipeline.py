@@ -23,7 +23,7 @@ from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_
 from .config import DEPRECATED_NAMES, EmbedConfig
 from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from .neighbors import KNN_BACKENDS
-from .projection import DEFAULT_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project, resolve_dof
+from .projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project, resolve_dof
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -48,10 +48,13 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     pca_components : int, default=50
     perplexity : float, default=30.0
     tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
-    tsne_max_samples : int, default=5000
+    tsne_max_samples : int or "auto", default="auto"
         Above this many samples, t-SNE embeds a seeded random subset of this size and
-        places the others at the median of their 5 nearest subset members; the subset
-        is clustered and each other sample takes the majority label of those 5; 0: never.
+        places the others at the median of their 5 nearest subset members; the subset is
+        clustered and each other sample takes the majority label of those 5; 0: never.
+        ``"auto"``: 5,000 when the chosen likelihood uses the clusters (``cluster``,
+        ``combined``), else 1,000 (t-SNE then only draws the picture and fills the
+        ``cluster`` column, at about a fifth of the cost).
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
         ``max(1, dims - 1)``, 2 in 3-D (1 for the fft backend).
@@ -136,7 +139,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         pca_components: int = 50,
         perplexity: float = 30.0,
         tsne_backend: str = "opentsne",
-        tsne_max_samples: int = DEFAULT_MAX_SAMPLES,
+        tsne_max_samples: int | str = "auto",
         tsne_dof: float | str = "auto",
         cluster: str = "auto",
         eps: float | None = None,
@@ -209,7 +212,8 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         check_positive_int(self.pca_components, "pca_components")
         check_positive_int(self.density_k, "density_k")
         check_positive_int(self.seed, "seed", minimum=0)
-        check_max_samples(self.tsne_max_samples)
+        if self.tsne_max_samples != "auto":
+            check_max_samples(self.tsne_max_samples)
         resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
         if not (_is_real(self.perplexity) and np.isfinite(self.perplexity) and self.perplexity > 0):
             raise ValueError(f"perplexity must be a finite number > 0, got {self.perplexity!r}")
@@ -246,7 +250,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         start = time.perf_counter()
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
-            n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self.tsne_max_samples, tsne_dof=self.tsne_dof,
+            n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self._max_samples(), tsne_dof=self.tsne_dof,
         )
         self.timings_["project"] = time.perf_counter() - start
         start = time.perf_counter()
@@ -302,6 +306,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
             "seed": self.seed,
         }
         return self
+
+    def _max_samples(self) -> int:
+        if self.tsne_max_samples != "auto":
+            return self.tsne_max_samples
+        return DEFAULT_MAX_SAMPLES if self.likelihood in ("cluster", "combined") else PICTURE_MAX_SAMPLES
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "likelihood_"):

@@ -7,12 +7,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._validation import check_embeddings, check_positive_int
-from .landmarks import DEFAULT_MAX_SAMPLES, LandmarkLayout, check_max_samples, landmark_tsne, nearest_landmarks
+from .landmarks import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, LandmarkLayout, check_max_samples, landmark_tsne, nearest_landmarks
 from .pca import PCAFit, fit_pca, pca
 from .tsne import TSNE_BACKENDS, default_perplexity, resolve_dof, tsne
 
 __all__ = [
-    "DEFAULT_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
+    "DEFAULT_MAX_SAMPLES", "PICTURE_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
     "check_max_samples", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
     "resolve_dof", "tsne",
 ]

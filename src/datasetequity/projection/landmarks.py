@@ -24,6 +24,10 @@ __all__ = ["DEFAULT_MAX_SAMPLES", "PLACEMENT_NEIGHBOURS", "LandmarkLayout", "lan
 # (8,000 real crops): every point was better (ARI 0.95 against a median 0.86 over 2 seeds, one
 # seed 0.76) at twice the time; 2,500 landmarks 0.80. A speed/quality trade; 0 embeds all.
 DEFAULT_MAX_SAMPLES = 5000
+# When the chosen likelihood needs no clusters (density, multiscale) t-SNE only draws the picture
+# (and fills the cluster column): 1,000 landmarks cost about a fifth of 5,000
+# (benchmarks/results/bank_speed.md).
+PICTURE_MAX_SAMPLES = 1000
 PLACEMENT_NEIGHBOURS = 5
 
 

@@ -8,10 +8,12 @@ from .kitti import KittiSource
 from .nuscenes import NuScenesSource, devkit_splits
 from .waymo import WaymoSource
 from .bdd100k import BDD100KSource
+from .coco import CocoSource
 
 __all__ = [
     "IMAGE_EXTENSIONS",
     "BDD100KSource",
+    "CocoSource",
     "FolderSource",
     "KittiSource",
     "ManifestSource",

@@ -1,0 +1,97 @@
+"""COCO-format detection sets: an annotation JSON (``images``, ``annotations``, ``categories``)
+and a folder of the images it names."""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+from pathlib import Path
+
+from .base import Sample, Source
+from .registry import register_source
+
+__all__ = ["CocoSource", "category_column", "read_coco"]
+
+
+def category_column(name: str) -> str:
+    """The bank column of a category's object count: ``n_`` + the name, non-alphanumerics as ``_``."""
+    return "n_" + re.sub(r"[^0-9A-Za-z]+", "_", str(name)).strip("_").lower()
+
+
+def read_coco(path) -> dict:
+    """The annotation file as a dict, checked for what the source and the export rely on."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"COCO annotation file {str(path)!r} does not exist")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from None
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path} is not UTF-8 JSON: {error}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("images"), list):
+        raise ValueError(f"{path}: not a COCO annotation file (expected an object with an 'images' list)")
+    seen: set = set()
+    for position, image in enumerate(data["images"]):
+        if not isinstance(image, dict) or "id" not in image or not isinstance(image.get("file_name"), str):
+            raise ValueError(f"{path}: images[{position}] needs an 'id' and a 'file_name', got {str(image)[:120]}")
+        if isinstance(image["id"], bool) or not isinstance(image["id"], (int, str)):
+            raise ValueError(f"{path}: images[{position}] id must be an integer or a string, got {image['id']!r}")
+        if str(image["id"]) in seen:
+            raise ValueError(f"{path}: image id {image['id']!r} appears more than once in 'images'")
+        seen.add(str(image["id"]))
+    for key in ("annotations", "categories"):
+        if not isinstance(data.get(key, []), list):
+            raise ValueError(f"{path}: '{key}' must be a list, got {type(data[key]).__name__}")
+    return data
+
+
+@register_source("coco")
+class CocoSource(Source):
+    """The images of a COCO annotation file; id = the COCO image id (as text).
+
+    ``root`` (SOURCE) is the folder the ``file_name`` entries are relative to, unless
+    ``images`` names another. Metadata: ``file_name``, ``width``, ``height``, ``n_objects``
+    (annotations, crowd ones included), ``n_crowd`` and one ``n_<category>`` count per
+    category of the file (0 where an image has none), from the annotations.
+    """
+
+    name = "coco"
+
+    def __init__(self, root, annotations: str | None = None, images: str | None = None):
+        super().__init__(root)
+        if annotations is None:
+            raise ValueError("the coco source needs its annotation file: --annotations instances_train.json")
+        self.annotations = Path(annotations)
+        self.images = Path(images) if images is not None else self.root
+        self.data = read_coco(self.annotations)
+        if not self.images.is_dir():
+            raise FileNotFoundError(f"COCO images folder {str(self.images)!r} does not exist")
+
+    def describe(self) -> dict:
+        return super().describe() | {"annotations": str(self.annotations.resolve()), "images": str(self.images.resolve())}
+
+    def samples(self) -> list[Sample]:
+        categories = {c.get("id"): c.get("name", str(c.get("id"))) for c in self.data.get("categories", []) if isinstance(c, dict)}
+        columns = {cid: category_column(name) for cid, name in categories.items()}
+        counts: dict[str, Counter] = {}
+        crowd: Counter = Counter()
+        for annotation in self.data.get("annotations", []):
+            if not isinstance(annotation, dict) or "image_id" not in annotation:
+                continue
+            key = str(annotation["image_id"])
+            counts.setdefault(key, Counter())[annotation.get("category_id")] += 1
+            crowd[key] += int(bool(annotation.get("iscrowd", 0)))
+        samples = []
+        for image in self.data["images"]:
+            key = str(image["id"])
+            mine = counts.get(key, Counter())
+            path = self.images / image["file_name"]
+            metadata = {
+                "file_name": image["file_name"], "width": image.get("width"), "height": image.get("height"),
+                "n_objects": int(sum(mine.values())), "n_crowd": crowd.get(key, 0),
+                **{column: int(mine.get(cid, 0)) for cid, column in columns.items()},
+            }
+            samples.append(Sample(key, path, self._relpath(path), metadata))
+        return samples

@@ -1,0 +1,106 @@
+"""COCO, Hugging Face datasets, WebDataset shards and object storage as sources (real files of each format)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from datasetequity import LikelihoodBank
+from datasetequity.cli import main
+from datasetequity.sources import create_source
+
+from fakes import make_coco
+
+FAST = ["--shard-size", "2", "--batch-size", "2", "--workers", "0", "--projection", "pca", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def photos(china, flower):
+    return [china, flower]
+
+
+@pytest.fixture(scope="module")
+def coco(tmp_path_factory, photos):
+    return make_coco(tmp_path_factory.mktemp("coco"), photos)
+
+
+def _errors(run):
+    return pd.read_csv(run / "errors.csv", dtype=str)
+
+
+def _kill_then_resume(command, out, reference):
+    """SIGKILL the run once its first shard is on disk, run it again, compare with ``reference``."""
+    process = subprocess.Popen([sys.executable, "-m", "datasetequity.cli", *command, "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and process.poll() is None and not list(out.glob("store/*/shard-*.parquet")):
+        time.sleep(0.02)
+    killed = process.poll() is None
+    if killed:
+        process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert main([*command, "--out", str(out)]) == 0
+    pd.testing.assert_frame_equal(LikelihoodBank.load(out).to_pandas(), LikelihoodBank.load(reference).to_pandas())
+    return killed
+
+
+# -- COCO -----------------------------------------------------------------------------------------
+def test_coco_ids_are_image_ids_with_object_counts(coco):
+    images, annotations, data = coco
+    samples = create_source("coco", images, annotations=str(annotations)).samples()
+    assert [s.sample_id for s in samples] == [str(image["id"]) for image in data["images"]]
+    by_id = {s.sample_id: s.metadata for s in samples}
+    # image k: k % 3 persons, a traffic light when k is even (the one of image 4 a crowd)
+    assert by_id["1014"] == {"file_name": "000000000002.jpg", "width": 240, "height": 320, "n_objects": 3, "n_crowd": 0,
+                             "n_person": 2, "n_traffic_light": 1}
+    assert by_id["1028"]["n_crowd"] == 1 and by_id["1007"]["n_traffic_light"] == 0
+
+
+def test_coco_bad_files_are_refused_by_name(coco, tmp_path):
+    images, annotations, data = coco
+    with pytest.raises(ValueError, match="needs its annotation file"):
+        create_source("coco", images)
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({**data, "images": data["images"] + [dict(data["images"][0])]}))
+    with pytest.raises(ValueError, match="image id 1000 appears more than once"):
+        create_source("coco", images, annotations=str(broken))
+    broken.write_text("{not json")
+    with pytest.raises(ValueError, match="broken.json is not valid JSON"):
+        create_source("coco", images, annotations=str(broken))
+    with pytest.raises(FileNotFoundError, match="nowhere.json"):
+        create_source("coco", images, annotations=str(tmp_path / "nowhere.json"))
+
+
+def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path):
+    images, annotations, data = coco
+    run = tmp_path / "run"
+    assert main(["analyze", str(images), "--dataset", "coco", "--annotations", str(annotations), "--out", str(run), *FAST]) == 0
+    bank = LikelihoodBank.load(run).to_pandas().set_index("sample_id")
+    assert sorted(bank.index) == sorted(str(i["id"]) for i in data["images"][:-2])
+    assert bank.loc["1014", "n_person"] == 2 and bank.loc["1014", "width"] == 240
+    errors = _errors(run).set_index("sample_id")
+    assert set(errors.index) == {"1056", "1063"}  # the undecodable file and the missing one
+    assert errors.loc["1063", "stage"] == "read" and errors.loc["1056", "stage"] == "decode"
+    # The export: a copy of the file, every image carrying the bank's likelihood and its weight.
+    out = tmp_path / "equity.json"
+    with pytest.raises(ValueError, match="2 image.* not in the bank.*1056, 1063"):
+        main(["export", str(run), "--format", "coco", "--annotations", str(annotations), "--out", str(out)])
+    assert main(["export", str(run), "--format", "coco", "--annotations", str(annotations), "--out", str(out),
+                 "--fill-missing", "common", "--eta", "0.5", "--gamma", "3"]) == 0
+    exported = json.loads(out.read_text())
+    assert exported["annotations"] == data["annotations"] and exported["categories"] == data["categories"]
+    for image in exported["images"]:
+        likelihood = bank.loc[str(image["id"]), "likelihood"] if str(image["id"]) in bank.index else 1.0
+        assert image["datasetequity"]["likelihood"] == likelihood
+        assert image["datasetequity"]["weight"] == pytest.approx((0.5 + (1 - likelihood) ** 3) / 1.5)
+    assert exported["datasetequity"]["filled"] == 2 and exported["datasetequity"]["estimator"] == "multiscale"
+    assert json.loads(annotations.read_text()) == data  # the original is untouched
+    # A kill mid-run resumes to the same bank.
+    command = ["analyze", str(images), "--dataset", "coco", "--annotations", str(annotations), *FAST]
+    _kill_then_resume(command, tmp_path / "killed", run)
