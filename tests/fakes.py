@@ -202,3 +202,25 @@ def make_coco(root: Path, photos, count=10, seed=0) -> tuple[Path, Path, dict]:
     annotation_file = root / "annotations" / "instances_train.json"
     annotation_file.write_text(json.dumps(data))
     return images_dir, annotation_file, data
+
+
+def make_hf(root: Path, photos, count=9, seed=0):
+    """One small image dataset written by the ``datasets`` library three ways: ``disk``
+    (Dataset.save_to_disk), ``dict`` (DatasetDict.save_to_disk, train and test) and ``parquet``
+    (two Hub-style shards, data/train-0000k-of-00002.parquet). Row 3's image bytes are not an image."""
+    import datasets
+
+    rng = np.random.default_rng(seed)
+    images = [{"bytes": _jpeg(_crop(photos[k % len(photos)], (96, 64), rng, dark=k == 0)), "path": None} for k in range(count)]
+    images[3] = {"bytes": b"definitely not an image", "path": None}
+    columns = {"image": images, "uid": [f"img-{k:03d}" for k in range(count)], "label": [k % 2 for k in range(count)],
+               "weather": ["night" if k == 0 else "clear" for k in range(count)]}
+    features = datasets.Features({"image": datasets.Image(), "uid": datasets.Value("string"),
+                                  "label": datasets.ClassLabel(names=["china", "flower"]), "weather": datasets.Value("string")})
+    data = datasets.Dataset.from_dict(columns, features=features)
+    data.save_to_disk(str(root / "disk"))
+    datasets.DatasetDict({"train": data, "test": data.select(range(2))}).save_to_disk(str(root / "dict"))
+    (root / "parquet" / "data").mkdir(parents=True)
+    for k in range(2):
+        data.shard(2, k, contiguous=True).to_parquet(str(root / "parquet" / "data" / f"train-{k:05d}-of-00002.parquet"))
+    return root, columns

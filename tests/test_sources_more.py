@@ -77,7 +77,7 @@ def test_coco_bad_files_are_refused_by_name(coco, tmp_path):
         create_source("coco", images, annotations=str(tmp_path / "nowhere.json"))
 
 
-def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path):
+def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path, capsys):
     images, annotations, data = coco
     run = tmp_path / "run"
     assert main(["analyze", str(images), "--dataset", "coco", "--annotations", str(annotations), "--out", str(run), *FAST]) == 0
@@ -89,8 +89,8 @@ def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path):
     assert errors.loc["1063", "stage"] == "read" and errors.loc["1056", "stage"] == "decode"
     # The export: a copy of the file, every image carrying the bank's likelihood and its weight.
     out = tmp_path / "equity.json"
-    with pytest.raises(ValueError, match="2 image.* not in the bank.*1056, 1063"):
-        main(["export", str(run), "--format", "coco", "--annotations", str(annotations), "--out", str(out)])
+    assert main(["export", str(run), "--format", "coco", "--annotations", str(annotations), "--out", str(out)]) == 2
+    assert "2 image(s) of" in capsys.readouterr().err and not out.exists()
     assert main(["export", str(run), "--format", "coco", "--annotations", str(annotations), "--out", str(out),
                  "--fill-missing", "common", "--eta", "0.5", "--gamma", "3"]) == 0
     exported = json.loads(out.read_text())
@@ -103,4 +103,55 @@ def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path):
     assert json.loads(annotations.read_text()) == data  # the original is untouched
     # A kill mid-run resumes to the same bank.
     command = ["analyze", str(images), "--dataset", "coco", "--annotations", str(annotations), *FAST]
-    _kill_then_resume(command, tmp_path / "killed", run)
+    assert _kill_then_resume(command, tmp_path / "killed", run)  # it was killed, and resumed to the same bank
+
+
+# -- Hugging Face datasets ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def hf(tmp_path_factory, photos):
+    pytest.importorskip("datasets", reason="the dev extra installs datasets, to write the test data the way it does")
+    from fakes import make_hf
+
+    return make_hf(tmp_path_factory.mktemp("hf"), photos)
+
+
+def test_hf_every_layout_gives_the_same_rows(hf):
+    root, columns = hf
+    listed = {}
+    for layout in ("disk", "dict", "parquet"):
+        samples = create_source("hf", root / layout, id_column="uid").samples()
+        listed[layout] = [(s.sample_id, s.metadata) for s in samples]
+        assert samples[0].member is not None and samples[0].member.column == "image"
+    assert listed["disk"] == listed["dict"] == listed["parquet"]
+    assert [i for i, _ in listed["disk"]] == columns["uid"]
+    assert listed["disk"][0][1] == {"label": 0, "weather": "night"}
+    assert len(create_source("hf", root / "dict", split="test", id_column="uid").samples()) == 2
+    with pytest.raises(ValueError, match="no id column 'name'"):
+        create_source("hf", root / "disk", id_column="name")
+    with pytest.raises(ValueError, match="no image column 'picture'"):
+        create_source("hf", root / "disk", image_column="picture")
+    with pytest.raises(ValueError, match="'weather' is string, not an Image column"):
+        create_source("hf", root / "disk", image_column="weather")
+    with pytest.raises(ValueError, match="split 'validation' is not one of the saved splits"):
+        create_source("hf", root / "dict", split="validation")
+    with pytest.raises(ValueError, match="id 'clear' appears more than once"):
+        create_source("hf", root / "disk", id_column="weather").samples()
+    with pytest.warns(UserWarning, match="sample ids are row positions"):
+        assert [s.sample_id for s in create_source("hf", root / "parquet").samples()] == [str(k) for k in range(9)]
+
+
+def test_hf_analyze_reads_bytes_in_place_skips_the_bad_row_and_resumes(hf, tmp_path):
+    root, columns = hf
+    banks = {}
+    for layout in ("disk", "parquet"):
+        run = tmp_path / layout
+        assert main(["analyze", str(root / layout), "--dataset", "hf", "--id-column", "uid", "--out", str(run), *FAST]) == 0
+        banks[layout] = LikelihoodBank.load(run).to_pandas()
+        errors = _errors(run)
+        assert errors["sample_id"].tolist() == ["img-003"] and errors["stage"].tolist() == ["decode"]
+    assert banks["disk"]["sample_id"].tolist() == [u for u in columns["uid"] if u != "img-003"]
+    assert (banks["disk"]["weather"] == ["night"] + ["clear"] * 7).all()
+    # The same images give the same likelihoods, whichever file layout holds them.
+    np.testing.assert_allclose(banks["disk"]["likelihood"], banks["parquet"]["likelihood"], rtol=1e-6)
+    command = ["analyze", str(root / "parquet"), "--dataset", "hf", "--id-column", "uid", *FAST]
+    assert _kill_then_resume(command, tmp_path / "killed", tmp_path / "parquet")

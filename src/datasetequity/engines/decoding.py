@@ -24,10 +24,17 @@ class _ParquetBytes:
 
         key = (str(path), member.row_group, member.column)
         if key != self._key:
-            with pq.ParquetFile(path) as handle:
-                self._values = handle.read_row_group(member.row_group, columns=[member.column]).column(0)
+            if str(path).endswith(".arrow"):  # a Hugging Face save_to_disk file: an Arrow stream, memory-mapped
+                import pyarrow as pa
+
+                self._values = pa.ipc.open_stream(pa.memory_map(str(path))).read_all().column(member.column)
+            else:
+                with pq.ParquetFile(path) as handle:
+                    self._values = handle.read_row_group(member.row_group, columns=[member.column]).column(0)
             self._key = key
         value = self._values[member.row].as_py()
+        if isinstance(value, dict):  # a Hugging Face Image value: {"bytes": ..., "path": ...}
+            value = value.get("bytes")
         if value is None:
             raise DecodeError(f"{path} row group {member.row_group} row {member.row}: the image value is null")
         return value

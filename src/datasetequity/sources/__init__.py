@@ -9,12 +9,14 @@ from .nuscenes import NuScenesSource, devkit_splits
 from .waymo import WaymoSource
 from .bdd100k import BDD100KSource
 from .coco import CocoSource
+from .hf import HFSource
 
 __all__ = [
     "IMAGE_EXTENSIONS",
     "BDD100KSource",
     "CocoSource",
     "FolderSource",
+    "HFSource",
     "KittiSource",
     "ManifestSource",
     "NuScenesSource",
