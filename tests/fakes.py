@@ -224,3 +224,38 @@ def make_hf(root: Path, photos, count=9, seed=0):
     for k in range(2):
         data.shard(2, k, contiguous=True).to_parquet(str(root / "parquet" / "data" / f"train-{k:05d}-of-00002.parquet"))
     return root, columns
+
+
+def make_webdataset(root: Path, photos, shards=3, per_shard=4, seed=0):
+    """Tar shards as WebDataset writes them: ``train-00000{0..2}.tar``, each sample a key with
+    ``.jpg``, ``.cls`` and ``.json`` members. Shard 1 holds a key whose .jpg is not an image and a
+    key with no image; the last shard is truncated in its last member's data."""
+    import tarfile
+
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    keys = []
+    for s in range(shards):
+        path = root / f"train-{s:06d}.tar"
+        with tarfile.open(path, "w") as tar:
+            for k in range(per_shard):
+                key = f"s{s}/{s * per_shard + k:06d}"
+                image = _jpeg(_crop(photos[k % len(photos)], (96, 64), rng, dark=(s, k) == (0, 0)))
+                if (s, k) == (1, 1):
+                    image = b"this is not an image"
+                members = {"jpg": image, "cls": str(k % 2).encode(), "json": json.dumps({"weather": "night" if (s, k) == (0, 0) else "clear"}).encode()}
+                if (s, k) == (1, 2):
+                    members.pop("jpg")
+                for extension, data in members.items():
+                    info = tarfile.TarInfo(f"{key}.{extension}")
+                    info.size = len(data)
+                    tar.addfile(info, io.BytesIO(data))
+                keys.append(key)
+    last = root / f"train-{shards - 1:06d}.tar"
+    data = last.read_bytes()
+    # Cut inside the last sample's image data (its .jpg is the third-to-last member).
+    with tarfile.open(last) as tar:
+        members = tar.getmembers()
+    cut = members[-3].offset_data + members[-3].size // 2
+    last.write_bytes(data[:cut])
+    return root, keys

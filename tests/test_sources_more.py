@@ -155,3 +155,54 @@ def test_hf_analyze_reads_bytes_in_place_skips_the_bad_row_and_resumes(hf, tmp_p
     np.testing.assert_allclose(banks["disk"]["likelihood"], banks["parquet"]["likelihood"], rtol=1e-6)
     command = ["analyze", str(root / "parquet"), "--dataset", "hf", "--id-column", "uid", *FAST]
     assert _kill_then_resume(command, tmp_path / "killed", tmp_path / "parquet")
+
+
+# -- WebDataset ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory, photos):
+    from fakes import make_webdataset
+
+    return make_webdataset(tmp_path_factory.mktemp("wds") / "shards", photos)
+
+
+def test_brace_patterns_expand_as_webdataset_writes_them():
+    from datasetequity.sources.webdataset import expand_braces
+
+    assert expand_braces("a/train-{000..002}.tar") == ["a/train-000.tar", "a/train-001.tar", "a/train-002.tar"]
+    assert expand_braces("{x,y}-{08..10}") == ["x-08", "x-09", "x-10", "y-08", "y-09", "y-10"]
+    assert expand_braces("plain.tar") == ["plain.tar"]
+    with pytest.raises(ValueError, match="first <= last"):
+        expand_braces("t-{5..2}.tar")
+
+
+def test_webdataset_lists_members_in_place_and_records_what_it_skips(shards):
+    root, keys = shards
+    source = create_source("webdataset", str(root / "train-{000000..000002}.tar"))
+    samples = source.samples()
+    ids = [s.sample_id for s in samples]
+    # s1/000006 has no image; s2/000011's image is cut by the truncation, so is not listed
+    assert ids == [k for k in keys if k not in ("s1/000006", "s2/000011")]
+    first = samples[0]
+    assert first.metadata == {"shard": "train-000000.tar", "cls": 0, "weather": "night"}
+    data = (root / "train-000000.tar").read_bytes()
+    assert data[first.member.offset:first.member.offset + first.member.size][:2] == b"\xff\xd8"  # the JPEG's own bytes
+    reasons = {row[0]: row[3] for row in source.skipped}
+    assert "no image member (has: .cls, .json)" in reasons["s1/000006"]
+    assert any("truncated shard" in r for r in reasons.values())
+    # A folder of shards is the same source.
+    assert [s.sample_id for s in create_source("webdataset", root).samples()] == ids
+    with pytest.raises(FileNotFoundError, match="train-000007.tar"):
+        create_source("webdataset", str(root / "train-{000006..000007}.tar"))
+
+
+def test_webdataset_analyze_skips_bad_members_and_resumes(shards, tmp_path):
+    root, keys = shards
+    pattern = str(root / "train-{000000..000002}.tar")
+    run = tmp_path / "run"
+    assert main(["analyze", pattern, "--dataset", "webdataset", "--out", str(run), *FAST]) == 0
+    bank = LikelihoodBank.load(run).to_pandas()
+    assert "s1/000005" not in set(bank["sample_id"]) and len(bank) == len(keys) - 3
+    assert bank.set_index("sample_id").loc["s0/000000", "weather"] == "night"
+    errors = _errors(run).set_index("sample_id")
+    assert errors.loc["s1/000005", "stage"] == "decode" and errors.loc["s1/000006", "stage"] == "list"
+    assert _kill_then_resume(["analyze", pattern, "--dataset", "webdataset", *FAST], tmp_path / "killed", run)

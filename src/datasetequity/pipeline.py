@@ -587,13 +587,18 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
     cache = FingerprintCache(out / "store" / "fingerprints.parquet")
     file_fps: dict[str, str | None] = {}
 
+    from .locations import StorageError, is_url, remote_fingerprint
+
     def fingerprint(path, member) -> str:
         key = str(path)
         if key not in file_fps:
             try:
-                file_fps[key] = cache.fingerprint(path)
+                file_fps[key] = remote_fingerprint(key) if is_url(key) else cache.fingerprint(path)
+            except StorageError:
+                raise  # the storage is out of reach: stop here; the same command resumes
             except OSError as error:
-                reason = "file not found (broken symbolic link?)" if isinstance(error, FileNotFoundError) else (error.strerror or str(error))
+                missing = "object not found" if is_url(key) else "file not found (broken symbolic link?)"
+                reason = missing if isinstance(error, FileNotFoundError) else (error.strerror or str(error))
                 file_fps[key] = None
                 raise _ReadError(f"{path}: {reason}") from None
         if file_fps[key] is None:
@@ -601,7 +606,7 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
         if member is None:
             return file_fps[key]
         # An image inside a file: the file's content plus the position names it exactly.
-        position = f"{file_fps[key]}:{member.row_group}:{member.row}:{member.column}"
+        position = f"{file_fps[key]}:{member.position()}"
         return hashlib.blake2b(position.encode(), digest_size=16).hexdigest()
 
     image_fps: dict[str, list[str]] = {}  # sample id -> fingerprint of each of its images
@@ -623,8 +628,8 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
     store = EmbeddingStore(out / "store", model_id, backend.resolve_dim(), config=backend.config(), dtype=config.store_dtype,
                            shard_size=config.shard_size)
     todo = [(_printable_locator(path, member), (path, member), fp) for fp, (path, member) in locator.items() if fp not in store]
-    # File and row-group order keeps Parquet reads sequential (see engines.decoding._ParquetBytes).
-    todo.sort(key=lambda item: (str(item[1][0]), item[1][1].row_group if item[1][1] else 0, item[1][1].row if item[1][1] else 0))
+    # File and row-group (tar offset) order keeps Parquet and tar reads sequential (see engines.decoding._ParquetBytes).
+    todo.sort(key=lambda item: (str(item[1][0]), *(item[1][1].order() if item[1][1] else (0, 0))))
     report = embed_items(todo, backend, store, config, max_pixels=config.max_pixels or DEFAULT_MAX_PIXELS, progress=progress)
     bad = dict(report.errors)
     result.embedded, result.interrupted = report.embedded, report.interrupted
@@ -659,7 +664,7 @@ def _printable_locator(path, member) -> str:
     from .sources.base import printable_name
 
     text = printable_name(str(path))
-    return text if member is None else f"{text} [row group {member.row_group}, row {member.row}]"
+    return text if member is None else f"{text} [{member.describe()}]"
 
 
 def analyze(source, out, *, embed: EmbedConfig | None = None, dataset_options: dict | None = None, progress: bool = True,

@@ -4,6 +4,8 @@ the backend's input array, or the reason it could not be used."""
 from __future__ import annotations
 
 from ..decode import DecodeError, decode_image
+from ..locations import StorageError, is_url, read_bytes, read_range
+from ..sources.base import TarMember
 
 __all__ = ["DecodeItems"]
 
@@ -24,6 +26,8 @@ class _ParquetBytes:
 
         key = (str(path), member.row_group, member.column)
         if key != self._key:
+            if is_url(path):
+                raise DecodeError(f"{path}: Parquet and Arrow files are read from local disk only")
             if str(path).endswith(".arrow"):  # a Hugging Face save_to_disk file: an Arrow stream, memory-mapped
                 import pyarrow as pa
 
@@ -59,9 +63,16 @@ class DecodeItems:
     def __getitem__(self, index):
         name, (path, member), _ = self.items[index]
         try:
-            source = path if member is None else self._parquet.read(path, member)
+            if isinstance(member, TarMember):
+                source = read_range(path, member.offset, member.size)
+            elif member is not None:
+                source = self._parquet.read(path, member)
+            else:
+                source = read_bytes(path) if is_url(path) else path
             image = decode_image(source, max_pixels=self.max_pixels, draft_size=self.preprocess.draft_size, name=name)
             return index, self.preprocess(image), None
+        except StorageError:
+            raise  # the storage is out of reach: the run stops, keeps what it embedded, and resumes
         except DecodeError as error:
             return index, None, str(error)
         except Exception as error:  # any other failure of one file must not end the run

@@ -22,13 +22,11 @@ __all__ = ["actor_options", "ray_batches"]
 
 
 def _decode_batch(batch: dict, preprocess, max_pixels: int) -> dict:
-    from ..sources.base import ParquetImage
+    from ..sources.base import decode_member
     from .decoding import DecodeItems
 
-    items = []
-    for name, path, group, row, column in zip(batch["name"], batch["path"], batch["row_group"], batch["row"], batch["column"]):
-        member = ParquetImage(int(group), int(row), str(column)) if int(group) >= 0 else None
-        items.append((str(name), (str(path), member), ""))
+    items = [(str(name), (str(path), decode_member(str(member))), "") for name, path, member in
+             zip(batch["name"], batch["path"], batch["member"])]
     dataset = DecodeItems(items, preprocess, max_pixels)
     pixels = np.zeros((len(items), 3, preprocess.size, preprocess.size), dtype=np.float32)
     errors = []
@@ -86,8 +84,9 @@ def ray_batches(items, backend, *, batch_size: int = 32, max_pixels: int, addres
         gpus = ray.cluster_resources().get("GPU", 0) if num_gpus is None else num_gpus
         per_actor_gpu = 1 if gpus and num_gpus is None else (num_gpus or 0)
         actors = concurrency or (int(gpus) if per_actor_gpu else max(1, int(ray.cluster_resources().get("CPU", 1)) // 2))
-        rows = [{"index": i, "name": name, "path": str(path), "row_group": member.row_group if member else -1,
-                 "row": member.row if member else -1, "column": member.column if member else ""}
+        from ..sources.base import encode_member
+
+        rows = [{"index": i, "name": name, "path": str(path), "member": encode_member(member)}
                 for i, (name, (path, member), _) in enumerate(items)]
         options = actor_options(backend, gpu=bool(per_actor_gpu))
         preprocess = backend.preprocess

@@ -10,6 +10,7 @@ from .waymo import WaymoSource
 from .bdd100k import BDD100KSource
 from .coco import CocoSource
 from .hf import HFSource
+from .webdataset import WebDatasetSource
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -24,6 +25,7 @@ __all__ = [
     "Sample",
     "Source",
     "WaymoSource",
+    "WebDatasetSource",
     "available_sources",
     "create_source",
     "devkit_splits",

@@ -7,7 +7,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["IMAGE_EXTENSIONS", "ParquetImage", "Sample", "Source", "printable_name", "read_json_list", "read_split_file"]
+__all__ = ["IMAGE_EXTENSIONS", "ParquetImage", "Sample", "Source", "TarMember", "decode_member", "encode_member", "printable_name",
+           "read_json_list", "read_split_file"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 
@@ -33,15 +34,15 @@ class Sample:
     ----------
     sample_id : str
         Stable id the training code already uses (a path stem, a dataset token).
-    path : pathlib.Path
-        The file to read.
+    path : pathlib.Path or str
+        The file to read: a local path, or an object-storage URL (``s3://...``).
     relpath : str
         ``path`` as recorded in the bank: relative to the source root when inside it.
     metadata : dict
         Whatever the source knows about the sample (split, scene, weather, ...).
-    member : ParquetImage, optional
+    member : ParquetImage or TarMember, optional
         Set when the image is not a file of its own but a value inside ``path`` (Waymo v2
-        keeps JPEG bytes in Parquet rows).
+        keeps JPEG bytes in Parquet rows, WebDataset in tar shards).
     views : tuple of Path
         Further images of the same sample (other cameras); their embeddings are combined
         with the first's (see ``view_combine`` in :func:`datasetequity.analyze`).
@@ -61,11 +62,58 @@ class Sample:
 
 @dataclass(frozen=True)
 class ParquetImage:
-    """Where an image's bytes sit inside a Parquet file: row group, row in it, column."""
+    """Where an image's bytes sit inside a Parquet (or Arrow) file: row group, row in it, column."""
 
     row_group: int
     row: int
     column: str
+
+    def position(self) -> str:
+        """What names the image inside its file, for its fingerprint (the file's plus this)."""
+        return f"{self.row_group}:{self.row}:{self.column}"
+
+    def describe(self) -> str:
+        return f"row group {self.row_group}, row {self.row}"
+
+    def order(self) -> tuple:
+        return (self.row_group, self.row)
+
+
+@dataclass(frozen=True)
+class TarMember:
+    """An image inside a tar file (a WebDataset shard): the member's name and where its data is."""
+
+    name: str
+    offset: int
+    size: int
+
+    def position(self) -> str:
+        return f"tar:{self.offset}:{self.size}:{self.name}"
+
+    def describe(self) -> str:
+        return f"member {self.name}"
+
+    def order(self) -> tuple:
+        return (self.offset, 0)
+
+
+def encode_member(member) -> str:
+    """A member as text (for engines that ship items as plain rows), ``""`` for none."""
+    import json
+
+    if member is None:
+        return ""
+    kind = "parquet" if isinstance(member, ParquetImage) else "tar"
+    return json.dumps([kind, *vars(member).values()])
+
+
+def decode_member(text: str):
+    import json
+
+    if not text:
+        return None
+    kind, *fields = json.loads(text)
+    return ParquetImage(*fields) if kind == "parquet" else TarMember(*fields)
 
 
 def read_split_file(path, what: str = "split") -> list[str]:
