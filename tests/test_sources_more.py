@@ -1,7 +1,6 @@
 """COCO, Hugging Face datasets, WebDataset shards and object storage as sources (real files of each format)."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

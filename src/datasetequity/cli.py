@@ -147,8 +147,18 @@ def _report_options(args) -> dict:
             "limits": ReportLimits(max_points=args.max_points, max_hover_thumbnails=args.thumbnails)}
 
 
+def _local_out(text: str) -> Path:
+    """--out: a local folder. Banks and stores are written to local disk only."""
+    import re
+
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*://", text):
+        raise argparse.ArgumentTypeError(f"{text!r}: --out must be a local folder; the bank and the embedding store are "
+                                         "written locally (copy the folder to object storage afterwards)")
+    return Path(text)
+
+
 def _add_common(parser: argparse.ArgumentParser, out_help: str) -> None:
-    parser.add_argument("--out", required=True, type=Path, help=out_help)
+    parser.add_argument("--out", required=True, type=_local_out, help=out_help)
     parser.add_argument("--config", type=Path, default=None,
                         help="TOML file setting any of these flags (keys as the flag names, '-' or '_'); flags given on the command line win")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or summary")
@@ -695,6 +705,7 @@ def _run_sample(args) -> int:
 
 def main(argv=None) -> int:
     from ._lock import RunLockedError
+    from .locations import StorageError
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -721,6 +732,11 @@ def main(argv=None) -> int:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"datasetequity: error: {_printable(message)}", file=sys.stderr)
         return 2
+    except StorageError as error:
+        out = getattr(args, "out", None)
+        kept = f"; what was embedded is kept in {_printable(out)}: run the same command again to resume" if out else ""
+        print(f"datasetequity: error: {_printable(error)}{kept}", file=sys.stderr)
+        return 3
     except OSError as error:
         # An output that cannot be written: --out a file, a read-only folder, a full disk.
         where = f"{_printable(error.filename)}: " if error.filename else ""

@@ -150,7 +150,10 @@ class Source(abc.ABC):
     name = "source"
 
     def __init__(self, root):
-        self.root = Path(root)
+        from ..locations import is_url
+
+        # An object-storage URL stays text (Path would fold "s3://" into "s3:/").
+        self.root = root if is_url(root) else Path(root)
         self.skipped: list[tuple[str, str, str, str]] = []
 
     @abc.abstractmethod
@@ -159,9 +162,12 @@ class Source(abc.ABC):
 
     def describe(self) -> dict:
         """What to record about this source in ``bank.json``."""
-        return {"name": self.name, "root": str(self.root.resolve())}
+        return {"name": self.name, "root": self.root if isinstance(self.root, str) else str(self.root.resolve())}
 
-    def _relpath(self, path: Path) -> str:
+    def _relpath(self, path) -> str:
+        if isinstance(self.root, str):  # a URL: relative to the root's prefix when under it
+            prefix = self.root.rstrip("/") + "/"
+            return printable_name(path[len(prefix):] if str(path).startswith(prefix) else str(path))
         try:
             return printable_name(path.relative_to(self.root).as_posix())
         except ValueError:

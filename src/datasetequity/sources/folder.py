@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..locations import StorageError, is_url, remember, url_filesystem
 from .base import IMAGE_EXTENSIONS, Sample, Source, printable_name
 from .registry import register_source
 
@@ -25,12 +26,16 @@ class FolderSource(Source):
     def __init__(self, root, extensions=IMAGE_EXTENSIONS):
         super().__init__(root)
         self.extensions = tuple(e.lower() for e in extensions)
+        if is_url(self.root):
+            return  # listed (and its existence checked) in samples(): one request, not two
         if not self.root.exists():
             raise FileNotFoundError(f"image folder {str(self.root)!r} does not exist")
         if not self.root.is_dir():
             raise NotADirectoryError(f"expected a folder of images, got the file {str(self.root)!r}")
 
     def samples(self) -> list[Sample]:
+        if is_url(self.root):
+            return self._remote_samples()
         found: dict[str, Sample] = {}
         self.skipped = []
 
@@ -59,4 +64,38 @@ class FolderSource(Source):
                         "rename one or use a manifest with explicit ids"
                     )
                 found[sample_id] = Sample(sample_id, path, relpath, {})
+        return [found[k] for k in sorted(found)]
+
+    def _remote_samples(self) -> list[Sample]:
+        """The objects under the URL prefix: one listing, whose sizes and content tags also
+        serve as the fingerprints (no object is downloaded to list or fingerprint it)."""
+        self.skipped = []
+        fs, prefix = url_filesystem(self.root)
+        scheme = self.root.split("://", 1)[0]
+        try:
+            listed = fs.find(prefix, detail=True)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"image folder {self.root!r} does not exist (no such bucket or prefix)") from None
+        except PermissionError as error:
+            raise PermissionError(f"cannot list the image folder {self.root!r}: access denied ({error})") from None
+        except OSError as error:
+            raise StorageError(f"cannot list the image folder {self.root!r}: {type(error).__name__}: {error}") from None
+        if not listed and not fs.exists(prefix):
+            raise FileNotFoundError(f"image folder {self.root!r} does not exist (no such bucket or prefix)")
+        found: dict[str, Sample] = {}
+        base = prefix.rstrip("/") + "/"
+        for key, info in sorted(listed.items()):
+            relpath = key[len(base):] if key.startswith(base) else key
+            name = relpath.rsplit("/", 1)[-1]
+            if info.get("type", "file") != "file" or any(part.startswith(".") for part in relpath.split("/")):
+                continue
+            if os.path.splitext(name)[1].lower() not in self.extensions:
+                continue
+            sample_id = relpath[: -len(os.path.splitext(name)[1])]
+            if sample_id in found:
+                raise ValueError(f"two images share the sample id {sample_id!r}: {found[sample_id].relpath!r} and {relpath!r}; "
+                                 "rename one or use a manifest with explicit ids")
+            url = f"{scheme}://{key}"
+            remember(url, info)
+            found[sample_id] = Sample(printable_name(sample_id), url, printable_name(relpath), {})
         return [found[k] for k in sorted(found)]

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
+import posixpath
 from pathlib import Path
+
+from ..locations import is_url, read_bytes
 
 from .base import Sample, Source
 from .registry import register_source
@@ -26,20 +30,37 @@ class ManifestSource(Source):
     name = "manifest"
 
     def __init__(self, manifest, allow_outside_root: bool = False):
+        self.allow_outside_root = allow_outside_root
+        if is_url(manifest):  # a manifest in object storage: its paths resolve against its folder URL
+            super().__init__(manifest.rsplit("/", 1)[0])
+            self.manifest = manifest
+            return
         manifest = Path(manifest)
         if not manifest.is_file():
             raise FileNotFoundError(f"manifest {str(manifest)!r} does not exist")
         super().__init__(manifest.parent)
         self.manifest = manifest
-        self.allow_outside_root = allow_outside_root
 
     def describe(self) -> dict:
+        if is_url(self.manifest):
+            return {"name": self.name, "root": self.root, "manifest": self.manifest}
         return {"name": self.name, "root": str(self.root.resolve()), "manifest": str(self.manifest.resolve())}
 
+    def _text(self) -> str:
+        if not is_url(self.manifest):
+            with open(self.manifest, encoding="utf-8-sig", newline="") as handle:
+                return handle.read()
+        try:
+            return read_bytes(self.manifest).decode("utf-8-sig")
+        except FileNotFoundError:
+            raise FileNotFoundError(f"manifest {self.manifest!r} does not exist (no such bucket or key)") from None
+        except PermissionError as error:
+            raise PermissionError(f"cannot read the manifest {self.manifest!r}: access denied ({error})") from None
+
     def _records(self):
-        suffix = self.manifest.suffix.lower()
+        suffix = "." + str(self.manifest).rsplit(".", 1)[-1].lower()
         # utf-8-sig: a byte-order mark (Excel writes one) is not part of the first column's name.
-        with open(self.manifest, encoding="utf-8-sig", newline="") as handle:
+        with io.StringIO(self._text(), newline="") as handle:
             if suffix == ".csv":
                 reader = csv.reader(handle)
                 header = next(reader, None)
@@ -68,8 +89,21 @@ class ManifestSource(Source):
                         raise ValueError(f"{self.manifest}:{line}: expected a JSON object, got {type(row).__name__}")
                     yield line, row
 
+    def _remote_path(self, line: int, raw_path: str) -> str:
+        """A manifest row's path, for a manifest in object storage: a URL, or relative to its folder."""
+        if is_url(raw_path):
+            path = raw_path
+        else:
+            scheme, rest = self.root.split("://", 1)
+            path = f"{scheme}://{posixpath.normpath(rest + '/' + raw_path)}"
+        if not self.allow_outside_root and not path.startswith(self.root.rstrip("/") + "/"):
+            raise ValueError(f"{self.manifest}:{line}: path {raw_path!r} is outside the manifest's folder {self.root!r}; "
+                             "pass allow_outside_root=True (--allow-outside-root) to allow it")
+        return path
+
     def samples(self) -> list[Sample]:
-        root = self.root.resolve()
+        remote = is_url(self.root)
+        root = None if remote else self.root.resolve()
         seen: dict[str, int] = {}
         samples = []
         for line, row in self._records():
@@ -88,6 +122,11 @@ class ManifestSource(Source):
             if sample_id in seen:
                 raise ValueError(f"{self.manifest}:{line}: duplicate sample id {sample_id!r} (first on line {seen[sample_id]})")
             seen[sample_id] = line
+            if remote:
+                path = self._remote_path(line, raw_path)
+                metadata = {k: v for k, v in row.items() if k not in (key, "path")}
+                samples.append(Sample(sample_id, path, self._relpath(path), metadata))
+                continue
             path = Path(raw_path)
             if not path.is_absolute():
                 path = self.root / path

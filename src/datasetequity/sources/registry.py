@@ -61,6 +61,11 @@ def resolve_source(location, dataset: str | None = None, **options) -> Source:
         return location
     if dataset:
         return create_source(dataset, location, **options)
+    from ..locations import is_url
+
+    if is_url(str(location)):  # object storage: a manifest by its suffix, else a folder (prefix)
+        manifest = str(location).lower().endswith((".csv", ".jsonl", ".json"))
+        return create_source("manifest" if manifest else "folder", str(location), **options)
     path = Path(location)
     if path.is_dir():
         return create_source("folder", path, **options)
