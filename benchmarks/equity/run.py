@@ -277,6 +277,30 @@ def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = Non
     return out
 
 
+def default_methods(task, default, paper):
+    """--grid defaults: the shipped defaults against the paper's pipeline and the other estimators."""
+    from datasetequity.presets import PRESETS
+
+    tuned, paper_weights = PRESETS["tuned"], PRESETS["paper"]
+    eta, gamma = tuned["eta"], tuned["gamma"]
+    rare = task["rare_train"]
+    oracle = np.where(rare, (~rare).sum() / max(rare.sum(), 1), 1.0)
+    ytr = task["train"][1].numpy()
+    out = [("plain CE", None, None, False), ("focal (γ=2)", None, None, True),
+           ("class-balanced (Cui 2019)", class_balanced_weights(ytr), None, False),
+           (f"the default: GFL η={eta:g} γ={gamma:g} on multiscale", generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma),
+            None, False),
+           (f"the paper's (--defaults paper): GFL η={paper_weights['eta']:g} γ={paper_weights['gamma']:g} on cluster (DBSCAN)",
+            generalized_focal_weight(paper.likelihood_, eta=paper_weights["eta"], gamma=paper_weights["gamma"]), None, False),
+           (f"GFL η={eta:g} γ={gamma:g} on cluster (DBSCAN)", generalized_focal_weight(paper.likelihood_, eta=eta, gamma=gamma), None, False)]
+    for name in ("cluster", "density", "combined"):
+        out.append((f"GFL η={eta:g} γ={gamma:g} on {name}{' (auto)' if name != 'density' else ''}",
+                    generalized_focal_weight(default.likelihoods_[name], eta=eta, gamma=gamma), None, False))
+    out += [(f"equity sampling (η={eta:g} γ={gamma:g}, multiscale)", None, generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma), False),
+            ("oracle style weights", oracle / oracle.mean(), None, False)]
+    return out
+
+
 # ---- main -----------------------------------------------------------------------------------------
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -288,6 +312,9 @@ def main() -> None:
     parser.add_argument("--no-sweep", dest="sweep", action="store_false",
                         help="skip section 1's projection x clustering x policy sweep (benchmarks/likelihoods.py measures the estimators)")
     parser.add_argument("--styles", nargs="+", default=None, help=f"digit styles (default: {' '.join(STYLES + EXTRA_STYLES)})")
+    parser.add_argument("--grid", choices=("full", "defaults"), default="full",
+                        help="full: the paper's GFL grid and every estimator (writes equity.md); defaults: the shipped "
+                             "defaults against the paper's pipeline and each estimator (writes equity_defaults.md)")
     args = parser.parse_args()
     torch.set_num_threads(2)
     seeds = list(range(2 if args.quick else args.seeds))
@@ -321,10 +348,18 @@ def main() -> None:
 
             others = {k: v for k, v in default.likelihoods_.items() if k != "cluster"} if not args.quick else {}
             aurocs = {k: float(roc_auc_score(task["rare_train"], 1 - v)) for k, v in default.likelihoods_.items()}
-            for name, weights, sampler_weights, focal in methods(task, default.likelihood_, args.quick, others):
+            if args.grid == "defaults":
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    paper = DatasetEquity.from_preset("paper", seed=seed).fit(default_features)
+                aurocs["paper"] = float(roc_auc_score(task["rare_train"], 1 - paper.likelihood_))
+                chosen = default_methods(task, default, paper)
+            else:
+                chosen = methods(task, default.likelihood_, args.quick, others)
+            for name, weights, sampler_weights, focal in chosen:
                 row = train_and_test(task, name, weights, seed, epochs, sampler_weights, focal)
                 train_rows.append({"task": task["name"], "likelihood_from": "efficientnet-lite0" if not args.quick else "raw pixels",
-                                   "default_auroc": aurocs["cluster"], **{f"auroc_{k}": v for k, v in aurocs.items()}, **row})
+                                   "default_auroc": aurocs[default.likelihood], **{f"auroc_{k}": v for k, v in aurocs.items()}, **row})
             timing["train"] = timing.get("train", 0.0) + time.perf_counter() - t0
             print(f"{task['name']} seed {seed} done ({time.perf_counter() - started:.0f}s)", flush=True)
     write(args, auroc_rows, train_rows, timing, seeds, epochs)
@@ -347,8 +382,8 @@ def _aggregate(rows, keys, metrics):
 
 def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
     auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
-    training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"]
-                          + [f"auroc_{k}" for k in ("cluster", "density", "multiscale", "combined")])
+    estimators = [k for k in ("cluster", "density", "multiscale", "combined", "paper") if train_rows and f"auroc_{k}" in train_rows[0]]
+    training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"] + [f"auroc_{k}" for k in estimators])
     payload = {"machine": machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
                "seconds": timing, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
     sweep = bool(auroc)
@@ -377,14 +412,19 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
         lines.append(markdown_table(["task", "features", "projection", "clustering", "noise policy", "AUROC", "±", "noise"],
                                     [[r["task"], r["features"], r["projection"], r["clustering"], r["noise_policy"], r["auroc"], r["auroc_std"], r["noise"]] for r in auroc]))
     lines.append("\n## 2. Training a small CNN (test accuracy, mean ± std over seeds)\n")
-    lines.append("GFL, sampling and inverse-likelihood use the likelihoods of the default pipeline "
-                 + ("(raw pixels in --quick mode)" if args.quick else "on EfficientNet-Lite0 embeddings") + "; the oracle knows the style labels.\n")
+    if args.grid == "defaults":
+        lines.append("Likelihoods of the shipped defaults (`DatasetEquity()`: multiscale; its other columns for the other estimators) "
+                     "and of the paper's pipeline (`DatasetEquity.from_preset('paper')`: 3-D t-SNE, DBSCAN, cluster likelihood), "
+                     "on EfficientNet-Lite0 embeddings; the oracle knows the style labels.\n")
+    else:
+        lines.append("GFL, sampling and inverse-likelihood use the likelihoods of the default pipeline "
+                     + ("(raw pixels in --quick mode)" if args.quick else "on EfficientNet-Lite0 embeddings") + "; the oracle knows the style labels.\n")
     for task in sorted({r["task"] for r in training}):
         rows = [r for r in training if r["task"] == task]
         auroc_default = rows[0]["default_auroc"]
         lines.append(f"\n### {task} (default likelihood AUROC on the training set {auroc_default:.3f})\n")
         lines.append("Likelihood AUROC on the training set, per estimator (the default pipeline, on the features named above): "
-                     + ", ".join(f"{k} {rows[0][f'auroc_{k}']:.3f}" for k in ("cluster", "density", "multiscale", "combined")) + ".\n")
+                     + ", ".join(f"{k} {rows[0][f'auroc_{k}']:.3f}" for k in estimators) + ".\n")
         plain = next(r for r in rows if r["method"] == "plain CE")
         oracle = next(r for r in rows if r["method"] == "oracle style weights")
         gain = oracle["rare"] - plain["rare"]
@@ -398,7 +438,7 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
                                     [[r["method"], f"{r['common']:.3f} ± {r['common_std']:.3f}", f"{r['rare']:.3f} ± {r['rare_std']:.3f}",
                                       f"{r['worst']:.3f} ± {r['worst_std']:.3f}", share(r), f"{r['common'] - plain['common']:+.3f}",
                                       r["n"]] for r in rows]))
-    name = "equity-quick" if args.quick else "equity"
+    name = "equity-quick" if args.quick else ("equity_defaults" if args.grid == "defaults" else "equity")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{name}.json").write_text(__import__("json").dumps(payload, indent=1) + "\n")
     (args.out / f"{name}.md").write_text("\n".join(lines))

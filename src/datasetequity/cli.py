@@ -412,13 +412,17 @@ def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused
     if params.get("eps") is not None:
         say(f"eps                {params['eps']:.4g}  ({params.get('eps_source')})")
     q = np.quantile(table["likelihood"].to_numpy(), [0.0, 0.05, 0.25, 0.5, 0.75, 1.0])
-    say("likelihood         min {:.3f}  p5 {:.3f}  p25 {:.3f}  median {:.3f}  p75 {:.3f}  max {:.3f}".format(*q))
+    say(f"likelihood         {params.get('likelihood', 'cluster')}: "
+        + "min {:.3f}  p5 {:.3f}  p25 {:.3f}  median {:.3f}  p75 {:.3f}  max {:.3f}".format(*q))
+    rarest = table.nsmallest(3, "likelihood")
+    say("rarest samples     " + ", ".join(f"{_printable(r.sample_id)} ({r.likelihood:.3f})" for r in rarest.itertuples()))
     clusters = bank.cluster_table()
     if len(clusters):
-        say("rarest clusters    " + ", ".join(f"#{int(r.cluster_id)}: {int(r.size)} (L={r.likelihood:.3f})" for r in clusters.head(5).itertuples()))
+        say("rarest clusters    " + ", ".join(f"#{int(r.cluster_id)}: {int(r.size)} (cluster L={r.likelihood:.3f})"
+                                            for r in clusters.head(5).itertuples()))
     noise = int(table["is_noise"].sum()) if "is_noise" in table else 0
     if noise:
-        say(f"noise samples      {noise}, likelihood {table.loc[table['is_noise'], 'likelihood'].min():.3f}"
+        say(f"noise samples      {noise}, {params.get('likelihood', 'cluster')} likelihood {table.loc[table['is_noise'], 'likelihood'].min():.3f}"
             f"-{table.loc[table['is_noise'], 'likelihood'].max():.3f}")
     if timings:
         say("time per stage     " + ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))
