@@ -189,13 +189,18 @@ def main() -> None:
     parser.add_argument("--slow-runs", type=int, default=1, help="runs of the every-point methods above 5,000 (default 1)")
     parser.add_argument("--budget", type=float, default=3600.0, help="seconds before a run is stopped (default 3600)")
     parser.add_argument("--note", action="append", default=[], help="a sentence to keep with the results; repeatable")
+    parser.add_argument("--merge", action="store_true", help="keep the runs already in the results file and add these")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(one_run(*json.loads(args.child))))
         return
     plan = [("planted", n) for n in args.sizes] + ([("photos", args.photos)] if args.photos else [])
+    results = Path(__file__).resolve().parent / "results" / "bank_speed.json"
     runs: list[dict] = []
+    if args.merge and results.exists():
+        stored = json.loads(results.read_text())
+        runs, args.note = stored["runs"], stored.get("notes", []) + args.note
     for kind, n in plan:
         for method in METHODS:
             if method == ALL_POINTS and n > args.all_points_up_to:

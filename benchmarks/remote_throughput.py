@@ -101,6 +101,23 @@ def run_embed(source: list[str], out: Path, env: dict) -> float:
     return seconds
 
 
+def write(runs: list[dict], sources, args, shards: int) -> None:
+    done = [name for name in sources if any(r["source"] == name for r in runs)]
+    medians = {name: statistics.median(r["images_per_second"] for r in runs if r["source"] == name) for name in done}
+    base = medians.get("local folder")
+    rows = [[name, sum(r["source"] == name for r in runs), round(statistics.median(r["seconds"] for r in runs if r["source"] == name), 1),
+             round(value, 1), f"{value / base:.0%}" if base else "-"] for name, value in medians.items()]
+    md = ("# WebDataset on a local S3 server against a local folder\n\n"
+          f"Command: `{machine()['command']}`. {args.images:,} JPEGs (320x240), {shards} shards; each run "
+          "`datasetequity embed` in a fresh process with a fresh --out (listing, fingerprints, model load, decoding, "
+          "EfficientNet-Lite0 on 2 CPU threads, store), the sources alternating; medians over the runs.\n\n"
+          + "".join(f"- {note}\n" for note in args.note) + "\n"
+          + markdown_table(["source", "runs", "seconds", "images/s", "of the folder's"], rows))
+    write_results("remote_throughput", {"machine": machine(), "images": args.images, "shards": shards, "runs": runs,
+                                        "notes": args.note}, md)
+    print(md, flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=10_000)
@@ -125,24 +142,12 @@ def main() -> None:
                     seconds = run_embed(source, work / "out", env)
                     runs.append({"source": name, "run": r, "seconds": seconds, "images_per_second": args.images / seconds})
                     print(runs[-1], flush=True)
+                write(runs, sources, args, shards)  # after every round: a stopped run keeps what it measured
         finally:
             server.terminate()
             server.wait()
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    medians = {name: statistics.median(r["images_per_second"] for r in runs if r["source"] == name) for name in sources}
-    base = medians["local folder"]
-    rows = [[name, args.runs, round(statistics.median(r["seconds"] for r in runs if r["source"] == name), 1), round(value, 1),
-             f"{value / base:.0%}"] for name, value in medians.items()]
-    md = ("# WebDataset on a local S3 server against a local folder\n\n"
-          f"Command: `{machine()['command']}`. {args.images:,} JPEGs (320x240), {shards} shards; each run "
-          "`datasetequity embed` in a fresh process with a fresh --out (listing, fingerprints, model load, decoding, "
-          "EfficientNet-Lite0 on 2 CPU threads, store), the sources alternating; medians over the runs.\n\n"
-          + "".join(f"- {note}\n" for note in args.note) + "\n"
-          + markdown_table(["source", "runs", "seconds", "images/s", "of the folder's"], rows))
-    write_results("remote_throughput", {"machine": machine(), "images": args.images, "shards": shards, "runs": runs,
-                                        "notes": args.note}, md)
-    print(md)
 
 
 if __name__ == "__main__":

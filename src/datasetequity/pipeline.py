@@ -54,7 +54,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         clustered and each other sample takes the majority label of those 5; 0: never.
         ``"auto"``: 5,000 when the chosen likelihood uses the clusters (``cluster``,
         ``combined``), else 1,000 (t-SNE then only draws the picture and fills the
-        ``cluster`` column, at about a fifth of the cost).
+        ``cluster`` column, at a fraction of the cost).
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
         ``max(1, dims - 1)``, 2 in 3-D (1 for the fft backend).

@@ -25,8 +25,8 @@ __all__ = ["DEFAULT_MAX_SAMPLES", "PLACEMENT_NEIGHBOURS", "LandmarkLayout", "lan
 # seed 0.76) at twice the time; 2,500 landmarks 0.80. A speed/quality trade; 0 embeds all.
 DEFAULT_MAX_SAMPLES = 5000
 # When the chosen likelihood needs no clusters (density, multiscale) t-SNE only draws the picture
-# (and fills the cluster column): 1,000 landmarks cost about a fifth of 5,000
-# (benchmarks/results/bank_speed.md).
+# (and fills the cluster column): on 5,000 planted points the fit took 17.5 s with 1,000
+# landmarks, 39 s with 2,000 and 125-214 s with every point (benchmarks/results/bank_speed.md).
 PICTURE_MAX_SAMPLES = 1000
 PLACEMENT_NEIGHBOURS = 5
 
