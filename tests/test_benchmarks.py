@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_equity_quick_writes_well_formed_results(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "equity" / "run.py"), "--quick", "--out", str(tmp_path)],
-                            capture_output=True, text=True, timeout=300)
+                            capture_output=True, text=True, timeout=900)  # about 100 s alone; far more on a shared machine
     assert result.returncode == 0, result.stderr[-3000:]
     payload = json.loads((tmp_path / "equity-quick.json").read_text())
     assert payload["settings"]["quick"] is True
