@@ -21,6 +21,12 @@ def flower() -> np.ndarray:
 
 
 @pytest.fixture(scope="session")
+def photos(china, flower):
+    """The two bundled photos the dataset fakes are cut from."""
+    return [china, flower]
+
+
+@pytest.fixture(scope="session")
 def sample_folder(tmp_path_factory):
     """The bundled demo sample: 30 day temple crops, 12 flower crops, 3 night crops."""
     return make_sample_folder(tmp_path_factory.mktemp("sample"))

@@ -12,10 +12,6 @@ from datasetequity.sources import create_source, devkit_splits
 from fakes import KITTI_SPLITS, make_bdd100k, make_kitti, make_nuscenes, make_waymo
 
 
-@pytest.fixture(scope="module")
-def photos(china, flower):
-    return [china, flower]
-
 
 @pytest.fixture(scope="module")
 def kitti(tmp_path_factory, photos):

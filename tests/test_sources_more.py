@@ -19,10 +19,6 @@ from fakes import make_coco
 FAST = ["--shard-size", "2", "--batch-size", "2", "--workers", "0", "--projection", "pca", "--quiet"]
 
 
-@pytest.fixture(scope="module")
-def photos(china, flower):
-    return [china, flower]
-
 
 @pytest.fixture(scope="module")
 def coco(tmp_path_factory, photos):

@@ -75,7 +75,7 @@ def _info(url: str) -> dict:
     try:
         info = fs.info(path)
     except (FileNotFoundError, PermissionError):
-        raise
+        raise  # this object only: recorded and skipped by the caller
     except Exception as error:
         raise StorageError(f"{url}: could not reach the storage: {type(error).__name__}: {error}") from None
     _KNOWN[url] = info
