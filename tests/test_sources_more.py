@@ -201,3 +201,45 @@ def test_webdataset_analyze_skips_bad_members_and_resumes(shards, tmp_path):
     errors = _errors(run).set_index("sample_id")
     assert errors.loc["s1/000005", "stage"] == "decode" and errors.loc["s1/000006", "stage"] == "list"
     assert _kill_then_resume(["analyze", pattern, "--dataset", "webdataset", *FAST], tmp_path / "killed", run)
+
+
+class _Pixels:
+    """A stand-in preprocessing step: the decoded image's pixels, no resizing."""
+
+    draft_size = None
+
+    def __call__(self, image):
+        return np.asarray(image)
+
+
+def test_remote_shard_members_come_one_request_per_run(shards, monkeypatch):
+    import fsspec
+
+    from datasetequity import locations
+    from datasetequity.engines.decoding import DecodeItems
+
+    root, _ = shards
+    data = (root / "train-000000.tar").read_bytes()
+    url = "memory://wds-runs/train-000000.tar"
+    fs = fsspec.filesystem("memory")
+    fs.pipe(url, data)
+    samples = create_source("webdataset", url).samples()
+    items = [(s.sample_id, (s.path, s.member), "") for s in samples]
+    local = DecodeItems([(s.sample_id, (root / "train-000000.tar", s.member), "") for s in samples], _Pixels(), 10**8)
+    requests = []
+    read = locations._read
+    monkeypatch.setattr(locations, "_read", lambda *args: requests.append(args) or read(*args))
+    remote = DecodeItems(items, _Pixels(), 10**8, run_length=3)
+    for k in range(len(items)):
+        _, pixels, error = remote[k]
+        assert error is None and np.array_equal(pixels, local[k][1])
+    # 4 images in runs of 3: two ranged requests, not four; each run's span starts at its first image
+    assert len(requests) == 2 and [r[1] for r in requests] == [samples[0].member.offset, samples[3].member.offset]
+    # A shard cut short after listing: the run's span fails, each member is then read alone, and
+    # the members past the cut are recorded as bad, not fatal.
+    fs.pipe(url, data[:samples[2].member.offset + 10])
+    cut = DecodeItems(items, _Pixels(), 10**8, run_length=4)
+    outcomes = [cut[k] for k in range(len(items))]
+    assert [o[2] is None for o in outcomes] == [True, True, False, False]
+    assert "expected" in outcomes[2][2] and "truncated" in outcomes[2][2]
+    fs.rm(url)

@@ -44,18 +44,66 @@ class _ParquetBytes:
         return value
 
 
+class _TarBytes:
+    """Reads members of tar shards; from object storage, one ranged request per run of items.
+
+    A run is the loader's batch (items ``[k * run, (k + 1) * run)``); its items arrive in shard
+    and offset order, so the members of a run that lie in one remote shard are fetched as one
+    byte range, up to ``_MAX_SPAN`` bytes, instead of one request per image: a request's
+    latency, not the bandwidth, bounds the rate of small images from S3. Local shards are read
+    member by member (the page cache does the rest).
+    """
+
+    _MAX_SPAN = 64 * 2**20
+
+    def __init__(self, items, run_length: int):
+        self.items = items
+        self.run_length = max(1, int(run_length))
+        self._path, self._start, self._data = None, 0, b""
+
+    def read(self, index: int, path, member) -> bytes:
+        if not is_url(path):
+            return read_range(path, member.offset, member.size)
+        start = member.offset - self._start
+        if path != self._path or start < 0 or start + member.size > len(self._data):
+            self._fetch(index, path, member)
+            start = 0
+        return self._data[start:start + member.size]
+
+    def _fetch(self, index: int, path, member) -> None:
+        end = member.offset + member.size
+        stop = min(len(self.items), (index // self.run_length + 1) * self.run_length)
+        for _, (other_path, other), _ in self.items[index + 1:stop]:
+            other_end = other.offset + other.size if isinstance(other, TarMember) else -1
+            if other_path != path or other_end < end or other_end - member.offset > self._MAX_SPAN:
+                break
+            end = other_end
+        self._path, self._data = None, b""
+        try:
+            data = read_range(path, member.offset, end - member.offset)
+        except EOFError:
+            if end == member.offset + member.size:
+                raise
+            # The shard is shorter than its listing said (replaced since?): this member alone.
+            data = read_range(path, member.offset, member.size)
+        self._path, self._start, self._data = path, member.offset, data
+
+
 class DecodeItems:
     """A map-style dataset over items ``(name, (path, member or None), fingerprint)``.
 
     ``items[k]`` is ``(k, array, None)`` for a usable image and ``(k, None, reason)`` for a
-    bad one: one file's failure never ends a run.
+    bad one: one file's failure never ends a run. ``run_length`` is how many consecutive items
+    one reader takes at a time (the loader's batch size): tar members in object storage are
+    fetched a run at a time.
     """
 
-    def __init__(self, items, preprocess, max_pixels):
+    def __init__(self, items, preprocess, max_pixels, run_length: int = 1):
         self.items = items
         self.preprocess = preprocess
         self.max_pixels = max_pixels
         self._parquet = _ParquetBytes()
+        self._tar = _TarBytes(items, run_length)
 
     def __len__(self):
         return len(self.items)
@@ -64,7 +112,7 @@ class DecodeItems:
         name, (path, member), _ = self.items[index]
         try:
             if isinstance(member, TarMember):
-                source = read_range(path, member.offset, member.size)
+                source = self._tar.read(index, path, member)
             elif member is not None:
                 source = self._parquet.read(path, member)
             else:

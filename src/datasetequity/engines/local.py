@@ -35,7 +35,7 @@ def local_batches(items, backend, config, max_pixels: int):
     if workers is None:
         workers = 0 if len(items) < 4 * batch_size else min(4, os.cpu_count() or 1)
     loader = DataLoader(
-        DecodeItems(items, backend.preprocess, max_pixels),
+        DecodeItems(items, backend.preprocess, max_pixels, run_length=batch_size),
         batch_size=batch_size,
         shuffle=False,
         num_workers=workers,

@@ -27,7 +27,7 @@ def _decode_batch(batch: dict, preprocess, max_pixels: int) -> dict:
 
     items = [(str(name), (str(path), decode_member(str(member))), "") for name, path, member in
              zip(batch["name"], batch["path"], batch["member"])]
-    dataset = DecodeItems(items, preprocess, max_pixels)
+    dataset = DecodeItems(items, preprocess, max_pixels, run_length=len(items))
     pixels = np.zeros((len(items), 3, preprocess.size, preprocess.size), dtype=np.float32)
     errors = []
     for k in range(len(items)):
