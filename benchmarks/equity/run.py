@@ -362,6 +362,7 @@ def main() -> None:
                                    "default_auroc": aurocs[default.likelihood], **{f"auroc_{k}": v for k, v in aurocs.items()}, **row})
             timing["train"] = timing.get("train", 0.0) + time.perf_counter() - t0
             print(f"{task['name']} seed {seed} done ({time.perf_counter() - started:.0f}s)", flush=True)
+            write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=False)  # a stopped run keeps what it measured
     write(args, auroc_rows, train_rows, timing, seeds, epochs)
 
 
@@ -380,7 +381,7 @@ def _aggregate(rows, keys, metrics):
     return out
 
 
-def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
+def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> None:
     auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
     estimators = [k for k in ("cluster", "density", "multiscale", "combined", "paper") if train_rows and f"auroc_{k}" in train_rows[0]]
     training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"] + [f"auroc_{k}" for k in estimators])
@@ -442,7 +443,8 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{name}.json").write_text(__import__("json").dumps(payload, indent=1) + "\n")
     (args.out / f"{name}.md").write_text("\n".join(lines))
-    print("\n".join(lines))
+    if echo:
+        print("\n".join(lines))
 
 
 if __name__ == "__main__":
