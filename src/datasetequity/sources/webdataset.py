@@ -49,7 +49,8 @@ class WebDatasetSource(Source):
     ``root`` is a shard, a brace pattern (``shards/train-{000000..000099}.tar``), a folder of
     ``.tar`` files, or the same as an ``s3://``/``gs://`` URL. Each shard is read once, in a
     stream, to list its members (name, data offset, size); images are then read straight from
-    those byte ranges. The first image member of a key (jpg, jpeg, png, webp, bmp, tif, tiff)
+    those byte ranges (from object storage, one ranged request per batch of members of a
+    shard, not one per image). The first image member of a key (jpg, jpeg, png, webp, bmp, tif, tiff)
     is its image; ``.cls`` and ``.json`` members (up to 64 KB; a JSON object's plain values)
     become metadata, with ``shard``. Recorded and skipped: a truncated shard's incomplete
     members, a key with no image, a shard that cannot be opened; a member that is not an image
