@@ -392,7 +392,7 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> Non
         "# Evidence: appearance likelihood and loss weighting on rare styles\n",
         f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}, {payload['machine']['cpu_count']} cores; "
         f"datasetequity {payload['machine']['versions']['datasetequity']}, torch {payload['machine']['versions'].get('torch')}. "
-        f"Rare style on {args.rare:.0%} of the training images; test sets half common, half rare. "
+        f"Rare style on {args.rare:.0%} of the training images (2% for {', '.join(EXTRA_STYLES)}); test sets half common, half rare. "
         f"Seeds {seeds}, {epochs} epochs. Time: " + ", ".join(f"{k} {v:.0f}s" for k, v in timing.items()) + ".\n",
         "## 1. Do the likelihoods find the rare-style samples? (AUROC of 1 - L, mean over seeds)\n",
         "Best settings per task and features, and the default setting (tsne3d + dbscan + singleton):\n" if sweep else
