@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import machine, write_results  # noqa: E402
-from run import _digits_variants, digits_task, efficientnet_embeddings, photo_task  # noqa: E402
+from run import _digits_variants, burst_frames, digits_task, efficientnet_embeddings, photo_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
 from datasetequity.likelihood import cluster_likelihood, neighbourhood_likelihoods  # noqa: E402
@@ -44,17 +44,7 @@ TASKS = ("digits/invert", "digits/blur", "digits/night", "digits/rotate", "digit
 def burst_task(seed: int, bursts: int = 3, frames: int = 20):
     """Digits where a few training images are replaced by bursts of near-duplicate rare frames."""
     base = digits_task("invert", seed, 0.0)  # no rare style: a plain training set
-    rng = np.random.default_rng(seed + 77)
-    images = base["images"].copy()  # (n, 8, 8) in [0, 1]
-    rare = np.zeros(len(images), dtype=bool)
-    slots = rng.permutation(len(images))[: bursts * frames].reshape(bursts, frames)
-    for b in range(bursts):
-        # A rare scene: a digit turned a quarter with a lifted black level, unlike any common image.
-        scene = 0.25 + 0.75 * np.rot90(images[slots[b, 0]], 1 + b % 3)
-        for slot in slots[b]:
-            shifted = np.roll(scene, int(rng.integers(-1, 2)), axis=int(rng.integers(0, 2))) if rng.random() < 0.3 else scene
-            images[slot] = np.clip(shifted + rng.normal(0, 0.04, scene.shape), 0, 1)
-            rare[slot] = True
+    images, rare = burst_frames(base["images"], seed, bursts, frames)
     return {"name": "digits/burst", "raw": (images * 16).reshape(len(images), -1), "images": images, "rare_train": rare}
 
 

@@ -5,6 +5,9 @@ Data where the rare appearance is invisible to class labels:
   ``--rare`` (3%) of the training images: inverted ink, heavy blur, or low-contrast "night";
 - a photo variant: 32x32 crops of six bundled real photos (scikit-learn's two, scikit-image's
   four), class = photo, with 3% of the training crops darkened to "night".
+- bursts (``--styles burst``): 3 bursts of 20 jittered near-duplicate frames of rare scenes (a
+  digit turned a quarter with a lifted black level), as rare scenes come in driving data; the
+  rare half of the test set is other digits seen the same way.
 The test set is half common, half rare style.
 
 1. Likelihoods, computed without labels by our own pipeline, from raw pixels and from the
@@ -17,8 +20,11 @@ The test set is half common, half rare style.
    Reported: common-style, rare-style and worst-group (the lower of the two) test accuracy.
 
 Run:  python benchmarks/equity/run.py            (full, about 25 minutes on 2 cores)
+      python benchmarks/equity/run.py --grid defaults --no-sweep   (the shipped defaults, about 45 minutes)
       python benchmarks/equity/run.py --quick    (smoke run, about a minute)
-Writes benchmarks/results/equity.md and equity.json (equity-quick.* for --quick).
+      --styles burst --no-photos --merge: measure one task and keep the file's rows of the others.
+Writes benchmarks/results/equity.md and equity.json (equity_defaults.* for --grid defaults,
+equity-quick.* for --quick).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
 from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402
 
 STYLES = ("invert", "blur", "night")
+BURST = "burst"  # rare scenes as bursts of near-duplicate frames (burst_task)
 # Rare kinds of another nature, for the likelihood benchmark (benchmarks/likelihoods.py):
 # scattered (each rare image unlike the others: rotated a random quarter turn, or speckled),
 # and bursts of jittered near-duplicate frames (driving data's rare scenes).
@@ -115,6 +122,45 @@ def digits_task(style: str, seed: int, rare_fraction: float, with_embeddings: bo
         plain, styled = digits_embeddings(style, "plain"), digits_embeddings(style, "styled")
         task["embeddings"] = np.where(rare_train[:, None], styled[train_idx], plain[train_idx])
     return task
+
+
+def burst_frames(images: np.ndarray, seed: int, bursts: int = 3, frames: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Training images (n, 8, 8) in [0, 1] with ``bursts * frames`` of them replaced by bursts of
+    jittered near-duplicate frames of rare scenes, as rare scenes come in driving data. Returns
+    the images and the rare mask."""
+    rng = np.random.default_rng(seed + 77)
+    images = images.copy()
+    rare = np.zeros(len(images), dtype=bool)
+    slots = rng.permutation(len(images))[: bursts * frames].reshape(bursts, frames)
+    for b in range(bursts):
+        scene = rare_scene(images[slots[b, 0]], b)
+        for slot in slots[b]:
+            shifted = np.roll(scene, int(rng.integers(-1, 2)), axis=int(rng.integers(0, 2))) if rng.random() < 0.3 else scene
+            images[slot] = np.clip(shifted + rng.normal(0, 0.04, scene.shape), 0, 1)
+            rare[slot] = True
+    return images, rare
+
+
+def rare_scene(image: np.ndarray, burst: int) -> np.ndarray:
+    """A rare scene: a digit turned a quarter (1-3 turns by burst) with a lifted black level."""
+    return 0.25 + 0.75 * np.rot90(image, 1 + burst % 3)
+
+
+def burst_task(seed: int, bursts: int = 3, frames: int = 20) -> dict:
+    """Digits whose rare training images are 3 bursts of 20 near-duplicate frames (about 5%); the
+    rare half of the test set is other digits seen the same way (turned, lifted black level)."""
+    task = digits_task("invert", seed, 0.0)  # the split every digit task uses, no rare style yet
+    images, rare = burst_frames(task["images"], seed, bursts, frames)
+    test = task["test"][0].numpy()[:, 0].astype(np.float64)
+    # digits_task inverted the rare half of the test set (16 - x, exact in float): undo it, then
+    # give those digits one of the rare scenes' looks.
+    rng = np.random.default_rng(seed + 78)
+    for row in np.flatnonzero(task["rare_test"]):
+        scene = rare_scene(1.0 - test[row], int(rng.integers(bursts)))
+        test[row] = np.clip(scene + rng.normal(0, 0.04, scene.shape), 0, 1)
+    to_tensor = lambda a: torch.tensor(a[:, None], dtype=torch.float32)  # noqa: E731
+    return {**task, "name": "digits/burst", "train": (to_tensor(images), task["train"][1]), "test": (to_tensor(test), task["test"][1]),
+            "rare_train": rare, "raw": (images * 16).reshape(len(images), -1), "images": images}
 
 
 def _photos():
@@ -311,7 +357,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--no-sweep", dest="sweep", action="store_false",
                         help="skip section 1's projection x clustering x policy sweep (benchmarks/likelihoods.py measures the estimators)")
-    parser.add_argument("--styles", nargs="+", default=None, help=f"digit styles (default: {' '.join(STYLES + EXTRA_STYLES)})")
+    parser.add_argument("--styles", nargs="+", default=None, choices=STYLES + EXTRA_STYLES + (BURST,),
+                        help=f"digit styles (default: {' '.join(STYLES + EXTRA_STYLES + (BURST,))})")
+    parser.add_argument("--no-photos", dest="photos", action="store_false", help="leave out the night-photos task")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the results file's rows of the tasks this run does not measure (add a task without rerunning the others)")
     parser.add_argument("--grid", choices=("full", "defaults"), default="full",
                         help="full: the paper's GFL grid and every estimator (writes equity.md); defaults: the shipped "
                              "defaults against the paper's pipeline and each estimator (writes equity_defaults.md)")
@@ -319,15 +369,23 @@ def main() -> None:
     torch.set_num_threads(2)
     seeds = list(range(2 if args.quick else args.seeds))
     epochs = 8 if args.quick else args.epochs
-    styles = args.styles or (STYLES[:1] if args.quick else STYLES + EXTRA_STYLES)
-    tasks = [("digits", s) for s in styles] + ([] if args.quick else [("photos", "night")])
+    styles = args.styles or (STYLES[:1] if args.quick else STYLES + EXTRA_STYLES + (BURST,))
+    tasks = [("digits", s) for s in styles] + ([] if args.quick or not args.photos else [("photos", "night")])
     started = time.perf_counter()
     auroc_rows, train_rows, timing = [], [], {}
+    args.merged = []
+    if args.merge:
+        auroc_rows, train_rows, args.merged = _merged(args, {f"{kind}/{style}" for kind, style in tasks})
     for kind, style in tasks:
         for seed in seeds:
             t0 = time.perf_counter()
             rare_share = 0.02 if style in EXTRA_STYLES else args.rare
-            task = digits_task(style, seed, rare_share, with_embeddings=not args.quick) if kind == "digits" else photo_task(seed, rare_share)
+            if style == BURST:
+                task = burst_task(seed)
+            elif kind == "digits":
+                task = digits_task(style, seed, rare_share, with_embeddings=not args.quick)
+            else:
+                task = photo_task(seed, rare_share)
             features = {"raw pixels": task["raw"]}
             if not args.quick:
                 features["efficientnet-lite0"] = task["embeddings"] if "embeddings" in task else efficientnet_embeddings(task["images"])
@@ -366,6 +424,27 @@ def main() -> None:
     write(args, auroc_rows, train_rows, timing, seeds, epochs)
 
 
+def _results_name(args) -> str:
+    return "equity-quick" if args.quick else ("equity_defaults" if args.grid == "defaults" else "equity")
+
+
+def _merged(args, measured: set) -> tuple[list, list, list]:
+    """The stored rows of the tasks this run does not measure, and the earlier commands they came from."""
+    import json
+
+    path = args.out / f"{_results_name(args)}.json"
+    if not path.exists():
+        return [], [], []
+    stored = json.loads(path.read_text())
+    kept = sorted({r["task"] for r in stored["training_runs"]} - measured)
+    earlier = stored.get("merged", []) + [{"command": stored["machine"]["command"], "date": stored["machine"]["date"],
+                                           "seconds": stored["seconds"], "tasks": kept}]
+    earlier = [e for e in earlier if set(e["tasks"]) & set(kept)]
+    for entry in earlier:
+        entry["tasks"] = [t for t in entry["tasks"] if t in kept]
+    return ([r for r in stored["likelihood_runs"] if r["task"] in kept], [r for r in stored["training_runs"] if r["task"] in kept], earlier)
+
+
 def _aggregate(rows, keys, metrics):
     groups: dict[tuple, list] = {}
     for row in rows:
@@ -386,14 +465,16 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> Non
     estimators = [k for k in ("cluster", "density", "multiscale", "combined", "paper") if train_rows and f"auroc_{k}" in train_rows[0]]
     training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"] + [f"auroc_{k}" for k in estimators])
     payload = {"machine": machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
-               "seconds": timing, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
+               "seconds": timing, "merged": args.merged, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
     sweep = bool(auroc)
     lines = [
         "# Evidence: appearance likelihood and loss weighting on rare styles\n",
         f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}, {payload['machine']['cpu_count']} cores; "
         f"datasetequity {payload['machine']['versions']['datasetequity']}, torch {payload['machine']['versions'].get('torch')}. "
-        f"Rare style on {args.rare:.0%} of the training images (2% for {', '.join(EXTRA_STYLES)}); test sets half common, half rare. "
-        f"Seeds {seeds}, {epochs} epochs. Time: " + ", ".join(f"{k} {v:.0f}s" for k, v in timing.items()) + ".\n",
+        f"Rare style on {args.rare:.0%} of the training images (2% for {', '.join(EXTRA_STYLES)}; burst: 3 bursts of 20 near-duplicate "
+        "frames, 5.6%); test sets half common, half rare. "
+        f"Seeds {seeds}, {epochs} epochs. Time: " + ", ".join(f"{k} {v:.0f}s" for k, v in timing.items()) + "."
+        + "".join(f" Rows of {', '.join(e['tasks'])} kept from an earlier run (`{e['command']}`, {e['date']})." for e in args.merged) + "\n",
         "## 1. Do the likelihoods find the rare-style samples? (AUROC of 1 - L, mean over seeds)\n",
         "Best settings per task and features, and the default setting (tsne3d + dbscan + singleton):\n" if sweep else
         "Not swept in this run (--no-sweep): benchmarks/results/likelihoods.md measures every estimator, projection and "
@@ -439,7 +520,7 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> Non
                                     [[r["method"], f"{r['common']:.3f} ± {r['common_std']:.3f}", f"{r['rare']:.3f} ± {r['rare_std']:.3f}",
                                       f"{r['worst']:.3f} ± {r['worst_std']:.3f}", share(r), f"{r['common'] - plain['common']:+.3f}",
                                       r["n"]] for r in rows]))
-    name = "equity-quick" if args.quick else ("equity_defaults" if args.grid == "defaults" else "equity")
+    name = _results_name(args)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{name}.json").write_text(__import__("json").dumps(payload, indent=1) + "\n")
     (args.out / f"{name}.md").write_text("\n".join(lines))
