@@ -124,26 +124,28 @@ def test_landmark_tsne_keeps_clusters_and_likelihoods():
 
 
 def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
-    # Above DEFAULT_MAX_SAMPLES the default embeds a subset; clusters of 0.7% and 0.4% of the
-    # data get about 35 and 20 landmarks, and must still come out as their own, rare clusters.
-    sizes = [3000, 1800, 900, 300, 40, 25]
+    # Above its landmark count the default embeds a subset; clusters of 3% and 2% of the data get
+    # about 32 and 20 landmarks, and must still come out as their own, rare clusters. (The same
+    # shares at DEFAULT_MAX_SAMPLES, 6,065 points, cost 90 s of t-SNE; PICTURE_MAX_SAMPLES, the
+    # default's own count, tests the same mechanism in a tenth of that.)
+    sizes = [600, 360, 180, 60, 40, 25]
     x, truth = make_blobs(sizes, n_features=50, cluster_std=1.0, center_box=(-8, 8), random_state=1)
-    assert len(x) > DEFAULT_MAX_SAMPLES
-    # The paper's estimator on the landmarks' DBSCAN (auto would run HDBSCAN here).
-    model = DatasetEquity(seed=0, cluster="dbscan", likelihood="cluster").fit(x)
-    assert model.params_["tsne_landmarks"] == DEFAULT_MAX_SAMPLES
+    assert len(x) > PICTURE_MAX_SAMPLES
+    model = DatasetEquity(seed=0, cluster="dbscan").fit(x)  # the default estimator: t-SNE draws the picture
+    assert model.params_["tsne_landmarks"] == PICTURE_MAX_SAMPLES
     for group in (4, 5):
         ids, counts = np.unique(model.cluster_id_[truth == group], return_counts=True)
         mode = ids[counts.argmax()]
         assert counts.max() >= 0.9 * sizes[group]  # the group stays together...
         assert abs(int((model.cluster_id_ == mode).sum()) - sizes[group]) <= 2  # ...and alone
-        assert np.median(model.likelihoods_["cluster"][truth == group]) < 0.03  # planted: 0.013 and 0.008
+        assert np.median(model.likelihoods_["cluster"][truth == group]) < 0.1  # planted: 0.067 and 0.042
         assert np.median(model.likelihoods_["multiscale"][truth == group]) < 0.5  # the default estimator: rare too
     assert np.median(model.likelihoods_["cluster"][truth == 0]) > 0.9
     assert np.median(model.likelihoods_["multiscale"][truth == 0]) > 0.9
     assert adjusted_rand_score(truth, model.cluster_id_) > 0.7
-    # With the default estimator t-SNE only draws the picture, on fewer landmarks.
-    assert DatasetEquity(seed=0, cluster="dbscan").fit(x).params_["tsne_landmarks"] == PICTURE_MAX_SAMPLES
+    # When the clusters are the likelihood, t-SNE gets DEFAULT_MAX_SAMPLES landmarks.
+    assert DatasetEquity(likelihood="cluster")._max_samples() == DatasetEquity(likelihood="combined")._max_samples() == DEFAULT_MAX_SAMPLES
+    assert DatasetEquity(likelihood="density")._max_samples() == PICTURE_MAX_SAMPLES
 
 
 def test_landmarks_off_and_small_data_embed_every_point(digits):

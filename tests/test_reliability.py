@@ -191,16 +191,31 @@ def test_sigterm_to_the_whole_process_group_stops_cleanly(sample_folder, tmp_pat
     assert len(resumed.bank) == 45 and resumed.reused >= 8
 
 
+# The CLI with a projection that takes as long as a large one does (45 photos project in well under
+# a second, faster than a signal can be aimed), and says when it has started.
+_SLOW_PROJECTION = """
+import sys, time
+import datasetequity.pipeline as pipeline
+real, marker = pipeline.project, sys.argv.pop(1)
+def slow_project(*args, **kwargs):
+    open(marker, "w").close()
+    time.sleep(60)
+    return real(*args, **kwargs)
+pipeline.project = slow_project
+from datasetequity.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_ctrl_c_while_projecting_keeps_the_embeddings(sample_folder, tmp_path):
-    out = tmp_path / "run"
-    process = _cli("analyze", sample_folder, "--out", out, "--quiet", "--tsne-backend", "sklearn", "--no-report")
-    _wait_for(lambda: (out / "errors.csv").exists(), process)  # embedding is over
-    time.sleep(0.5)
+    out, marker = tmp_path / "run", tmp_path / "projecting"
+    process = subprocess.Popen([sys.executable, "-c", _SLOW_PROJECTION, str(marker), "analyze", str(sample_folder), "--out", str(out),
+                                "--quiet", "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    _wait_for(marker.exists, process)  # embedding is over, the projection has begun
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
     text = stderr.decode()
-    if process.returncode == 0:
-        pytest.skip("the projection finished before the signal landed")
     assert process.returncode == 130 and "Traceback" not in text, text[-2000:]
     assert "run the same command to resume" in text
     assert analyze(sample_folder, out, progress=False).embedded == 0
