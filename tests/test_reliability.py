@@ -192,9 +192,12 @@ def test_sigterm_to_the_whole_process_group_stops_cleanly(sample_folder, tmp_pat
 
 
 # The CLI with a projection that takes as long as a large one does (45 photos project in well under
-# a second, faster than a signal can be aimed), and says when it has started.
+# a second, faster than a signal can be aimed), and says when it has started. Ctrl-C is handled as
+# in a terminal even where this suite was started with SIGINT ignored (a background job in a
+# script): a process that inherits an ignored SIGINT rightly keeps ignoring it.
 _SLOW_PROJECTION = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import datasetequity.pipeline as pipeline
 real, marker = pipeline.project, sys.argv.pop(1)
 def slow_project(*args, **kwargs):
