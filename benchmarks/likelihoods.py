@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import machine, write_results  # noqa: E402
-from run import _digits_variants, burst_frames, digits_task, efficientnet_embeddings, photo_task  # noqa: E402
+from run import _digits_variants, burst_task, digits_task, efficientnet_embeddings, photo_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
 from datasetequity.likelihood import cluster_likelihood, neighbourhood_likelihoods  # noqa: E402
@@ -39,13 +39,6 @@ from datasetequity.projection import fit_pca, project  # noqa: E402
 
 CONFIGS = (("tsne3d", "dbscan"), ("tsne3d", "hdbscan"), ("pca", "dbscan"))
 TASKS = ("digits/invert", "digits/blur", "digits/night", "digits/rotate", "digits/speckle", "digits/burst", "photos/night")
-
-
-def burst_task(seed: int, bursts: int = 3, frames: int = 20):
-    """Digits where a few training images are replaced by bursts of near-duplicate rare frames."""
-    base = digits_task("invert", seed, 0.0)  # no rare style: a plain training set
-    images, rare = burst_frames(base["images"], seed, bursts, frames)
-    return {"name": "digits/burst", "raw": (images * 16).reshape(len(images), -1), "images": images, "rare_train": rare}
 
 
 def make_task(name: str, seed: int) -> dict:

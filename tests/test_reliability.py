@@ -29,8 +29,8 @@ from conftest import write_photos
 CLI = [sys.executable, "-m", "datasetequity.cli"]
 
 
-def _cli(*args, **kwargs):
-    return subprocess.Popen([*CLI, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+def _cli(*args, command=CLI, **kwargs):
+    return subprocess.Popen([*command, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, **kwargs)
 
 
@@ -212,9 +212,7 @@ sys.exit(main(sys.argv[1:]))
 
 def test_ctrl_c_while_projecting_keeps_the_embeddings(sample_folder, tmp_path):
     out, marker = tmp_path / "run", tmp_path / "projecting"
-    process = subprocess.Popen([sys.executable, "-c", _SLOW_PROJECTION, str(marker), "analyze", str(sample_folder), "--out", str(out),
-                                "--quiet", "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    process = _cli("analyze", sample_folder, "--out", out, "--quiet", "--no-report", command=[sys.executable, "-c", _SLOW_PROJECTION, marker])
     _wait_for(marker.exists, process)  # embedding is over, the projection has begun
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
