@@ -221,10 +221,19 @@ def test_defaults_paper_is_the_papers_pipeline_and_explicit_options_win(tmp_path
     assert main(["cluster", emb, "--out", str(tmp_path / "mixed"), "--config", str(tmp_path / "c.toml"),
                  "--likelihood", "density", "--quiet"]) == 0
     params = {name: LikelihoodBank.load(tmp_path / name).meta["parameters"] for name in ("tuned", "paper", "mixed")}
-    assert (params["tuned"]["likelihood"], params["tuned"]["cluster"], params["tuned"]["noise_policy"]) == ("multiscale", "auto", "singleton")
+    assert (params["tuned"]["likelihood"], params["tuned"]["cluster"], params["tuned"]["noise_policy"]) == ("multiscale_groups", "auto", "singleton")
     assert (params["paper"]["likelihood"], params["paper"]["cluster"], params["paper"]["noise_policy"]) == ("cluster", "dbscan", "group")
+    assert params["tuned"]["normalize_embeddings"] is True and params["paper"]["normalize_embeddings"] is False
+    assert params["mixed"]["normalize_embeddings"] is False  # the preset's, kept under the config's other keys
     # The config's key beats the preset, the flag beats both; the preset's other settings stay.
     assert (params["mixed"]["likelihood"], params["mixed"]["cluster"], params["mixed"]["noise_policy"]) == ("density", "dbscan", "nearest")
+    # the flag beats the preset, and the config key beats the preset, for normalisation too
+    assert main(["cluster", emb, "--out", str(tmp_path / "flag"), "--defaults", "paper", "--normalize-embeddings", "--quiet"]) == 0
+    (tmp_path / "n.toml").write_text('defaults = "paper"\nnormalize_embeddings = true\n')
+    assert main(["cluster", emb, "--out", str(tmp_path / "key"), "--config", str(tmp_path / "n.toml"), "--quiet"]) == 0
+    assert main(["cluster", emb, "--out", str(tmp_path / "off"), "--no-normalize-embeddings", "--quiet"]) == 0
+    for name, expected in (("flag", True), ("key", True), ("off", False)):
+        assert LikelihoodBank.load(tmp_path / name).meta["parameters"]["normalize_embeddings"] is expected, name
     paper = LikelihoodBank.load(tmp_path / "paper").to_pandas()
     assert (paper["likelihood"] == paper["cluster_size"] / paper["largest_cluster_size"]).all()
     # weights: the tuned eta 0.1, gamma 2 by default, the paper's 1 and 5 with --defaults paper

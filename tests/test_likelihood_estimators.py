@@ -1,5 +1,6 @@
-"""The neighbourhood likelihoods (density, multiscale, combined): formulas against brute force,
-what each finds, and how they travel through the bank, the exports, score and the report."""
+"""The neighbourhood likelihoods (density, multiscale, groups, multiscale_groups, combined):
+formulas against brute force, what each finds, and how they travel through the bank, the
+exports, score and the report."""
 
 import pickle
 
@@ -10,8 +11,10 @@ from sklearn.metrics import roc_auc_score
 from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity, LikelihoodBank
-from datasetequity.likelihood import density_likelihood, multiscale_likelihood, neighbourhood_likelihoods
+from datasetequity.likelihood import (LIKELIHOOD_ESTIMATORS, density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups,
+                                      neighbourhood_likelihoods)
 from datasetequity.neighbors import knn
+from datasetequity.projection import pca
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +68,10 @@ def test_each_estimator_finds_what_it_should(planted):
     assert roc_auc_score(rare, 1 - L["multiscale"]) > 0.99
     assert L["multiscale"][rare].max() < L["multiscale"][~rare].min()
     np.testing.assert_array_equal(L["combined"], np.minimum(L["cluster"], L["multiscale"]))
+    np.testing.assert_array_equal(L["multiscale_groups"], np.minimum(L["groups"], L["multiscale"]))
+    # groups: the compact group of 12 is a mutual-neighbour group of its own, under 6% of the data
+    np.testing.assert_allclose(L["groups"][compact], 12 / (0.06 * len(X)))
+    assert (L["groups"][kind == "common"] == 1.0).all()
     for values in L.values():
         assert ((values > 0) & (values <= 1)).all() and values.max() == 1.0
 
@@ -75,7 +82,7 @@ def test_every_estimator_is_a_bank_column_and_the_chosen_one_is_the_likelihood(p
     model = DatasetEquity(projection="none", likelihood="multiscale", seed=0).fit(X, sample_ids=ids)
     bank = model.to_bank()
     table = bank.to_pandas()
-    for name in ("cluster", "density", "multiscale", "combined"):
+    for name in LIKELIHOOD_ESTIMATORS:
         np.testing.assert_array_equal(table[f"likelihood_{name}"], model.likelihoods_[name])
     np.testing.assert_array_equal(table["likelihood"], table["likelihood_multiscale"])
     np.testing.assert_array_equal(table["cluster_size"] / table["largest_cluster_size"], table["likelihood_cluster"])
@@ -103,7 +110,8 @@ def test_every_estimator_is_a_bank_column_and_the_chosen_one_is_the_likelihood(p
 
 def test_new_samples_get_every_likelihood_without_refitting(planted):
     X, kind = planted
-    model = DatasetEquity(projection="none", likelihood="combined", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))])
+    # normalize=False: "far" here is far in magnitude, which normalisation would take away
+    model = DatasetEquity(projection="none", likelihood="combined", normalize_embeddings=False, seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))])
     rng = np.random.default_rng(5)
     near_common = X[:5] + rng.normal(0, 0.05, (5, X.shape[1]))
     far = rng.uniform(40, 60, (3, X.shape[1]))
@@ -131,11 +139,13 @@ def test_report_shows_the_estimator_and_where_they_disagree(planted, tmp_path):
     bank = DatasetEquity(projection="none", likelihood="multiscale", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))]).to_bank()
     data = report_data(bank)
     assert data["estimators"]["chosen"] == "multiscale"
-    assert data["estimators"]["computed"] == ["cluster", "density", "multiscale", "combined"]
+    assert data["estimators"]["computed"] == list(LIKELIHOOD_ESTIMATORS)
     groups = {(g["rare_by"], g["common_by"]) for g in data["estimators"]["groups"]}
     assert ("multiscale", "density") in groups  # the compact group: rare by multiscale, dense to density
     sample = next(g for g in data["estimators"]["groups"] if (g["rare_by"], g["common_by"]) == ("multiscale", "density"))
-    assert set(sample["images"][0]["values"]) == {"cluster", "density", "multiscale", "combined"}
+    assert set(sample["images"][0]["values"]) == set(LIKELIHOOD_ESTIMATORS)
+    # an estimator and a lower-of that contains it never show as a disagreement
+    assert not groups & {("multiscale", "combined"), ("multiscale", "multiscale_groups"), ("groups", "multiscale_groups")}
 
 
 def test_cli_likelihood_flag(sample_folder, tmp_path):
@@ -167,3 +177,111 @@ def test_copies_of_one_sample_get_one_likelihood(backend):
     model = DatasetEquity(projection="tsne3d", knn_backend=backend).fit(X)
     for name, values in model.likelihoods_.items():
         assert np.unique(np.append(values[-60:], values[0])).size == 1, name  # row 0: the original of the copies
+
+
+def _components_by_union_find(indices: np.ndarray, k: int) -> np.ndarray:
+    """Reference: join i and j when each is among the other's k nearest, by union-find."""
+    parent = list(range(len(indices)))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    near = [set(row[:k].tolist()) for row in indices]
+    for i, row in enumerate(near):
+        for j in row:
+            if i in near[j]:
+                parent[root(i)] = root(j)
+    return np.array([root(i) for i in range(len(indices))])
+
+
+def test_mutual_groups_are_the_components_of_the_mutual_neighbour_graph(planted):
+    X, _ = planted
+    distances, indices = NearestNeighbors(n_neighbors=11).fit(X).kneighbors(X)
+    indices = indices[:, 1:]
+    for k in (3, 10):
+        found, expected = mutual_groups(indices, k), _components_by_union_find(indices, k)
+        with_ties = mutual_groups(indices, k, distances[:, 1:])  # no ties among these points: the same graph
+        assert len(set(zip(found.tolist(), with_ties.tolist()))) == len(set(found.tolist())) == len(set(with_ties.tolist()))
+        # the same partition: each found label maps to one expected root and back
+        pairs = set(zip(found.tolist(), expected.tolist()))
+        assert len(pairs) == len(set(found.tolist())) == len(set(expected.tolist()))
+    sizes = np.bincount(mutual_groups(indices, 10))[mutual_groups(indices, 10)]
+    np.testing.assert_allclose(neighbourhood_likelihoods(X, backend="sklearn").groups, group_likelihood(sizes, len(X)))
+    with pytest.raises(ValueError, match="neighbour indices"):
+        mutual_groups(indices[:, :2], 3)
+
+
+def test_group_likelihood_formula():
+    sizes = np.array([0, 1, 4, 5, 15, 30, 31, 500])
+    expected = [1.0, 1.0, 1.0, 5 / 30, 15 / 30, 1.0, 1.0, 1.0]
+    np.testing.assert_allclose(group_likelihood(sizes, 500), expected)  # 6% of 500 = 30
+
+
+def test_groups_find_a_compact_rare_style_that_distances_miss():
+    """Raw pixels of scikit-learn's digits with 3% in the benchmark's night style (low contrast,
+    lifted black level, noise): every night digit is close to every other and no farther from
+    the common digits than they are from each other, so k-NN distances call them typical, but
+    they are mutual nearest neighbours of each other only."""
+    from sklearn.datasets import load_digits
+
+    X, _ = load_digits(return_X_y=True)
+    rng = np.random.default_rng(0)
+    rare = rng.random(len(X)) < 0.03
+    X = np.where(rare[:, None], np.clip(X * 0.25 + 2.0 + rng.normal(0, 0.6, X.shape), 0, 16), X).astype(np.float32)
+    found = neighbourhood_likelihoods(pca(X, 50), backend="sklearn")  # the space analyze measures in
+    assert roc_auc_score(rare, 1 - found.multiscale) < 0.8
+    assert roc_auc_score(rare, 1 - found.groups) > 0.98
+    assert roc_auc_score(rare, 1 - found.multiscale_groups) > 0.98
+    assert np.mean(found.multiscale_groups[~rare] < 0.5) < 0.01  # and no false alarms among the common digits
+
+
+def test_samples_outside_the_reference_set_join_the_groups_they_link_to(planted):
+    X, kind = planted
+    fitted = neighbourhood_likelihoods(X, reference_size=300, backend="sklearn", seed=1)
+    reference = np.sort(np.random.default_rng(1).choice(len(X), size=300, replace=False))
+    compact = np.flatnonzero(kind == "compact")
+    in_reference = np.isin(compact, reference)
+    assert in_reference.any() and (~in_reference).any()
+    # a compact sample outside the reference set links to the compact references' group
+    sizes = fitted.group_size[compact]
+    assert (sizes == in_reference.sum()).all()
+    # a new sample equal to a fitted one gets that sample's group
+    placed = neighbourhood_likelihoods(X, reference_size=300, backend="sklearn", seed=1, queries=X[compact])
+    np.testing.assert_array_equal(placed.group_size, sizes)
+    # a new sample far from everything links to no group: the group term says nothing
+    far = neighbourhood_likelihoods(X, reference_size=300, backend="sklearn", seed=1, queries=np.full((1, X.shape[1]), 90.0, np.float32))
+    assert far.group_size[0] == 0 and far.groups[0] == 1.0 and far.multiscale[0] < 0.2
+
+
+def test_normalised_estimator_ignores_an_embedding_s_scale(planted):
+    X, _ = planted
+    ids = [str(i) for i in range(len(X))]
+    model = DatasetEquity(projection="tsne3d", seed=0).fit(X, sample_ids=ids)
+    assert model.params_["normalize_embeddings"] is True and model.pca_.normalize
+    scaled = DatasetEquity(projection="tsne3d", seed=0).fit(X * 7.5, sample_ids=ids)
+    np.testing.assert_allclose(scaled.likelihoods_["multiscale_groups"], model.likelihoods_["multiscale_groups"], rtol=1e-4)
+    # place() normalises new samples too: a fitted sample scaled is that sample
+    table = model.place(X[:20] * 3.0)
+    np.testing.assert_allclose(table["likelihood"], model.likelihood_[:20], rtol=1e-6)
+    raw = DatasetEquity(projection="none", normalize_embeddings=False, seed=0).fit(X)
+    assert raw.params_["normalize_embeddings"] is False
+    np.testing.assert_array_equal(raw.space_, X)
+    with pytest.raises(TypeError, match="normalize_embeddings"):
+        DatasetEquity(normalize_embeddings="yes").fit(X)
+
+
+def test_a_bank_older_than_an_estimator_gets_it_computed_on_load(planted, tmp_path):
+    X, _ = planted
+    model = DatasetEquity(projection="tsne3d", normalize_embeddings=False, seed=0).fit(X, sample_ids=[f"s{i}" for i in range(len(X))])
+    bank = model.to_bank()
+    params = {k: v for k, v in bank.meta["parameters"].items() if k != "normalize_embeddings"}  # as banks before normalisation recorded
+    old = LikelihoodBank(bank.to_pandas().drop(columns=["likelihood_groups", "likelihood_multiscale_groups"]),
+                         {**bank.meta.to_dict(), "parameters": params})
+    old.save(tmp_path / "old", fitted=model.fitted_arrays())
+    loaded = DatasetEquity.load(tmp_path / "old")
+    assert loaded.normalize_embeddings is False and loaded.pca_.normalize is False
+    for name in LIKELIHOOD_ESTIMATORS:
+        np.testing.assert_allclose(loaded.likelihoods_[name], model.likelihoods_[name], rtol=1e-6, err_msg=name)

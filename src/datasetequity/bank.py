@@ -41,7 +41,8 @@ BANK_COLUMNS = (
     "z",
 )
 # Columns every bank row has (BANK_COLUMNS) plus those analyze adds; anything else is metadata.
-ESTIMATOR_COLUMNS = ("likelihood_cluster", "likelihood_density", "likelihood_multiscale", "likelihood_combined")
+ESTIMATOR_COLUMNS = ("likelihood_cluster", "likelihood_density", "likelihood_multiscale", "likelihood_groups", "likelihood_multiscale_groups",
+                     "likelihood_combined")
 CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint", "row_group", "row"} | set(ESTIMATOR_COLUMNS)
 _MISSING = object()
 

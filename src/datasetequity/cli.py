@@ -53,6 +53,9 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--projection", choices=PROJECTIONS, default="tsne3d",
                    help="tsne3d: PCA then 3-D t-SNE with PCA init (the paper); tsne2d; pca: 3 principal components; none: raw embeddings (default: %(default)s)")
     g.add_argument("--pca-components", type=int, default=50, help="PCA components before t-SNE, capped by n and dims (default: %(default)s)")
+    g.add_argument("--normalize-embeddings", action=argparse.BooleanOptionalAction, default=True,
+                   help="divide each embedding by its norm before PCA (cosine geometry); --no-normalize-embeddings keeps "
+                        "magnitudes, as the paper did and as raw-pixel features need (docs/method.md#defaults) (default: on)")
     g.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity, capped at (n-1)/3 (default: %(default)s)")
     g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne",
                    help="opentsne: Barnes-Hut; fft: our PyTorch FFT-interpolation gradient (uses a GPU when present); "
@@ -81,13 +84,15 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
                    help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
                         "nearest: noise joins its nearest cluster (default: %(default)s)")
-    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="multiscale",
+    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="multiscale_groups",
                    help="the estimator in the bank's likelihood column (every one gets a column of its own): cluster, the "
                         "paper's |C_i|/max|C|; density, k-NN distance in the PCA space; multiscale, k-NN distance at "
-                        "several data-chosen scales; combined, the lower of cluster and multiscale (docs/method.md) (default: %(default)s)")
+                        "several data-chosen scales; groups, the size of the sample's mutual-nearest-neighbour group; "
+                        "multiscale_groups, the lower of multiscale and groups; combined, the lower of cluster and "
+                        "multiscale (docs/method.md) (default: %(default)s)")
     g.add_argument("--density-k", type=int, default=10, help="k of the density likelihood (default: %(default)s)")
     g.add_argument("--knn-backend", choices=KNN_BACKENDS, default="auto",
-                   help="nearest neighbours for density and multiscale: auto is faiss when installed (pip install "
+                   help="nearest neighbours for density, multiscale and groups: auto is faiss when installed (pip install "
                         "'datasetequity[density]'), else scikit-learn (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="seed for every random step (default: %(default)s)")
     g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
@@ -101,8 +106,8 @@ def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
     # Not --preset: that flag is resnet101's preprocessing preset (EmbedConfig).
     parser.add_argument("--defaults", choices=tuple(PRESETS), default=None,
                         help="a named set of defaults (datasetequity.presets): paper is the paper's --likelihood cluster "
-                             "--noise-policy group --eta 1 --gamma 5; flags and config keys given explicitly win "
-                             "(default: tuned, --likelihood multiscale --eta 0.1 --gamma 2, chosen by the benchmarks: "
+                             "--noise-policy group --no-normalize-embeddings --eta 1 --gamma 5; flags and config keys given explicitly win "
+                             "(default: tuned, --likelihood multiscale_groups --normalize-embeddings --eta 0.1 --gamma 2, chosen by the benchmarks: "
                              "docs/method.md#defaults)")
 
 

@@ -45,7 +45,7 @@ def cluster_info(bank: LikelihoodBank) -> dict:
 
     The authors' forks read ``cluster_size / largest_cluster_size``. For the paper's
     estimator that is the cluster's size over the largest's, the bank's likelihood; for any
-    other estimator (``--likelihood density|multiscale|combined``) the two integers are chosen so
+    other estimator (``--likelihood density|multiscale|groups|multiscale_groups|combined``) the two integers are chosen so
     that the forks' expression gives the bank's likelihood exactly
     (:func:`likelihood_fraction`).
     """

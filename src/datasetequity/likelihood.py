@@ -202,8 +202,10 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
 
 
 # -- likelihoods from neighbourhoods (no clustering) ---------------------------------------------
-LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "combined")
+LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined")
 MULTISCALE_SHARES = (0.01, 0.03, 0.06)
+GROUP_K = 10
+MIN_GROUP = 5
 
 
 def density_likelihood(distances: np.ndarray, k: int = 10, reference: float | None = None) -> np.ndarray:
@@ -273,65 +275,155 @@ def multiscale_likelihood(distances: np.ndarray, reference_distances: np.ndarray
     return likelihood, used
 
 
-def neighbours_needed(n_reference: int, density_k: int = 10, scales=MULTISCALE_SHARES) -> int:
-    """How many reference neighbours the density and multi-scale likelihoods need."""
+def neighbours_needed(n_reference: int, density_k: int = 10, scales=MULTISCALE_SHARES, group_k: int = GROUP_K) -> int:
+    """How many reference neighbours the density, multi-scale and group likelihoods need."""
     largest = max(5, round(max(scales) * n_reference))
-    return int(max(1, min(n_reference - 1, max(density_k, largest))))
+    return int(max(1, min(n_reference - 1, max(density_k, largest, group_k))))
+
+
+def mutual_groups(indices: np.ndarray, k: int = GROUP_K, distances: np.ndarray | None = None) -> np.ndarray:
+    """Connected components of the mutual ``k``-nearest-neighbour graph of the reference samples.
+
+    ``indices``: each reference sample's nearest other reference samples, nearest first (at
+    least ``k`` columns); ``distances``: their distances. Two samples are joined when each is
+    among the other's ``k`` nearest; with ``distances``, ties count: ``j`` among ``i``'s ``k``
+    nearest and ``i`` no farther from ``j`` than ``j``'s own ``k``-th neighbour (so exact
+    copies, whose neighbour lists are an arbitrary pick among equals, stay one group).
+    Returns a component label per sample.
+
+    >>> mutual_groups(np.array([[1, 2], [0, 2], [1, 0], [2, 1]]), k=1).tolist()
+    [0, 0, 1, 2]
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    indices = np.asarray(indices)
+    m = indices.shape[0]
+    if indices.ndim != 2 or indices.shape[1] < k:
+        raise ValueError(f"Expected neighbour indices of shape ({m}, >= {k}), got {indices.shape}")
+    rows = np.repeat(np.arange(m), k)
+    cols = indices[:, :k].ravel()
+    if distances is None:
+        graph = csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(m, m))
+        graph = graph.multiply(graph.T)
+    else:
+        distances = np.asarray(distances)
+        keep = distances[:, :k].ravel() <= distances[cols, k - 1]
+        graph = csr_matrix((np.ones(int(keep.sum()), dtype=np.int8), (rows[keep], cols[keep])), shape=(m, m))
+    _, labels = connected_components(graph, directed=False)
+    return labels
+
+
+def group_likelihood(group_size: np.ndarray, n_reference: int, share: float = max(MULTISCALE_SHARES),
+                     min_group: int = MIN_GROUP) -> np.ndarray:
+    """Likelihood from the size of a sample's mutual-neighbour group, in (0, 1]; 1 = typical.
+
+    .. math:: L_i = \\min\\left(1, \\frac{|G_i|}{q\\, m}\\right) \\text{ if } |G_i| \\ge g_{min}, \\text{ else } 1
+
+    with ``|G_i|`` the number of reference samples in the sample's group (:func:`mutual_groups`),
+    ``m`` the number of reference samples and ``q`` the largest multi-scale share: a group of
+    less than ``q`` of the data is rare, as in :func:`multiscale_likelihood`. A group of fewer
+    than ``min_group`` says nothing (an isolated sample or pair is the multi-scale term's to
+    judge) and gets 1.
+
+    >>> group_likelihood(np.array([3, 30, 600]), 1000).tolist()
+    [1.0, 0.5, 1.0]
+    """
+    size = np.asarray(group_size, dtype=np.float64)
+    return np.where(size >= min_group, np.minimum(1.0, size / (share * n_reference)), 1.0)
+
+
+def _linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+    """Size of the group a sample outside the reference graph would join: the total size of
+    the distinct groups of the references it would be mutual neighbours with (reference ``r``
+    among its ``k`` nearest, and it within ``r``'s own ``k``-th neighbour distance)."""
+    sizes = np.append(np.bincount(labels), 0)  # label -1 (no link) counts 0
+    linked = distances[:, :k] <= radius[indices[:, :k]]
+    group = np.sort(np.where(linked, labels[indices[:, :k]], -1), axis=1)
+    first = np.ones_like(group, dtype=bool)
+    first[:, 1:] = group[:, 1:] != group[:, :-1]
+    return np.where(first, sizes[group], 0).sum(axis=1)
 
 
 @dataclass(frozen=True)
 class NeighbourhoodLikelihoods:
-    """The density and multi-scale likelihoods of every sample, and how they were computed."""
+    """The density, multi-scale and group likelihoods of every sample, and how they were computed.
+
+    ``multiscale_groups`` is the lower of ``multiscale`` and ``groups``; ``group_size`` the
+    number of reference samples in each sample's mutual-neighbour group (0: linked to none).
+    """
 
     density: np.ndarray
     multiscale: np.ndarray
+    groups: np.ndarray
+    group_size: np.ndarray
     params: dict
+
+    @property
+    def multiscale_groups(self) -> np.ndarray:
+        return np.minimum(self.multiscale, self.groups)
 
 
 def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=MULTISCALE_SHARES, reference_size: int = 5000,
-                              seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None
-                              ) -> NeighbourhoodLikelihoods:
-    """:func:`density_likelihood` and :func:`multiscale_likelihood` of every row of ``space``
-    (or of ``queries``, new samples measured against ``space`` without refitting).
+                              seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None,
+                              group_k: int = GROUP_K, min_group: int = MIN_GROUP) -> NeighbourhoodLikelihoods:
+    """:func:`density_likelihood`, :func:`multiscale_likelihood` and :func:`group_likelihood` of
+    every row of ``space`` (or of ``queries``, new samples measured against ``space`` without
+    refitting).
 
     Neighbours are counted among a seeded reference subset of ``reference_size`` samples
     (every sample when there are fewer), so memory and time grow linearly with N: each
     sample's ``K`` nearest references are found in chunks and only the counts are kept.
-    The reference radii and the typical density come from the reference samples alone, so a
-    new sample gets what it would have got as one of the fitted ones.
+    The reference radii, the typical density and the mutual-neighbour groups come from the
+    reference samples alone, so a new sample gets what it would have got as one of the
+    fitted ones: the groups of the references it would be mutual neighbours with.
     """
     from .neighbors import drop_own, knn
 
     space = np.ascontiguousarray(space, dtype=np.float32)
     n = space.shape[0]
     if n < 2:
-        ones = np.ones(n)
-        return NeighbourhoodLikelihoods(ones, ones, {"skipped": f"only {n} samples"})
+        ones = np.ones(n if queries is None else len(queries))
+        return NeighbourhoodLikelihoods(ones, ones, ones, np.zeros(len(ones), dtype=np.int64), {"skipped": f"only {n} samples"})
     m = min(n, int(reference_size))
     reference = np.arange(n) if m == n else np.sort(np.random.default_rng(seed).choice(n, size=m, replace=False))
-    k_needed = neighbours_needed(m, density_k, scales)
+    k_needed = neighbours_needed(m, density_k, scales, group_k)
     density_k = min(density_k, k_needed)
+    group_k = min(group_k, k_needed)
     ref_points = space[reference]
-    ref_distances, _, used_backend = knn(ref_points, k_needed, backend=backend)
+    ref_distances, ref_indices, used_backend = knn(ref_points, k_needed, backend=backend)
     density_reference = float(np.median(ref_distances[:, density_k - 1]))
+    labels = mutual_groups(ref_indices, group_k, ref_distances)
+    reference_group_size = np.bincount(labels)[labels]
     if m == n and queries is None:
         density = density_likelihood(ref_distances, density_k)
         multiscale, multiscale_params = multiscale_likelihood(ref_distances, scales=scales, n_reference=m)
+        group_size = reference_group_size
     else:
         targets = space if queries is None else np.ascontiguousarray(queries, dtype=np.float32)
         position = np.full(n, -1, dtype=np.int64)
         position[reference] = np.arange(m)
+        radius = ref_distances[:, group_k - 1]
         density = np.empty(len(targets))
         multiscale = np.empty(len(targets))
+        group_size = np.empty(len(targets), dtype=np.int64)
         for start in range(0, len(targets), chunk):
             rows = np.arange(start, min(len(targets), start + chunk))
             if queries is None:  # fitted samples: leave each reference sample's own entry out
                 distances, indices, _ = knn(ref_points, k_needed + 1, backend=backend, queries=targets[rows])
-                distances, _ = drop_own(distances, indices, position[rows])
+                distances, indices = drop_own(distances, indices, position[rows])
             else:
-                distances, _, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
+                distances, indices, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
             density[rows] = density_likelihood(distances, density_k, reference=density_reference)
             multiscale[rows], multiscale_params = multiscale_likelihood(distances, ref_distances, scales=scales, n_reference=m)
+            group_size[rows] = _linked_group_sizes(distances, indices, radius, labels, group_k)
+            if queries is None:  # a reference sample's group is its own component
+                own = position[rows] >= 0
+                group_size[rows[own]] = reference_group_size[position[rows[own]]]
+    share = float(max(scales))
+    groups = group_likelihood(group_size, m, share, min_group)
     params = {"density_k": int(density_k), "multiscale": multiscale_params, "reference_samples": int(m), "knn_backend": used_backend,
-              "neighbours": int(k_needed)}
-    return NeighbourhoodLikelihoods(density, multiscale, params)
+              "neighbours": int(k_needed),
+              "groups": {"k": int(group_k), "share": share, "min_group": int(min_group),
+                         "groups_of_min_size": int(np.sum(np.bincount(labels) >= min_group))}}
+    return NeighbourhoodLikelihoods(density, multiscale, groups, group_size, params)

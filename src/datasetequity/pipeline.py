@@ -23,7 +23,8 @@ from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_
 from .config import DEPRECATED_NAMES, EmbedConfig
 from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from .neighbors import KNN_BACKENDS
-from .projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project, resolve_dof
+from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project,
+                         resolve_dof, unit_rows)
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -31,6 +32,13 @@ __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_ba
 
 # place(): a new sample this close to a fitted one, relative to the novelty threshold, is that one.
 SAME_SAMPLE_TOLERANCE = 1e-4
+
+
+def _every_likelihood(cluster: np.ndarray, neighbourhood) -> dict:
+    """Every estimator's likelihood, in LIKELIHOOD_ESTIMATORS order (docs/method.md)."""
+    return {"cluster": cluster, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
+            "groups": neighbourhood.groups, "multiscale_groups": neighbourhood.multiscale_groups,
+            "combined": np.minimum(cluster, neighbourhood.multiscale)}
 
 
 class DatasetEquity(ClusterMixin, BaseEstimator):
@@ -46,6 +54,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     projection : {"tsne3d", "tsne2d", "pca", "none"}, default="tsne3d"
         PCA then t-SNE with PCA initialisation to 3-D is the paper's setting.
     pca_components : int, default=50
+    normalize_embeddings : bool, default=True
+        Divide each embedding by its Euclidean norm before PCA (cosine geometry, as retrieval
+        with network embeddings uses). It found night photo crops at AUROC 0.98 instead of
+        0.87 (benchmarks/results/likelihoods.md); on raw pixels, where brightness is the rare
+        style, it hides it: ``normalize_embeddings=False`` (the paper's preset) keeps magnitudes.
     perplexity : float, default=30.0
     tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
     tsne_max_samples : int or "auto", default="auto"
@@ -73,18 +86,20 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         HDBSCAN only: fast_hdbscan when installed (the ``hdbscan`` extra), else scikit-learn.
     noise_policy : {"singleton", "group", "nearest"}, default="singleton"
         What a noise sample's cluster is; see :func:`cluster_likelihood`.
-    likelihood : {"cluster", "density", "multiscale", "combined"}, default="multiscale"
+    likelihood : {"cluster", "density", "multiscale", "groups", "multiscale_groups", "combined"}, default="multiscale_groups"
         Which estimator ``likelihood_`` (and the bank's ``likelihood`` column) holds (the paper's
         is ``cluster``: ``DatasetEquity.from_preset("paper")``). Every
         one is computed, each in ``likelihoods_`` and a bank column of its own:
         ``cluster`` the paper's |C_i| / max |C|; ``density`` the k-NN distance in the PCA
-        space; ``multiscale`` the k-NN distance at several data-chosen scales; ``combined``
-        the lower of ``cluster`` and ``multiscale`` (docs/method.md has the formulas and
-        benchmarks/results/likelihoods.md where each wins and loses).
+        space; ``multiscale`` the k-NN distance at several data-chosen scales; ``groups`` the
+        size of the sample's mutual-nearest-neighbour group; ``multiscale_groups`` the lower of
+        ``multiscale`` and ``groups``; ``combined`` the lower of ``cluster`` and ``multiscale``
+        (docs/method.md has the formulas and benchmarks/results/likelihoods.md where each wins
+        and loses).
     density_k : int, default=10
         ``k`` of the density likelihood.
     knn_backend : {"auto", "faiss", "faiss-hnsw", "sklearn"}, default="auto"
-        Nearest-neighbour search for ``density`` and ``multiscale`` (:mod:`datasetequity.neighbors`).
+        Nearest-neighbour search for ``density``, ``multiscale`` and ``groups`` (:mod:`datasetequity.neighbors`).
     seed : int, default=0
         Seeds every random step: the same inputs and seed give the same result.
     n_jobs : int, optional
@@ -137,6 +152,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         *,
         projection: str = "tsne3d",
         pca_components: int = 50,
+        normalize_embeddings: bool = True,
         perplexity: float = 30.0,
         tsne_backend: str = "opentsne",
         tsne_max_samples: int | str = "auto",
@@ -149,7 +165,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         min_cluster_size: int | None = None,
         hdbscan_backend: str = "auto",
         noise_policy: str = "singleton",
-        likelihood: str = "multiscale",
+        likelihood: str = "multiscale_groups",
         density_k: int = 10,
         knn_backend: str = "auto",
         seed: int = 0,
@@ -158,6 +174,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     ):
         self.projection = projection
         self.pca_components = pca_components
+        self.normalize_embeddings = normalize_embeddings
         self.perplexity = perplexity
         self.tsne_backend = tsne_backend
         self.tsne_max_samples = tsne_max_samples
@@ -212,6 +229,8 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         check_positive_int(self.pca_components, "pca_components")
         check_positive_int(self.density_k, "density_k")
         check_positive_int(self.seed, "seed", minimum=0)
+        if not isinstance(self.normalize_embeddings, (bool, np.bool_)):
+            raise TypeError(f"normalize_embeddings must be True or False, got {self.normalize_embeddings!r}")
         if self.tsne_max_samples != "auto":
             check_max_samples(self.tsne_max_samples)
         resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
@@ -251,6 +270,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
             n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self._max_samples(), tsne_dof=self.tsne_dof,
+            normalize=bool(self.normalize_embeddings),
         )
         self.timings_["project"] = time.perf_counter() - start
         start = time.perf_counter()
@@ -277,8 +297,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         start = time.perf_counter()
         neighbourhood = neighbourhood_likelihoods(projected.space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend)
         self.timings_["density"] = time.perf_counter() - start
-        self.likelihoods_ = {"cluster": result.likelihood, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
-                             "combined": np.minimum(result.likelihood, neighbourhood.multiscale)}
+        self.likelihoods_ = _every_likelihood(result.likelihood, neighbourhood)
         self.sample_ids_ = ids
         self.coordinates_ = projected.points
         self.pca_ = projected.pca
@@ -340,12 +359,14 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         n_features = self.pca_.mean.shape[0] if self.pca_ is not None else self.space_.shape[1]
         if X_new.shape[1] != n_features:
             raise ValueError(f"new embeddings have {X_new.shape[1]} features, the fitted ones {n_features}: not the same model")
-        space = self.pca_.transform(X_new) if self.pca_ is not None else X_new.astype(np.float32)
+        if self.pca_ is not None:
+            space = self.pca_.transform(X_new)
+        else:
+            space = unit_rows(X_new) if self.params_.get("normalize_embeddings", False) else X_new.astype(np.float32)
         placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"], space, k=k, novelty_quantile=novelty_quantile)
         neighbourhood = neighbourhood_likelihoods(self.space_, density_k=self.density_k, seed=self.seed, backend=self.knn_backend,
                                                   queries=space)
-        likelihoods = {"cluster": placed.likelihood, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
-                       "combined": np.minimum(placed.likelihood, neighbourhood.multiscale)}
+        likelihoods = _every_likelihood(placed.likelihood, neighbourhood)
         # A fitted image scored again (its nearest fitted sample within float round-off of PCA's
         # transform) is that sample: it keeps its fitted likelihoods. Measured as new, it would
         # find itself among its own neighbours, which fitting left out.
@@ -440,17 +461,25 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         dims = 3 if params.get("projection") in ("tsne3d", "pca") else 2 if params.get("projection") == "tsne2d" else 0
         model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
         model.space_ = arrays["space"]
-        model.pca_ = PCAFit(arrays["pca_mean"], arrays["pca_components"]) if "pca_mean" in arrays else None
+        # Banks made before normalisation existed recorded no "normalize_embeddings": they were not normalised.
+        normalized = bool(params.get("normalize_embeddings", False))
+        model.pca_ = PCAFit(arrays["pca_mean"], arrays["pca_components"], normalized) if "pca_mean" in arrays else None
         model.cluster_id_ = table["cluster_id"].to_numpy(dtype=np.int64)
         model.labels_ = np.where(table["is_noise"].to_numpy(dtype=bool), -1, model.cluster_id_)
         model.is_noise_ = table["is_noise"].to_numpy(dtype=bool)
         model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
         model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
         model.likelihood_ = table["likelihood"].to_numpy(dtype=np.float64)
-        model.likelihoods_ = {name: table[f"likelihood_{name}"].to_numpy(dtype=np.float64) if f"likelihood_{name}" in table
-                              else model.likelihood_ for name in LIKELIHOOD_ESTIMATORS}
+        model.normalize_embeddings = normalized
+        model.likelihoods_ = {name: table[f"likelihood_{name}"].to_numpy(dtype=np.float64) for name in LIKELIHOOD_ESTIMATORS
+                              if f"likelihood_{name}" in table}
         if "likelihood_cluster" not in table:  # banks of format 1: the cluster likelihood only
             model.likelihoods_["cluster"] = (model.cluster_size_ / model.largest_cluster_size_).astype(np.float64)
+        missing = [name for name in LIKELIHOOD_ESTIMATORS if name not in model.likelihoods_]
+        if missing:  # a bank older than some estimator: compute it from the fitted space, as fit() would have
+            neighbourhood = neighbourhood_likelihoods(model.space_, density_k=model.density_k, seed=model.seed, backend=model.knn_backend)
+            every = _every_likelihood(model.likelihoods_["cluster"], neighbourhood)
+            model.likelihoods_.update({name: every[name] for name in missing})
         model.probability_ = table["probability"].to_numpy(dtype=np.float64)
         model.eps_ = params.get("eps")
         model.params_ = dict(params)

@@ -8,13 +8,13 @@ import numpy as np
 
 from .._validation import check_embeddings, check_positive_int
 from .landmarks import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, LandmarkLayout, check_max_samples, landmark_tsne, nearest_landmarks
-from .pca import PCAFit, fit_pca, pca
+from .pca import PCAFit, fit_pca, pca, unit_rows
 from .tsne import TSNE_BACKENDS, default_perplexity, resolve_dof, tsne
 
 __all__ = [
     "DEFAULT_MAX_SAMPLES", "PICTURE_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
     "check_max_samples", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
-    "resolve_dof", "tsne",
+    "resolve_dof", "tsne", "unit_rows",
 ]
 
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
@@ -73,6 +73,7 @@ def project(
     tsne_backend: str = "opentsne",
     tsne_max_samples: int | None = DEFAULT_MAX_SAMPLES,
     tsne_dof: float | str = "auto",
+    normalize: bool = False,
 ) -> Projection:
     """Project embeddings for clustering.
 
@@ -101,6 +102,9 @@ def project(
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel; "auto" is scikit-learn's choice,
         ``max(1, dims - 1)`` (2 in 3-D), and 1 for the fft backend.
+    normalize : bool, default=False
+        Divide each embedding by its Euclidean norm first (cosine geometry): every later
+        step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only.
 
     Returns
     -------
@@ -117,18 +121,20 @@ def project(
     embeddings = check_embeddings(embeddings)
     pca_components = check_positive_int(pca_components, "pca_components")
     max_samples = check_max_samples(tsne_max_samples)
-    params: dict = {"projection": method}
+    if not isinstance(normalize, (bool, np.bool_)):
+        raise TypeError(f"normalize must be True or False, got {normalize!r}")
+    params: dict = {"projection": method, "normalize_embeddings": bool(normalize)}
     if method == "none":
-        points = embeddings.astype(np.float32, copy=False)
+        points = unit_rows(embeddings) if normalize else embeddings.astype(np.float32, copy=False)
         return Projection(points, params, None, points)
     if method == "pca":
-        fit, reduced = fit_pca(embeddings, 3, seed)
+        fit, reduced = fit_pca(embeddings, 3, seed, normalize)
         params["pca_components"] = reduced.shape[1]
         unique_index, inverse = _duplicate_rows(embeddings)
         if unique_index is not None:  # copies of one image in one place, to the last bit
             reduced = reduced[unique_index][inverse]
         return Projection(reduced, params, fit, reduced)
-    fit, reduced = fit_pca(embeddings, pca_components, seed)
+    fit, reduced = fit_pca(embeddings, pca_components, seed, normalize)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = max_samples
     options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof}

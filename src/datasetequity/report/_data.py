@@ -75,6 +75,10 @@ def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None =
     return buffer.getvalue()
 
 
+# Estimators that are the lower of others (docs/method.md).
+LOWER_OF = {"combined": ("cluster", "multiscale"), "multiscale_groups": ("multiscale", "groups")}
+
+
 def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float = 0.05) -> dict:
     """Where the computed estimators disagree: samples one calls rare (its lowest
     ``rare_share``) and another calls common (at or above its median), rarest first."""
@@ -89,7 +93,7 @@ def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float 
     common = {name: v >= np.median(v) for name, v in values.items()}
     for a in names:
         for b in names:
-            if a == b or {a, b} == {"multiscale", "combined"}:
+            if a == b or a in LOWER_OF.get(b, ()) or b in LOWER_OF.get(a, ()):  # a lower-of and its parts agree by construction
                 continue
             chosen = np.flatnonzero(rare[a] & common[b])
             if not chosen.size:
