@@ -7,11 +7,14 @@ Rare kinds (scikit-learn digits unless said; the rare share of the training set 
   digit turned a quarter, with a lifted black level) seen 20 times with small shifts and sensor
   noise, as rare scenes come in driving data;
 - photos/night (3%): night crops of six real photos.
-Each on raw pixels and on EfficientNet-Lite0 embeddings. Estimators: ``cluster`` (the paper's
-|C_i| / max |C| after each projection and clustering), ``density`` (k-NN distance, k = 10),
-``multiscale`` (k-NN distance at several data-chosen scales) and ``combined`` (the lower of
-multiscale and cluster) - see docs/method.md. Wall time of each choice beside it (density and multiscale share one
-neighbour search). Seeds: --seeds (medians over seeds in the summary).
+Each on raw pixels and on EfficientNet-Lite0 embeddings, each with and without dividing every
+row by its norm before PCA (``normalize``, the default for analyze). Estimators: ``cluster`` (the
+paper's |C_i| / max |C| after each projection and clustering), ``density`` (k-NN distance,
+k = 10), ``multiscale`` (k-NN distance at several data-chosen scales), ``groups`` (the size of the
+mutual-nearest-neighbour group), ``multiscale_groups`` (the lower of multiscale and groups, the
+default) and ``combined`` (the lower of multiscale and cluster) - see docs/method.md. Wall time of
+each choice beside it (density, multiscale and groups share one neighbour search). Seeds: --seeds
+(medians over seeds in the summary).
 
     python benchmarks/likelihoods.py [--seeds 3] [--quick]
 
@@ -21,6 +24,7 @@ Writes benchmarks/results/likelihoods.md and .json.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 import warnings
@@ -30,14 +34,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
-from _common import machine, write_results  # noqa: E402
+from _common import RESULTS, machine, write_results  # noqa: E402
 from run import _digits_variants, burst_task, digits_task, efficientnet_embeddings, photo_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
 from datasetequity.likelihood import cluster_likelihood, neighbourhood_likelihoods  # noqa: E402
-from datasetequity.projection import fit_pca, project  # noqa: E402
+from datasetequity.projection import fit_pca, project, unit_rows  # noqa: E402
 
 CONFIGS = (("tsne3d", "dbscan"), ("tsne3d", "hdbscan"), ("pca", "dbscan"))
+# (features, normalize): the default for embeddings first
+FEATURES = (("embeddings", True), ("embeddings", False), ("raw", False), ("raw", True))
+TITLES = {("embeddings", True): "EfficientNet-Lite0 embeddings, normalised (the default)",
+          ("embeddings", False): "EfficientNet-Lite0 embeddings, not normalised (--no-normalize-embeddings)",
+          ("raw", False): "raw pixels, not normalised (--no-normalize-embeddings)", ("raw", True): "raw pixels, normalised (the default)"}
 TASKS = ("digits/invert", "digits/blur", "digits/night", "digits/rotate", "digits/speckle", "digits/burst", "photos/night")
 
 
@@ -64,25 +73,49 @@ def _auroc(rare, likelihood) -> float:
     return float(roc_auc_score(rare, 1 - np.asarray(likelihood)))
 
 
+def supervised_reference(X: np.ndarray, rare: np.ndarray, seed: int) -> float:
+    """AUROC of a classifier that is *told* which images are rare: an RBF SVM on 50 principal
+    components, 5-fold cross-validated, the best of three C. Not an estimator we ship: a
+    measure of how separable the rare kind is in these features at all."""
+    from sklearn.decomposition import PCA
+    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    folds = StratifiedKFold(5, shuffle=True, random_state=seed)
+    best = 0.0
+    for C in (1.0, 10.0, 100.0):
+        model = make_pipeline(StandardScaler(), PCA(min(50, X.shape[1]), random_state=seed), SVC(C=C, class_weight="balanced"))
+        scores = cross_val_predict(model, X, rare, cv=folds, method="decision_function")
+        best = max(best, _auroc(rare, 1 - scores))  # _auroc takes a likelihood: 1 - score ranks alike
+    return best
+
+
 def evaluate(task: dict, seed: int) -> list[dict]:
     rows = []
     rare = task["rare_train"]
-    for features in ("raw", "embeddings"):
+    for features, normalize in FEATURES:
         X = np.asarray(task[features], dtype=np.float32)
         start = time.perf_counter()
-        _, reduced = fit_pca(X, 50, seed)
+        _, reduced = fit_pca(X, 50, seed, normalize)
         pca_seconds = time.perf_counter() - start
         start = time.perf_counter()
         neighbourhood = neighbourhood_likelihoods(reduced, seed=seed)
         knn_seconds = time.perf_counter() - start + pca_seconds
-        for estimator, values in (("density", neighbourhood.density), ("multiscale", neighbourhood.multiscale)):
-            rows.append({"task": task["name"], "features": features, "seed": seed, "estimator": estimator, "projection": "pca50",
-                         "clustering": "-", "auroc": _auroc(rare, values), "seconds": knn_seconds})
+        base = {"task": task["name"], "features": features, "normalize": normalize, "seed": seed}
+        start = time.perf_counter()
+        separable = supervised_reference(unit_rows(X) if normalize else X, rare, seed)
+        rows.append({**base, "estimator": "supervised reference", "projection": "pca50", "clustering": "labels known",
+                     "auroc": separable, "seconds": time.perf_counter() - start})
+        for estimator in ("density", "multiscale", "groups", "multiscale_groups"):
+            rows.append({**base, "estimator": estimator, "projection": "pca50", "clustering": "-",
+                         "auroc": _auroc(rare, getattr(neighbourhood, estimator)), "seconds": knn_seconds})
         for projection in ("tsne3d", "pca"):
             start = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                points = project(X, projection, seed=seed).points
+                points = project(X, projection, seed=seed, normalize=normalize).points
             project_seconds = time.perf_counter() - start
             for p, clustering in CONFIGS:
                 if p != projection:
@@ -93,11 +126,10 @@ def evaluate(task: dict, seed: int) -> list[dict]:
                     labels = cluster_points(points, method=clustering).labels
                 cluster = cluster_likelihood(labels, "singleton").likelihood
                 seconds = project_seconds + time.perf_counter() - start
-                rows.append({"task": task["name"], "features": features, "seed": seed, "estimator": "cluster", "projection": projection,
-                             "clustering": clustering, "auroc": _auroc(rare, cluster), "seconds": seconds})
-                rows.append({"task": task["name"], "features": features, "seed": seed, "estimator": "combined", "projection": projection,
-                             "clustering": clustering, "auroc": _auroc(rare, np.minimum(cluster, neighbourhood.multiscale)),
-                             "seconds": seconds + knn_seconds})
+                rows.append({**base, "estimator": "cluster", "projection": projection, "clustering": clustering,
+                             "auroc": _auroc(rare, cluster), "seconds": seconds})
+                rows.append({**base, "estimator": "combined", "projection": projection, "clustering": clustering,
+                             "auroc": _auroc(rare, np.minimum(cluster, neighbourhood.multiscale)), "seconds": seconds + knn_seconds})
     return rows
 
 
@@ -107,27 +139,54 @@ def summary(rows: list[dict]) -> str:
     table = pd.DataFrame(rows)
     table["choice"] = table["estimator"] + " (" + table["projection"] + ", " + table["clustering"] + ")"
     table.loc[table["clustering"] == "-", "choice"] = table["estimator"] + " (PCA 50)"
-    med = table.groupby(["features", "choice", "task"])["auroc"].median().unstack("task")[list(dict.fromkeys(table["task"]))]
+    table.loc[table["clustering"] == "labels known", "choice"] = "supervised reference (labels known: RBF SVM, 5-fold CV)"
+    if "normalize" not in table:
+        table["normalize"] = False
+    med = table.groupby(["features", "normalize", "choice", "task"])["auroc"].median().unstack("task")[list(dict.fromkeys(table["task"]))]
     worst = med.min(axis=1)
-    seconds = table.groupby(["features", "choice"])["seconds"].median()
+    seconds = table.groupby(["features", "normalize", "choice"])["seconds"].median()
     lines = []
-    for features in ("raw", "embeddings"):
-        part = med.loc[features]
-        lines += [f"### {'raw pixels' if features == 'raw' else 'EfficientNet-Lite0 embeddings'}", "",
+    for features, normalize in FEATURES:
+        if (features, normalize) not in med.index.droplevel("choice"):
+            continue
+        part = med.loc[(features, normalize)]
+        lines += [f"### {TITLES[(features, normalize)]}", "",
                   "| choice | " + " | ".join(part.columns) + " | worst | median seconds |",
                   "|---|" + "---|" * (len(part.columns) + 2)]
         for choice in part.index:
             cells = " | ".join(f"{v:.3f}" for v in part.loc[choice])
-            lines.append(f"| {choice} | {cells} | {worst.loc[(features, choice)]:.3f} | {seconds.loc[(features, choice)]:.2f} |")
+            lines.append(f"| {choice} | {cells} | {worst.loc[(features, normalize, choice)]:.3f} | "
+                         f"{seconds.loc[(features, normalize, choice)]:.2f} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def render(rows: list[dict], command: str) -> str:
+    seeds = sorted({r["seed"] for r in rows})
+    header = ["# Likelihood estimators against rare kinds", "",
+              f"Command: `{command}`. "
+              f"AUROC of (1 - L) for finding the rare training images, medians over {len(seeds)} seed(s); "
+              "'worst' is the lowest over the rare kinds. Seconds: the choice's own wall time on 2 cores "
+              "(projection + clustering, or PCA + neighbour search), median over tasks and seeds. The default is "
+              "multiscale_groups (PCA 50) on normalised features. The supervised reference is not an estimator: a "
+              "classifier told which training images are rare (5-fold cross-validated), a rough measure of how "
+              "separable each rare kind is in each feature space. It learns from the rare images of the training set "
+              "alone (about 22 for the scattered kinds), so it is no ceiling: on turned digits the unsupervised "
+              "multiscale does better than it.", ""]
+    return "\n".join(header) + summary(rows)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="one seed, three tasks")
+    parser.add_argument("--rewrite", action="store_true",
+                        help="measure nothing: write the Markdown again from the stored results/likelihoods.json")
     args = parser.parse_args()
+    if args.rewrite:
+        stored = json.loads((RESULTS / "likelihoods.json").read_text())
+        write_results("likelihoods", stored, render(stored["rows"], stored["machine"]["command"]))
+        return
     tasks = TASKS[:1] + TASKS[3:6:2] if args.quick else TASKS
     seeds = range(1 if args.quick else args.seeds)
     rows = []
@@ -136,14 +195,10 @@ def main() -> None:
             task = make_task(name, seed)
             rows += evaluate(task, seed)
             print(name, seed, "done", flush=True)
-    text = summary(rows)
+    command = f"python benchmarks/likelihoods.py --seeds {args.seeds}{' --quick' if args.quick else ''}"
+    text = render(rows, command)
     print(text)
-    header = ["# Likelihood estimators against rare kinds", "",
-              f"Command: `python benchmarks/likelihoods.py --seeds {args.seeds}{' --quick' if args.quick else ''}`. "
-              f"AUROC of (1 - L) for finding the rare training images, medians over {len(seeds)} seed(s); "
-              "'worst' is the lowest over the rare kinds. Seconds: the choice's own wall time on 2 cores "
-              "(projection + clustering, or PCA + neighbour search), median over tasks and seeds.", ""]
-    write_results("likelihoods-quick" if args.quick else "likelihoods", {"machine": machine(), "rows": rows}, "\n".join(header) + text)
+    write_results("likelihoods-quick" if args.quick else "likelihoods", {"machine": machine(), "rows": rows}, text)
 
 
 if __name__ == "__main__":
