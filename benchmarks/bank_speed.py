@@ -39,11 +39,13 @@ from _common import machine, markdown_table, write_results  # noqa: E402
 DIM, N_CLUSTERS, RARE_CLUSTERS = 1280, 30, 10
 METHODS = {
     "default": {},
+    # the authors' embeddings went into PCA as they were: no normalisation
     "scikit-learn 3-D t-SNE + DBSCAN (the authors' stack)": {
-        "likelihood": "cluster", "tsne_backend": "sklearn", "tsne_max_samples": 0},
-    "openTSNE 3-D t-SNE of every point + DBSCAN": {"likelihood": "cluster", "tsne_max_samples": 0},
+        "likelihood": "cluster", "tsne_backend": "sklearn", "tsne_max_samples": 0, "normalize_embeddings": False},
+    "openTSNE 3-D t-SNE of every point + DBSCAN": {"likelihood": "cluster", "tsne_max_samples": 0, "normalize_embeddings": False},
 }
 DEFAULT, SKLEARN, ALL_POINTS = list(METHODS)
+SHORT = {"default": DEFAULT, "sklearn": SKLEARN, "every-point": ALL_POINTS}
 CACHE = Path(tempfile.gettempdir()) / "datasetequity-bench"
 
 
@@ -143,7 +145,15 @@ def _median(runs, key):
     return statistics.median(values) if values else None
 
 
-def write(runs: list[dict], notes: list[str]) -> None:
+KIND_ORDER = {"planted": 0, "planted-mmap": 1, "photos": 2}
+
+
+def _order(run: dict) -> tuple:
+    return KIND_ORDER.get(run["kind"], 9), run["n"], list(METHODS).index(run["method"]) if run["method"] in METHODS else 9, run.get("seed", 0)
+
+
+def write(runs: list[dict], notes: list[str], commands: list[str], machine_info: dict | None = None) -> None:
+    runs = sorted(runs, key=_order)
     groups: dict[tuple, list] = {}
     for r in runs:
         groups.setdefault((r["kind"], r["n"], r["method"]), []).append(r)
@@ -160,7 +170,7 @@ def write(runs: list[dict], notes: list[str]) -> None:
                      round(max(r["peak_rss_gb"] for r in ok), 2), ok[0]["likelihood"], round(_median(ok, "auroc"), 3),
                      "-" if ari is None else round(ari, 3)])
     md = ["# Speed of the default bank build\n",
-          f"Command: `{machine()['command']}`. Each run a fresh process; seconds: wall time of `DatasetEquity.fit` "
+          "Commands (the file merges their runs): " + "; ".join(f"`{c}`" for c in commands) + ". Each run a fresh process; seconds: wall time of `DatasetEquity.fit` "
           "(PCA, projection, clustering, every likelihood), median over the runs column (seeds 0, 1, ...); "
           "'vs scikit-learn': the authors' stack's median seconds over this row's, measured side by side in this run. "
           "Peak RSS: the process's maximum resident set, data included (a memory map counts the pages it read). "
@@ -174,7 +184,7 @@ def write(runs: list[dict], notes: list[str]) -> None:
               for r in runs if "seconds" in r]
     md += ["\n## Stages and every estimator's AUROC, per run\n\n",
            markdown_table(["data", "N", "method", "seed", "stage seconds", "AUROC per estimator"], detail)]
-    write_results("bank_speed", {"machine": machine(), "notes": notes, "runs": runs}, "".join(md))
+    write_results("bank_speed", {"machine": machine_info or machine(), "commands": commands, "notes": notes, "runs": runs}, "".join(md))
 
 
 def main() -> None:
@@ -189,7 +199,11 @@ def main() -> None:
     parser.add_argument("--slow-runs", type=int, default=1, help="runs of the every-point methods above 5,000 (default 1)")
     parser.add_argument("--budget", type=float, default=3600.0, help="seconds before a run is stopped (default 3600)")
     parser.add_argument("--note", action="append", default=[], help="a sentence to keep with the results; repeatable")
-    parser.add_argument("--merge", action="store_true", help="keep the runs already in the results file and add these")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the runs already in the results file, except those of the (data, N, method) this run measures")
+    parser.add_argument("--methods", nargs="+", choices=tuple(SHORT), default=list(SHORT),
+                        help="which methods to run at the compared sizes (default: all)")
+    parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from the stored JSON")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -198,11 +212,22 @@ def main() -> None:
     plan = [("planted", n) for n in args.sizes] + ([("photos", args.photos)] if args.photos else [])
     results = Path(__file__).resolve().parent / "results" / "bank_speed.json"
     runs: list[dict] = []
+    commands = [machine()["command"]]
+    if args.rewrite:
+        stored = json.loads(results.read_text())
+        write(stored["runs"], stored.get("notes", []), stored.get("commands") or [stored["machine"]["command"]], stored["machine"])
+        return
+    methods = [SHORT[m] for m in args.methods]
     if args.merge and results.exists():
         stored = json.loads(results.read_text())
-        runs, args.note = stored["runs"], stored.get("notes", []) + args.note
+        measured = {(kind, n, method) for kind, n in plan for method in methods}
+        measured |= {("planted-mmap" if i == len(args.large) - 1 and n >= 1_000_000 else "planted", n, DEFAULT)
+                     for i, n in enumerate(args.large)}
+        runs = [r for r in stored["runs"] if (r["kind"], r["n"], r["method"]) not in measured]
+        args.note = stored.get("notes", []) + args.note
+        commands = (stored.get("commands") or [stored["machine"]["command"]]) + commands
     for kind, n in plan:
-        for method in METHODS:
+        for method in methods:
             if method == ALL_POINTS and n > args.all_points_up_to:
                 continue
             repeats = args.runs if method == DEFAULT or n <= 5000 else args.slow_runs
@@ -210,14 +235,14 @@ def main() -> None:
                 runs.append(child(kind, method, n, seed, args.budget))
                 print({k: runs[-1].get(k) for k in ("kind", "method", "n", "seconds", "peak_rss_gb", "auroc", "ari", "error")},
                       flush=True)
-                write(runs, args.note)
+                write(runs, args.note, commands)
     for i, n in enumerate(args.large):
         kind = "planted-mmap" if i == len(args.large) - 1 and n >= 1_000_000 else "planted"
         if kind == "planted-mmap":
             dataset(kind, n, 0)  # written here, so that the child's peak RSS holds only the pages the fit reads
         runs.append(child(kind, DEFAULT, n, 0, args.budget))
         print({k: runs[-1].get(k) for k in ("kind", "n", "seconds", "peak_rss_gb", "auroc", "ari", "error")}, flush=True)
-        write(runs, args.note)
+        write(runs, args.note, commands)
 
 
 if __name__ == "__main__":
