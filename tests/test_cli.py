@@ -19,7 +19,7 @@ def test_analyze_end_to_end_on_real_photos(sample_folder, tmp_path, capsys):
     assert main(["analyze", str(sample_folder), "--out", str(out), "--seed", "0"]) == 0
     printed = capsys.readouterr().out
     for field in ("samples            45", "embedded           0 new, 45 reused", "clusters", "noise fraction",
-                  "eps ", "likelihood         multiscale: min", "rarest samples     night/", "rarest clusters",
+                  "eps ", "likelihood         multiscale_groups: min", "rarest samples     night/", "rarest clusters",
                   "time per stage", "bank"):
         assert field in printed
     bank = LikelihoodBank.load(out)

@@ -139,9 +139,9 @@ def test_default_landmarks_above_the_threshold_keep_rare_clusters_rare():
         assert counts.max() >= 0.9 * sizes[group]  # the group stays together...
         assert abs(int((model.cluster_id_ == mode).sum()) - sizes[group]) <= 2  # ...and alone
         assert np.median(model.likelihoods_["cluster"][truth == group]) < 0.1  # planted: 0.067 and 0.042
-        assert np.median(model.likelihoods_["multiscale"][truth == group]) < 0.5  # the default estimator: rare too
+        assert np.median(model.likelihoods_["multiscale_groups"][truth == group]) < 0.5  # the default estimator: rare too
     assert np.median(model.likelihoods_["cluster"][truth == 0]) > 0.9
-    assert np.median(model.likelihoods_["multiscale"][truth == 0]) > 0.9
+    assert np.median(model.likelihoods_["multiscale_groups"][truth == 0]) > 0.9
     assert adjusted_rand_score(truth, model.cluster_id_) > 0.7
     # When the clusters are the likelihood, t-SNE gets DEFAULT_MAX_SAMPLES landmarks.
     assert DatasetEquity(likelihood="cluster")._max_samples() == DatasetEquity(likelihood="combined")._max_samples() == DEFAULT_MAX_SAMPLES
