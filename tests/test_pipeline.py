@@ -95,7 +95,8 @@ def test_estimator_matches_scikit_learn_dbscan_and_the_papers_formula():
 
     X, _ = make_blobs([150, 40, 10], n_features=8, cluster_std=0.6, random_state=1)
     ids = [f"s{i}" for i in range(len(X))]
-    model = DatasetEquity(projection="none", min_samples=5, cluster="dbscan", likelihood="cluster").fit(X, sample_ids=ids)
+    # normalize_embeddings=False: the reference clusters X as it is
+    model = DatasetEquity(projection="none", min_samples=5, cluster="dbscan", likelihood="cluster", normalize_embeddings=False).fit(X, sample_ids=ids)
     # eps: the 0.9 quantile of each point's distance to its 5th nearest (itself included).
     distances, _ = NearestNeighbors(n_neighbors=5).fit(X).kneighbors(X)
     assert model.eps_ == pytest.approx(np.quantile(distances[:, -1], 0.9), rel=1e-5)
@@ -128,7 +129,7 @@ def test_estimator_is_a_scikit_learn_estimator():
     assert clone(model).get_params() == model.get_params()
     assert model.get_params()["noise_policy"] == "group" and "eps" in model.get_params()
     X, _ = make_blobs([40, 20], n_features=4, random_state=0)
-    labels = DatasetEquity(projection="none", eps=2.0).fit_predict(X)
+    labels = DatasetEquity(projection="none", eps=2.0, normalize_embeddings=False).fit_predict(X)  # eps in X's own units
     assert labels.shape == (60,) and set(labels.tolist()) >= {0, 1}
 
 

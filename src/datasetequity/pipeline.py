@@ -139,7 +139,8 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     --------
     >>> from sklearn.datasets import make_blobs
     >>> X, _ = make_blobs([60, 20, 5], n_features=8, cluster_std=0.5, random_state=0)
-    >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3, likelihood="cluster").fit(X)
+    >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3, likelihood="cluster",
+    ...                       normalize_embeddings=False).fit(X)  # eps in X's own units
     >>> sorted(set(model.likelihood_.round(3).tolist()))
     [0.083, 0.333, 1.0]
     >>> placed = model.place(X[:3] + 0.01)  # new samples next to fitted ones
