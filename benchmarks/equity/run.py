@@ -43,6 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _common import RESULTS, machine, markdown_table  # noqa: E402
 
 from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
+from datasetequity.likelihood import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.projection import fit_pca  # noqa: E402
 from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402
 
 STYLES = ("invert", "blur", "night")
@@ -323,8 +325,9 @@ def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = Non
     return out
 
 
-def default_methods(task, default, paper):
-    """--grid defaults: the shipped defaults against the paper's pipeline and the other estimators."""
+def default_methods(task, default, paper, unnormalised_multiscale):
+    """--grid defaults: the shipped defaults against the paper's pipeline, the other estimators and
+    the previous default (multiscale without normalisation)."""
     from datasetequity.presets import PRESETS
 
     tuned, paper_weights = PRESETS["tuned"], PRESETS["paper"]
@@ -334,15 +337,19 @@ def default_methods(task, default, paper):
     ytr = task["train"][1].numpy()
     out = [("plain CE", None, None, False), ("focal (γ=2)", None, None, True),
            ("class-balanced (Cui 2019)", class_balanced_weights(ytr), None, False),
-           (f"the default: GFL η={eta:g} γ={gamma:g} on multiscale", generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma),
+           (f"the default: GFL η={eta:g} γ={gamma:g} on {default.likelihood}", generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma),
             None, False),
            (f"the paper's (--defaults paper): GFL η={paper_weights['eta']:g} γ={paper_weights['gamma']:g} on cluster (DBSCAN)",
             generalized_focal_weight(paper.likelihood_, eta=paper_weights["eta"], gamma=paper_weights["gamma"]), None, False),
            (f"GFL η={eta:g} γ={gamma:g} on cluster (DBSCAN)", generalized_focal_weight(paper.likelihood_, eta=eta, gamma=gamma), None, False)]
-    for name in ("cluster", "density", "combined"):
-        out.append((f"GFL η={eta:g} γ={gamma:g} on {name}{' (auto)' if name != 'density' else ''}",
+    for name in ("cluster", "density", "multiscale", "groups", "combined"):
+        if name == default.likelihood:
+            continue
+        out.append((f"GFL η={eta:g} γ={gamma:g} on {name}{' (auto)' if name in ('cluster', 'combined') else ''}",
                     generalized_focal_weight(default.likelihoods_[name], eta=eta, gamma=gamma), None, False))
-    out += [(f"equity sampling (η={eta:g} γ={gamma:g}, multiscale)", None, generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma), False),
+    out += [(f"GFL η={eta:g} γ={gamma:g} on multiscale, not normalised (the previous default)",
+             generalized_focal_weight(unnormalised_multiscale, eta=eta, gamma=gamma), None, False),
+            (f"equity sampling (η={eta:g} γ={gamma:g}, {default.likelihood})", None, generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma), False),
             ("oracle style weights", oracle / oracle.mean(), None, False)]
     return out
 
@@ -411,7 +418,11 @@ def main() -> None:
                     warnings.simplefilter("ignore")
                     paper = DatasetEquity.from_preset("paper", seed=seed).fit(default_features)
                 aurocs["paper"] = float(roc_auc_score(task["rare_train"], 1 - paper.likelihood_))
-                chosen = default_methods(task, default, paper)
+                # the previous default's likelihood: multiscale in the PCA space of the embeddings as they are
+                _, unnormalised = fit_pca(np.asarray(default_features, np.float32), 50, seed, normalize=False)
+                previous = neighbourhood_likelihoods(unnormalised, seed=seed).multiscale
+                aurocs["previous"] = float(roc_auc_score(task["rare_train"], 1 - previous))
+                chosen = default_methods(task, default, paper, previous)
             else:
                 chosen = methods(task, default.likelihood_, args.quick, others)
             for name, weights, sampler_weights, focal in chosen:
@@ -462,7 +473,8 @@ def _aggregate(rows, keys, metrics):
 
 def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> None:
     auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
-    estimators = [k for k in ("cluster", "density", "multiscale", "combined", "paper") if train_rows and f"auroc_{k}" in train_rows[0]]
+    estimators = [k for k in ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined", "paper", "previous")
+                  if train_rows and f"auroc_{k}" in train_rows[0]]
     training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"] + [f"auroc_{k}" for k in estimators])
     payload = {"machine": machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
                "seconds": timing, "merged": args.merged, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
@@ -495,8 +507,10 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> Non
                                     [[r["task"], r["features"], r["projection"], r["clustering"], r["noise_policy"], r["auroc"], r["auroc_std"], r["noise"]] for r in auroc]))
     lines.append("\n## 2. Training a small CNN (test accuracy, mean ± std over seeds)\n")
     if args.grid == "defaults":
-        lines.append("Likelihoods of the shipped defaults (`DatasetEquity()`: multiscale; its other columns for the other estimators) "
-                     "and of the paper's pipeline (`DatasetEquity.from_preset('paper')`: 3-D t-SNE, DBSCAN, cluster likelihood), "
+        lines.append("Likelihoods of the shipped defaults (`DatasetEquity()`: multiscale_groups on normalised embeddings; its other "
+                     "columns for the other estimators), of the paper's pipeline (`DatasetEquity.from_preset('paper')`: 3-D t-SNE, "
+                     "DBSCAN, cluster likelihood; 'paper' below) and of the previous default (multiscale without normalisation; "
+                     "'previous' below), "
                      "on EfficientNet-Lite0 embeddings; the oracle knows the style labels.\n")
     else:
         lines.append("GFL, sampling and inverse-likelihood use the likelihoods of the default pipeline "
