@@ -187,6 +187,11 @@ def write(runs: list[dict], notes: list[str], commands: list[str], machine_info:
     write_results("bank_speed", {"machine": machine_info or machine(), "commands": commands, "notes": notes, "runs": runs}, "".join(md))
 
 
+def _large_kind(i: int, n: int, large: list[int]) -> str:
+    """The largest of the large sizes, from a million on, is read from a memory map."""
+    return "planted-mmap" if i == len(large) - 1 and n >= 1_000_000 else "planted"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3, help="runs per method at the compared sizes (default 3)")
@@ -221,8 +226,7 @@ def main() -> None:
     if args.merge and results.exists():
         stored = json.loads(results.read_text())
         measured = {(kind, n, method) for kind, n in plan for method in methods}
-        measured |= {("planted-mmap" if i == len(args.large) - 1 and n >= 1_000_000 else "planted", n, DEFAULT)
-                     for i, n in enumerate(args.large)}
+        measured |= {(_large_kind(i, n, args.large), n, DEFAULT) for i, n in enumerate(args.large)}
         runs = [r for r in stored["runs"] if (r["kind"], r["n"], r["method"]) not in measured]
         args.note = stored.get("notes", []) + args.note
         commands = (stored.get("commands") or [stored["machine"]["command"]]) + commands
@@ -237,7 +241,7 @@ def main() -> None:
                       flush=True)
                 write(runs, args.note, commands)
     for i, n in enumerate(args.large):
-        kind = "planted-mmap" if i == len(args.large) - 1 and n >= 1_000_000 else "planted"
+        kind = _large_kind(i, n, args.large)
         if kind == "planted-mmap":
             dataset(kind, n, 0)  # written here, so that the child's peak RSS holds only the pages the fit reads
         runs.append(child(kind, DEFAULT, n, 0, args.budget))

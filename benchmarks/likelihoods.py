@@ -78,6 +78,7 @@ def supervised_reference(X: np.ndarray, rare: np.ndarray, seed: int) -> float:
     components, 5-fold cross-validated, the best of three C. Not an estimator we ship: a
     measure of how separable the rare kind is in these features at all."""
     from sklearn.decomposition import PCA
+    from sklearn.metrics import roc_auc_score
     from sklearn.model_selection import StratifiedKFold, cross_val_predict
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
@@ -88,7 +89,7 @@ def supervised_reference(X: np.ndarray, rare: np.ndarray, seed: int) -> float:
     for C in (1.0, 10.0, 100.0):
         model = make_pipeline(StandardScaler(), PCA(min(50, X.shape[1]), random_state=seed), SVC(C=C, class_weight="balanced"))
         scores = cross_val_predict(model, X, rare, cv=folds, method="decision_function")
-        best = max(best, _auroc(rare, 1 - scores))  # _auroc takes a likelihood: 1 - score ranks alike
+        best = max(best, roc_auc_score(rare, scores))
     return best
 
 

@@ -203,6 +203,8 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
 
 # -- likelihoods from neighbourhoods (no clustering) ---------------------------------------------
 LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined")
+# Estimators that are the lower of others (docs/method.md): the one place that says so.
+LOWER_OF = {"multiscale_groups": ("multiscale", "groups"), "combined": ("cluster", "multiscale")}
 MULTISCALE_SHARES = (0.01, 0.03, 0.06)
 GROUP_K = 10
 MIN_GROUP = 5
@@ -333,11 +335,12 @@ def group_likelihood(group_size: np.ndarray, n_reference: int, share: float = ma
     return np.where(size >= min_group, np.minimum(1.0, size / (share * n_reference)), 1.0)
 
 
-def _linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+def _linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.ndarray, labels: np.ndarray, group_sizes: np.ndarray,
+                        k: int) -> np.ndarray:
     """Size of the group a sample outside the reference graph would join: the total size of
     the distinct groups of the references it would be mutual neighbours with (reference ``r``
     among its ``k`` nearest, and it within ``r``'s own ``k``-th neighbour distance)."""
-    sizes = np.append(np.bincount(labels), 0)  # label -1 (no link) counts 0
+    sizes = np.append(group_sizes, 0)  # label -1 (no link) counts 0
     linked = distances[:, :k] <= radius[indices[:, :k]]
     group = np.sort(np.where(linked, labels[indices[:, :k]], -1), axis=1)
     first = np.ones_like(group, dtype=bool)
@@ -361,7 +364,8 @@ class NeighbourhoodLikelihoods:
 
     @property
     def multiscale_groups(self) -> np.ndarray:
-        return np.minimum(self.multiscale, self.groups)
+        first, second = LOWER_OF["multiscale_groups"]
+        return np.minimum(getattr(self, first), getattr(self, second))
 
 
 def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=MULTISCALE_SHARES, reference_size: int = 5000,
@@ -394,7 +398,8 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
     ref_distances, ref_indices, used_backend = knn(ref_points, k_needed, backend=backend)
     density_reference = float(np.median(ref_distances[:, density_k - 1]))
     labels = mutual_groups(ref_indices, group_k, ref_distances)
-    reference_group_size = np.bincount(labels)[labels]
+    group_sizes = np.bincount(labels)
+    reference_group_size = group_sizes[labels]
     if m == n and queries is None:
         density = density_likelihood(ref_distances, density_k)
         multiscale, multiscale_params = multiscale_likelihood(ref_distances, scales=scales, n_reference=m)
@@ -416,14 +421,17 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
                 distances, indices, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
             density[rows] = density_likelihood(distances, density_k, reference=density_reference)
             multiscale[rows], multiscale_params = multiscale_likelihood(distances, ref_distances, scales=scales, n_reference=m)
-            group_size[rows] = _linked_group_sizes(distances, indices, radius, labels, group_k)
-            if queries is None:  # a reference sample's group is its own component
+            if queries is None:  # a reference sample's group is its own component; the others link to groups
                 own = position[rows] >= 0
                 group_size[rows[own]] = reference_group_size[position[rows[own]]]
+                linked = ~own
+            else:
+                linked = np.ones(len(rows), dtype=bool)
+            group_size[rows[linked]] = _linked_group_sizes(distances[linked], indices[linked], radius, labels, group_sizes, group_k)
     share = float(max(scales))
     groups = group_likelihood(group_size, m, share, min_group)
     params = {"density_k": int(density_k), "multiscale": multiscale_params, "reference_samples": int(m), "knn_backend": used_backend,
               "neighbours": int(k_needed),
               "groups": {"k": int(group_k), "share": share, "min_group": int(min_group),
-                         "groups_of_min_size": int(np.sum(np.bincount(labels) >= min_group))}}
+                         "groups_of_min_size": int(np.sum(group_sizes >= min_group))}}
     return NeighbourhoodLikelihoods(density, multiscale, groups, group_size, params)

@@ -21,7 +21,7 @@ from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .config import DEPRECATED_NAMES, EmbedConfig
-from .likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
+from .likelihood import LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from .neighbors import KNN_BACKENDS
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project,
                          resolve_dof, unit_rows)
@@ -36,9 +36,8 @@ SAME_SAMPLE_TOLERANCE = 1e-4
 
 def _every_likelihood(cluster: np.ndarray, neighbourhood) -> dict:
     """Every estimator's likelihood, in LIKELIHOOD_ESTIMATORS order (docs/method.md)."""
-    return {"cluster": cluster, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale,
-            "groups": neighbourhood.groups, "multiscale_groups": neighbourhood.multiscale_groups,
-            "combined": np.minimum(cluster, neighbourhood.multiscale)}
+    parts = {"cluster": cluster, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale, "groups": neighbourhood.groups}
+    return {name: parts[name] if name in parts else np.minimum(*(parts[p] for p in LOWER_OF[name])) for name in LIKELIHOOD_ESTIMATORS}
 
 
 class DatasetEquity(ClusterMixin, BaseEstimator):

@@ -75,14 +75,11 @@ def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None =
     return buffer.getvalue()
 
 
-# Estimators that are the lower of others (docs/method.md).
-LOWER_OF = {"combined": ("cluster", "multiscale"), "multiscale_groups": ("multiscale", "groups")}
-
-
 def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float = 0.05) -> dict:
     """Where the computed estimators disagree: samples one calls rare (its lowest
     ``rare_share``) and another calls common (at or above its median), rarest first."""
     from ..bank import ESTIMATOR_COLUMNS
+    from ..likelihood import LOWER_OF
 
     names = [c[len("likelihood_"):] for c in ESTIMATOR_COLUMNS if c in table]
     out = {"computed": names, "groups": []}
