@@ -8,6 +8,10 @@ import os
 import platform
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # numpy is imported where the helpers need it
+    import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

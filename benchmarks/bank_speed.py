@@ -7,6 +7,8 @@ Data:
   equity benchmark's), 3% darkened to night (rare).
 Methods, each in a fresh process (its peak RSS is its own), wall time of DatasetEquity.fit:
 - default: ``DatasetEquity()`` as shipped;
+- theta 0.5: the default with the picture's t-SNE at Barnes-Hut's usual angle (the previous
+  default; the shipped 0.8 is coarser and faster);
 - scikit-learn: the authors' stack, PCA 50 -> scikit-learn 3-D t-SNE (PCA init) of every point ->
   DBSCAN, the paper's cluster likelihood;
 - every point: openTSNE 3-D of every point -> DBSCAN (the paper's pipeline without landmarks).
@@ -43,9 +45,11 @@ METHODS = {
     "scikit-learn 3-D t-SNE + DBSCAN (the authors' stack)": {
         "likelihood": "cluster", "tsne_backend": "sklearn", "tsne_max_samples": 0, "normalize_embeddings": False},
     "openTSNE 3-D t-SNE of every point + DBSCAN": {"likelihood": "cluster", "tsne_max_samples": 0, "normalize_embeddings": False},
+    # the default before the picture's t-SNE took a coarser Barnes-Hut angle
+    "default with Barnes-Hut theta 0.5 (the previous default)": {"tsne_theta": 0.5},
 }
-DEFAULT, SKLEARN, ALL_POINTS = list(METHODS)
-SHORT = {"default": DEFAULT, "sklearn": SKLEARN, "every-point": ALL_POINTS}
+DEFAULT, SKLEARN, ALL_POINTS, THETA_HALF = list(METHODS)
+SHORT = {"default": DEFAULT, "sklearn": SKLEARN, "every-point": ALL_POINTS, "theta-0.5": THETA_HALF}
 CACHE = Path(tempfile.gettempdir()) / "datasetequity-bench"
 
 

@@ -207,14 +207,35 @@ def test_old_names_still_work_with_a_warning(sample_folder, tmp_path, capsys):
         analyze(night, tmp_path / "b", progress=False, projection="pca", weights=efficientnet_lite0_weights())
 
 
-def test_defaults_paper_is_the_papers_pipeline_and_explicit_options_win(tmp_path):
+def _blob_embeddings(tmp_path) -> str:
+    """Three blobs of 80, 30 and 6 points in 16-d, saved as an embeddings file."""
     from sklearn.datasets import make_blobs
-
-    from datasetequity.weights import generalized_focal_weight
 
     X, _ = make_blobs([80, 30, 6], n_features=16, random_state=0)
     np.save(tmp_path / "emb.npy", X.astype(np.float32))
-    emb = str(tmp_path / "emb.npy")
+    return str(tmp_path / "emb.npy")
+
+
+def test_tsne_theta_flag_and_config_key_reach_the_bank(tmp_path, capsys):
+    emb = _blob_embeddings(tmp_path)
+    assert main(["cluster", emb, "--out", str(tmp_path / "auto"), "--quiet"]) == 0
+    assert main(["cluster", emb, "--out", str(tmp_path / "flag"), "--tsne-theta", "0.6", "--quiet"]) == 0
+    (tmp_path / "t.toml").write_text("tsne_theta = 0.7\n")
+    assert main(["cluster", emb, "--out", str(tmp_path / "key"), "--config", str(tmp_path / "t.toml"), "--quiet"]) == 0
+    for name, expected in (("auto", 0.8), ("flag", 0.6), ("key", 0.7)):
+        assert LikelihoodBank.load(tmp_path / name).meta["parameters"]["tsne_theta"] == expected, name
+    with pytest.raises(SystemExit):
+        main(["cluster", emb, "--out", str(tmp_path / "bad"), "--tsne-theta", "fine"])
+    assert "--tsne-theta: expected 'auto' or a number in (0, 1]" in capsys.readouterr().err
+    assert main(["cluster", emb, "--out", str(tmp_path / "bad"), "--tsne-theta", "2"]) != 0
+    assert "tsne_theta must be 'auto' or a number in (0, 1], got 2.0" in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "bank.parquet").exists()
+
+
+def test_defaults_paper_is_the_papers_pipeline_and_explicit_options_win(tmp_path):
+    from datasetequity.weights import generalized_focal_weight
+
+    emb = _blob_embeddings(tmp_path)
     assert main(["cluster", emb, "--out", str(tmp_path / "tuned"), "--quiet"]) == 0
     assert main(["cluster", emb, "--out", str(tmp_path / "paper"), "--defaults", "paper", "--quiet"]) == 0
     (tmp_path / "c.toml").write_text('defaults = "paper"\nnoise_policy = "nearest"\n')

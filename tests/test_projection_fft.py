@@ -211,3 +211,31 @@ def test_tsne_dof_defaults_to_scikit_learns_and_is_passed_to_opentsne(digits):
     assert np.ptp(light, axis=0).max() < 0.8 * np.ptp(heavy, axis=0).max()
     with pytest.raises(ValueError, match="dof"):
         DatasetEquity(tsne_dof=-1).fit(x)
+
+
+def test_tsne_theta_is_coarser_only_for_the_picture_and_reaches_both_libraries(digits, monkeypatch):
+    x = digits[:400]
+    seen = []
+    original = openTSNE.TSNE.__init__
+
+    def spy(self, *args, **kwargs):
+        seen.append(kwargs["theta"])
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(openTSNE.TSNE, "__init__", spy)
+    # auto: Barnes-Hut's usual 0.5 where the clusters make the likelihood, 0.8 for the picture only
+    picture = DatasetEquity(tsne_max_samples=200).fit(x)
+    clusters = DatasetEquity(likelihood="cluster", tsne_max_samples=200).fit(x)
+    chosen = DatasetEquity(tsne_max_samples=200, tsne_theta=0.3).fit(x)
+    assert seen == [0.8, 0.5, 0.3]
+    assert [m.params_["tsne_theta"] for m in (picture, clusters, chosen)] == [0.8, 0.5, 0.3]
+    # scikit-learn's angle is the same knob: a coarser one moves the points
+    coarse = project(x, "tsne3d", tsne_backend="sklearn", tsne_theta=0.8)
+    fine = project(x, "tsne3d", tsne_backend="sklearn")
+    assert (coarse.params["tsne_theta"], fine.params["tsne_theta"]) == (0.8, 0.5)
+    assert not np.allclose(coarse.points, fine.points)
+    # the fft gradient has no such angle: refused before any work, recorded nowhere on auto
+    assert "tsne_theta" not in project(x[:60], "tsne3d", tsne_backend="fft").params
+    for kwargs in ({"tsne_backend": "fft", "tsne_theta": 0.5}, {"tsne_theta": 0}, {"tsne_theta": 1.5}, {"tsne_theta": "fine"}):
+        with pytest.raises(ValueError, match="tsne_theta"):
+            DatasetEquity(**kwargs).fit(x)

@@ -20,14 +20,22 @@ _SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_ver
                  ("image_column", "image_column"), ("id_column", "id_column"))
 
 
-def _max_samples(text: str):
-    """--tsne-max-samples: "auto" or an integer (checked with the other options)."""
-    if text == "auto":
-        return text
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer >= 0, got {text!r}") from None
+def _auto_or(convert, expected: str):
+    """An argparse type: "auto" or ``convert(text)`` (its range is checked with the other options)."""
+
+    def parse(text: str):
+        if text == "auto":
+            return text
+        try:
+            return convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected 'auto' or {expected}, got {text!r}") from None
+
+    return parse
+
+
+_max_samples = _auto_or(int, "an integer >= 0")  # --tsne-max-samples
+_theta = _auto_or(float, "a number in (0, 1]")  # --tsne-theta
 
 
 def _dof(text: str):
@@ -69,6 +77,10 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tsne-dof", type=_dof, default="auto",
                    help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
                         "(1 with --tsne-backend fft) (default: %(default)s)")
+    g.add_argument("--tsne-theta", type=_theta, default="auto",
+                   help="Barnes-Hut opening angle in (0, 1] (opentsne, sklearn): larger is faster and coarser; auto: 0.5 "
+                        "when --likelihood is cluster or combined, else 0.8 (t-SNE then only draws the picture); the fft "
+                        "backend takes auto only (default: %(default)s)")
     g.add_argument("--cluster", choices=CLUSTER_METHODS, default="auto",
                    help="clustering method; auto: HDBSCAN from 400 clustered points, DBSCAN below (the paper: dbscan) "
                         "(default: %(default)s)")

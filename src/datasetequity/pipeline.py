@@ -23,8 +23,8 @@ from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_
 from .config import DEPRECATED_NAMES, EmbedConfig
 from .likelihood import LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from .neighbors import KNN_BACKENDS
-from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit, check_max_samples, project,
-                         resolve_dof, unit_rows)
+from .projection import (DEFAULT_MAX_SAMPLES, DEFAULT_THETA, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit,
+                         check_max_samples, check_theta, project, resolve_dof, unit_rows)
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -70,6 +70,12 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
         ``max(1, dims - 1)``, 2 in 3-D (1 for the fft backend).
+    tsne_theta : float or "auto", default="auto"
+        Barnes-Hut opening angle in (0, 1] of the opentsne and sklearn backends (larger:
+        faster, coarser). ``"auto"``: 0.5, both libraries' default, when the chosen likelihood
+        uses the clusters; 0.8 when t-SNE only draws the picture (the same planted clusters
+        found in about two thirds of the time: docs/performance.md). The fft backend has no
+        such angle and takes "auto" only.
     cluster : {"auto", "dbscan", "hdbscan"}, default="auto"
         ``"auto"``: HDBSCAN from 400 clustered points, DBSCAN below (docs/method.md#defaults);
         the paper used DBSCAN.
@@ -157,6 +163,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         tsne_backend: str = "opentsne",
         tsne_max_samples: int | str = "auto",
         tsne_dof: float | str = "auto",
+        tsne_theta: float | str = "auto",
         cluster: str = "auto",
         eps: float | None = None,
         eps_method: str = "quantile",
@@ -179,6 +186,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         self.tsne_backend = tsne_backend
         self.tsne_max_samples = tsne_max_samples
         self.tsne_dof = tsne_dof
+        self.tsne_theta = tsne_theta
         self.cluster = cluster
         self.eps = eps
         self.eps_method = eps_method
@@ -234,6 +242,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         if self.tsne_max_samples != "auto":
             check_max_samples(self.tsne_max_samples)
         resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
+        check_theta(None if self.tsne_theta == "auto" else self.tsne_theta, self.tsne_backend)
         if not (_is_real(self.perplexity) and np.isfinite(self.perplexity) and self.perplexity > 0):
             raise ValueError(f"perplexity must be a finite number > 0, got {self.perplexity!r}")
         if self.eps is not None and not (_is_real(self.eps) and np.isfinite(self.eps) and self.eps > 0):
@@ -270,6 +279,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
             n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self._max_samples(), tsne_dof=self.tsne_dof,
+            tsne_theta=self._theta(),
             normalize=bool(self.normalize_embeddings),
         )
         self.timings_["project"] = time.perf_counter() - start
@@ -329,7 +339,17 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     def _max_samples(self) -> int:
         if self.tsne_max_samples != "auto":
             return self.tsne_max_samples
-        return DEFAULT_MAX_SAMPLES if self.likelihood in ("cluster", "combined") else PICTURE_MAX_SAMPLES
+        return DEFAULT_MAX_SAMPLES if self._clusters_make_likelihood() else PICTURE_MAX_SAMPLES
+
+    def _clusters_make_likelihood(self) -> bool:
+        return self.likelihood in ("cluster", "combined")
+
+    def _theta(self) -> float | None:
+        if self.tsne_theta != "auto":
+            return self.tsne_theta
+        if self.tsne_backend == "fft":
+            return None
+        return DEFAULT_THETA if self._clusters_make_likelihood() else PICTURE_THETA
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "likelihood_"):

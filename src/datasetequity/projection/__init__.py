@@ -9,11 +9,11 @@ import numpy as np
 from .._validation import check_embeddings, check_positive_int
 from .landmarks import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, LandmarkLayout, check_max_samples, landmark_tsne, nearest_landmarks
 from .pca import PCAFit, fit_pca, pca, unit_rows
-from .tsne import TSNE_BACKENDS, default_perplexity, resolve_dof, tsne
+from .tsne import DEFAULT_THETA, PICTURE_THETA, TSNE_BACKENDS, check_theta, default_perplexity, resolve_dof, tsne
 
 __all__ = [
-    "DEFAULT_MAX_SAMPLES", "PICTURE_MAX_SAMPLES", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
-    "check_max_samples", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
+    "DEFAULT_MAX_SAMPLES", "DEFAULT_THETA", "PICTURE_MAX_SAMPLES", "PICTURE_THETA", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
+    "check_max_samples", "check_theta", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
     "resolve_dof", "tsne", "unit_rows",
 ]
 
@@ -73,6 +73,7 @@ def project(
     tsne_backend: str = "opentsne",
     tsne_max_samples: int | None = DEFAULT_MAX_SAMPLES,
     tsne_dof: float | str = "auto",
+    tsne_theta: float | None = None,
     normalize: bool = False,
 ) -> Projection:
     """Project embeddings for clustering.
@@ -102,6 +103,10 @@ def project(
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel; "auto" is scikit-learn's choice,
         ``max(1, dims - 1)`` (2 in 3-D), and 1 for the fft backend.
+    tsne_theta : float, optional
+        Barnes-Hut opening angle in (0, 1] (openTSNE's ``theta``, scikit-learn's ``angle``):
+        larger is faster and coarser; None: 0.5, both libraries' default. The fft backend
+        takes None only.
     normalize : bool, default=False
         Divide each embedding by its Euclidean norm first (cosine geometry): every later
         step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only.
@@ -121,6 +126,7 @@ def project(
     embeddings = check_embeddings(embeddings)
     pca_components = check_positive_int(pca_components, "pca_components")
     max_samples = check_max_samples(tsne_max_samples)
+    check_theta(tsne_theta, tsne_backend)
     if not isinstance(normalize, (bool, np.bool_)):
         raise TypeError(f"normalize must be True or False, got {normalize!r}")
     params: dict = {"projection": method, "normalize_embeddings": bool(normalize)}
@@ -137,7 +143,7 @@ def project(
     fit, reduced = fit_pca(embeddings, pca_components, seed, normalize)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = max_samples
-    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof}
+    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta}
     # Exact duplicates (copies of one image) would be pulled apart by t-SNE's repulsion and
     # scattered into noise: embed each distinct row once and give every copy its place.
     unique_index, inverse = _duplicate_rows(embeddings)

@@ -17,9 +17,16 @@ import os
 
 import numpy as np
 
-__all__ = ["TSNE_BACKENDS", "default_perplexity", "resolve_dof", "tsne"]
+__all__ = ["DEFAULT_THETA", "PICTURE_THETA", "TSNE_BACKENDS", "check_theta", "default_perplexity", "resolve_dof", "tsne"]
 
 TSNE_BACKENDS = ("opentsne", "fft", "sklearn")
+# Barnes-Hut's opening angle: openTSNE's and scikit-learn's default, kept wherever the
+# t-SNE's clusters make the likelihood. When t-SNE only draws the picture the pipeline
+# passes PICTURE_THETA: at 5,000 points (1,000 landmarks, 3 seeds) the default fit took 7.1 s
+# instead of 9.0 s on planted clusters, with the same ARI (benchmarks/results/bank_speed.md,
+# docs/performance.md).
+DEFAULT_THETA = 0.5
+PICTURE_THETA = 0.8
 
 
 def default_perplexity(n_samples: int, perplexity: float = 30.0) -> float:
@@ -37,17 +44,33 @@ def tsne(
     backend: str = "opentsne",
     n_iter: int = 750,
     dof: float | str = "auto",
+    theta: float | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Embed every one of ``points`` with t-SNE; return the coordinates and the parameters used.
 
-    ``dof``: the output kernel's degrees of freedom, see :func:`resolve_dof`.
+    ``dof``: the output kernel's degrees of freedom, see :func:`resolve_dof`. ``theta``: the
+    Barnes-Hut opening angle (openTSNE's ``theta``, scikit-learn's ``angle``), see
+    :func:`check_theta`; None: 0.5, both libraries' default.
     """
     if backend not in TSNE_BACKENDS:
         raise ValueError(f"t-SNE backend must be one of {TSNE_BACKENDS}, got {backend!r}")
-    return _tsne_every_point(points, n_components, perplexity, seed, n_jobs or os.cpu_count() or 1, backend, n_iter, dof)
+    theta = check_theta(theta, backend)
+    return _tsne_every_point(points, n_components, perplexity, seed, n_jobs or os.cpu_count() or 1, backend, n_iter, dof, theta)
 
 
-def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n_iter, dof) -> tuple[np.ndarray, dict]:
+def check_theta(theta, backend: str) -> float | None:
+    """The Barnes-Hut opening angle to use: a number in (0, 1] (None: 0.5, openTSNE's and
+    scikit-learn's default). The fft backend has no such angle: it takes None only."""
+    if theta is None:
+        return None if backend == "fft" else DEFAULT_THETA
+    if backend == "fft":
+        raise ValueError(f"the fft backend has no Barnes-Hut angle: tsne_theta must be 'auto' with it, got {theta!r}")
+    if isinstance(theta, bool) or not isinstance(theta, (int, float, np.integer, np.floating)) or not 0 < theta <= 1:
+        raise ValueError(f"tsne_theta must be 'auto' or a number in (0, 1], got {theta!r}")
+    return float(theta)
+
+
+def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n_iter, dof, theta) -> tuple[np.ndarray, dict]:
     n = points.shape[0]
     dof = resolve_dof(dof, n_components, backend)
     used = {
@@ -70,6 +93,8 @@ def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n
 
         gradient = "bh" if n_components > 2 else "auto"
         used["negative_gradient_method"] = gradient
+        if gradient == "bh" or n < 10_000:  # openTSNE's "auto" takes Barnes-Hut below 10,000 points
+            used["tsne_theta"] = theta
         result = openTSNE.TSNE(
             n_components=n_components,
             perplexity=used["perplexity"],
@@ -79,6 +104,7 @@ def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n
             n_jobs=n_jobs,
             random_state=seed,
             dof=dof,
+            theta=theta,
             verbose=False,
         ).fit(np.ascontiguousarray(points, dtype=np.float64))
         return np.asarray(result, dtype=np.float32), used
@@ -90,12 +116,15 @@ def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n
         return coords, used
     from sklearn.manifold import TSNE
 
+    used["tsne_theta"] = theta
+
     result = TSNE(
         n_components=n_components,
         perplexity=used["perplexity"],
         init="pca",
         random_state=seed,
         n_jobs=n_jobs,
+        angle=theta,
         max_iter=max(n_iter + 250, 250),
     ).fit_transform(points)
     return np.asarray(result, dtype=np.float32), used
