@@ -9,7 +9,9 @@ one photo can look different (sky against ground), so no method reaches ARI 1; t
 between methods on the same embeddings is the point.
 
 Each method runs DatasetEquity.fit on the same embeddings (PCA 50, 3-D t-SNE, DBSCAN with
-automatic eps, likelihoods) with seeds 0..runs-1; medians are reported.
+automatic eps, likelihoods) with seeds 0..runs-1 and ``likelihood="cluster"`` (the t-SNE makes
+the cluster likelihood: 5,000 landmarks and Barnes-Hut angle 0.5 unless a method says otherwise);
+medians are reported.
 Run: python benchmarks/tsne_real_photos.py [--n 8000] [--runs 3]   (about 12 minutes on 2 cores with --runs 2)
 """
 
@@ -99,12 +101,15 @@ def main() -> None:
     for seed in range(args.runs):
         for method, settings in METHODS.items():
             start = time.perf_counter()
-            model = DatasetEquity(seed=seed, **settings).fit(vectors)
+            # the t-SNE settings compared here make the cluster likelihood: ask for it (the shipped
+            # default likelihood never reads the t-SNE, and would use 1,000 picture landmarks)
+            model = DatasetEquity(seed=seed, likelihood="cluster", **settings).fit(vectors)
             seconds = time.perf_counter() - start
-            mae, rare_mae, rare = likelihood_errors(model.likelihood_, groups, RARE_GROUPS)
+            cluster_likelihood = model.likelihoods_["cluster"]
+            mae, rare_mae, rare = likelihood_errors(cluster_likelihood, groups, RARE_GROUPS)
             runs.append({"method": method, "seed": seed, "seconds": seconds, "ari": float(adjusted_rand_score(groups, model.cluster_id_)),
                          "likelihood_mae": mae, "rare_likelihood_mae": rare_mae,
-                         "rare_median_likelihood": float(np.median(model.likelihood_[rare])),
+                         "rare_median_likelihood": float(np.median(cluster_likelihood[rare])),
                          "n_clusters": int(model.n_clusters_), "eps": model.eps_,
                          "landmarks": model.params_.get("tsne_landmarks", 0)})
             print({k: runs[-1][k] for k in ("method", "seed", "seconds", "ari", "rare_likelihood_mae", "n_clusters")}, flush=True)

@@ -5,7 +5,9 @@ embeddings' heavy-tailed appearance groups). Each (method, N, run) is a fresh su
 that its peak RSS (ru_maxrss) is its own; wall time covers DatasetEquity.fit (PCA, t-SNE,
 DBSCAN with the default automatic eps, likelihoods), not the data generation.
 Quality: ARI of the cluster ids (noise as singletons) against the planted labels, and the
-mean absolute error of the likelihoods against the planted ones (|C| / max |C|).
+mean absolute error of the likelihoods against the planted ones (|C| / max |C|). Every method
+runs with ``likelihood="cluster"``: the t-SNE makes the cluster likelihood, and its landmark
+count (5,000) and Barnes-Hut angle (0.5) are that setting's.
 
 Methods that would run past --budget at an N are not run; their row says so and gives
 the N log N extrapolation from the largest N they ran at.
@@ -75,9 +77,11 @@ def one_run(method: str, n: int, seed: int) -> dict:
 
     points, labels = planted(n, seed)
     start = time.perf_counter()
-    model = DatasetEquity(seed=seed, **METHODS[method]).fit(points)
+    # The projection's job here is the paper's cluster likelihood: ask for it (the shipped default
+    # likelihood never reads the t-SNE, and would take 1,000 picture landmarks instead of 5,000).
+    model = DatasetEquity(seed=seed, likelihood="cluster", **METHODS[method]).fit(points)
     seconds = time.perf_counter() - start
-    mae, rare_mae, _ = likelihood_errors(model.likelihood_, labels, RARE_CLUSTERS)
+    mae, rare_mae, _ = likelihood_errors(model.likelihoods_["cluster"], labels, RARE_CLUSTERS)
     return {
         "method": method, "n": n, "seed": seed, "seconds": seconds,
         "timings": {k: round(v, 2) for k, v in model.timings_.items()},
