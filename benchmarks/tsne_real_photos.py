@@ -8,8 +8,8 @@ embedded with EfficientNet-Lite0 (the default). Truth: which photo a crop came f
 one photo can look different (sky against ground), so no method reaches ARI 1; the comparison
 between methods on the same embeddings is the point.
 
-Each method runs DatasetEquity.fit on the same embeddings (PCA 50, 3-D t-SNE, DBSCAN with
-automatic eps, likelihoods) with seeds 0..runs-1 and ``likelihood="cluster"`` (the t-SNE makes
+Each method runs DatasetEquity.fit on the same embeddings (PCA 50, 3-D t-SNE, `--cluster auto`,
+likelihoods) with seeds 0..runs-1 and ``likelihood="cluster"`` (the t-SNE makes
 the cluster likelihood: 5,000 landmarks and Barnes-Hut angle 0.5 unless a method says otherwise);
 medians are reported.
 Run: python benchmarks/tsne_real_photos.py [--n 8000] [--runs 3]   (about 12 minutes on 2 cores with --runs 2)
@@ -31,7 +31,7 @@ from _common import likelihood_errors, machine, markdown_table, write_results  #
 SKIMAGE_PHOTOS = ("astronaut", "brick", "camera", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
                   "hubble_deep_field", "immunohistochemistry", "moon", "page", "rocket", "text", "retina")
 METHODS = {
-    "default (dof 2, 5,000 landmarks)": {},
+    "--likelihood cluster's default (dof 2, 5,000 landmarks)": {},
     "dof 2, 2,500 landmarks": {"tsne_max_samples": 2500},
     "dof 2, every point": {"tsne_max_samples": 0},
     "dof 1, 5,000 landmarks": {"tsne_dof": 1},
@@ -123,7 +123,8 @@ def main() -> None:
         "# t-SNE settings on real photos\n\n"
         f"`benchmarks/tsne_real_photos.py`: {args.n:,} crops of {len(names)} bundled photos (Zipf group sizes, "
         f"{sizes.max():,} to {sizes.min():,} crops), embedded with EfficientNet-Lite0 in {embed_seconds:.0f} s; "
-        "each method is DatasetEquity.fit on the same embeddings (PCA 50, 3-D t-SNE, DBSCAN with automatic eps), medians over "
+        "each method is DatasetEquity.fit on the same embeddings with `likelihood=\"cluster\"` and the current defaults otherwise "
+        "(embeddings normalised, PCA 50, 3-D t-SNE, `--cluster auto`: HDBSCAN on these sizes), medians over "
         f"{args.runs} seeds, run side by side in one process. ARI: clusters (noise as singletons) against the source photo. "
         f"Rare: the crops of the {RARE_GROUPS} rarest photos ({rare_names}); their planted likelihood is "
         f"{sizes[np.argsort(sizes)[:RARE_GROUPS]].max() / sizes.max():.3f} or less.\n\n"
