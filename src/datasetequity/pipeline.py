@@ -23,7 +23,7 @@ from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_
 from .config import DEPRECATED_NAMES, EmbedConfig
 from .likelihood import LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from .neighbors import KNN_BACKENDS
-from .projection import (DEFAULT_MAX_SAMPLES, DEFAULT_THETA, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit,
+from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit,
                          check_max_samples, check_theta, project, resolve_dof, unit_rows)
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
@@ -342,14 +342,13 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         return DEFAULT_MAX_SAMPLES if self._clusters_make_likelihood() else PICTURE_MAX_SAMPLES
 
     def _clusters_make_likelihood(self) -> bool:
-        return self.likelihood in ("cluster", "combined")
+        return self.likelihood == "cluster" or "cluster" in LOWER_OF.get(self.likelihood, ())
 
     def _theta(self) -> float | None:
+        """The Barnes-Hut angle to pass; None leaves the library's default (check_theta)."""
         if self.tsne_theta != "auto":
             return self.tsne_theta
-        if self.tsne_backend == "fft":
-            return None
-        return DEFAULT_THETA if self._clusters_make_likelihood() else PICTURE_THETA
+        return None if self._clusters_make_likelihood() or self.tsne_backend == "fft" else PICTURE_THETA
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "likelihood_"):
