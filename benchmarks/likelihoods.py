@@ -173,7 +173,8 @@ def render(rows: list[dict], command: str) -> str:
               "classifier told which training images are rare (5-fold cross-validated), a rough measure of how "
               "separable each rare kind is in each feature space. It learns from the rare images of the training set "
               "alone (about 22 for the scattered kinds), so it is no ceiling: on turned digits the unsupervised "
-              "multiscale does better than it.", ""]
+              "multiscale does better than it. The ceiling, a classifier given about 1,440 labelled images of each digit "
+              "kind, is in separability.md.", ""]
     return "\n".join(header) + summary(rows)
 
 
