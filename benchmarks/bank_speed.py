@@ -156,6 +156,62 @@ def _order(run: dict) -> tuple:
     return KIND_ORDER.get(run["kind"], 9), run["n"], list(METHODS).index(run["method"]) if run["method"] in METHODS else 9, run.get("seed", 0)
 
 
+# Why a missed target is missed: diagnoses of the measured runs (docs/performance.md has more).
+WHY_MISSED = {
+    "auroc planted": "the default's likelihood (multiscale_groups) grades a group by the size of its component in the mutual "
+                     "10-nearest-neighbour graph, and small planted clusters that are each other's nearest neighbours join "
+                     "one component (seed 0: four clusters of 19-22 samples in one of 80; seed 1: the 10-sample clusters, "
+                     "22 of the 30, in one of 279, since a cluster of at most 10 samples cannot be a component of its own in that "
+                     "graph), so they rank with mid-sized clusters; every-point t-SNE + DBSCAN separates them. Scored by each "
+                     "sample's own planted-cluster size the same term would reach 1.000, 0.988 and 0.999 (2026-12-15, scratch; "
+                     "on seed 1 'rare' is 10 of those 22 equal clusters, so no size-based likelihood reaches 1)",
+    "auroc photos": "on some seeds the night crops form no mutual-neighbour group of their own (the `groups` column in the "
+                    "per-run table), which leaves the multiscale term; every-point t-SNE + DBSCAN isolates them",
+    "ari planted": "the default's cluster ids come from the t-SNE of 1,000 landmarks (each other sample takes the majority "
+                   "label of its 5 nearest landmarks), so a few samples at cluster edges land in a neighbouring cluster",
+}
+
+
+def _target_rows(groups: dict) -> list[list]:
+    """Each speed, memory and quality target of the issue: what was measured, met or missed, and why."""
+    def runs_of(kind, n, method):
+        return [r for r in groups.get((kind, n, method), []) if "seconds" in r]
+
+    rows = []
+    for kind in ("planted", "photos"):
+        n = 5000
+        mine, theirs = runs_of(kind, n, DEFAULT), runs_of(kind, n, SKLEARN)
+        if mine and theirs:
+            ratio = _median(theirs, "seconds") / _median(mine, "seconds")
+            rows.append([f">= 5x scikit-learn's stack at 5,000 ({kind})", f"{ratio:.1f}x", "met" if ratio >= 5 else f"missed by {5 - ratio:.1f}x", ""])
+    mine, theirs = runs_of("planted", 50_000, DEFAULT), groups.get(("planted", 50_000, SKLEARN), [])
+    if mine and theirs:
+        done = [r for r in theirs if "seconds" in r]
+        if done:
+            ratio = _median(done, "seconds") / _median(mine, "seconds")
+            rows.append([">= 20x scikit-learn's stack at 50,000 (planted)", f"{ratio:.0f}x", "met" if ratio >= 20 else f"missed by {20 - ratio:.1f}x", ""])
+        else:
+            rows.append([">= 20x scikit-learn's stack at 50,000 (planted)",
+                         f"> {3600 / _median(mine, 'seconds'):.0f}x (scikit-learn: {theirs[0].get('error')}, the default {_median(mine, 'seconds'):.1f} s)",
+                         "met", ""])
+    for kind, n, seconds, gb in (("planted", 200_000, 300, 4), ("planted-mmap", 1_000_000, 1200, 12)):
+        mine = runs_of(kind, n, DEFAULT)
+        if mine:
+            took, peak = _median(mine, "seconds"), max(r["peak_rss_gb"] for r in mine)
+            ok = took <= seconds and peak <= gb
+            rows.append([f"{n:,} x {DIM} <= {seconds // 60} min and <= {gb} GB" + (" (memory-mapped)" if kind.endswith("mmap") else ""),
+                         f"{took:.0f} s, {peak:.2f} GB", "met" if ok else "missed", ""])
+    for kind, metric in (("planted", "auroc"), ("photos", "auroc"), ("planted", "ari")):
+        mine, every = runs_of(kind, 5000, DEFAULT), runs_of(kind, 5000, ALL_POINTS)
+        if not (mine and every) or _median(mine, metric) is None:
+            continue
+        ours, theirs = _median(mine, metric), _median(every, metric)
+        missed = round(ours, 3) < round(theirs, 3)
+        rows.append([f"{metric.upper()} no worse than every-point t-SNE at 5,000 ({kind})", f"{ours:.3f} against {theirs:.3f}",
+                     f"missed by {theirs - ours:.3f}" if missed else "met", WHY_MISSED[f"{metric} {kind}"] if missed else ""])
+    return rows
+
+
 def write(runs: list[dict], notes: list[str], commands: list[str], machine_info: dict | None = None) -> None:
     runs = sorted(runs, key=_order)
     groups: dict[tuple, list] = {}
@@ -183,6 +239,8 @@ def write(runs: list[dict], notes: list[str], commands: list[str], machine_info:
           *[f"- {note}\n" for note in notes], "\n",
           markdown_table(["data", "N", "method", "runs", "seconds", "vs scikit-learn", "peak RSS GB", "likelihood", "AUROC",
                           "ARI"], rows)]
+    md += ["\n## Targets\n\n", "The issue's targets for the default bank build, from the rows above (medians; peak RSS: the "
+           "largest run).\n\n", markdown_table(["target", "measured", "result", "why it is missed"], _target_rows(groups))]
     detail = [[r["kind"], f"{r['n']:,}", r["method"], r["seed"], json.dumps(r.get("timings")),
                json.dumps({k: round(v, 3) for k, v in (r.get("auroc_per_estimator") or {}).items()})]
               for r in runs if "seconds" in r]
