@@ -369,10 +369,20 @@ def main() -> None:
     parser.add_argument("--no-photos", dest="photos", action="store_false", help="leave out the night-photos task")
     parser.add_argument("--merge", action="store_true",
                         help="keep the results file's rows of the tasks this run does not measure (add a task without rerunning the others)")
+    parser.add_argument("--rewrite", action="store_true",
+                        help="measure nothing: write the Markdown again from the stored JSON (of --grid's file)")
     parser.add_argument("--grid", choices=("full", "defaults"), default="full",
                         help="full: the paper's GFL grid and every estimator (writes equity.md); defaults: the shipped "
                              "defaults against the paper's pipeline and each estimator (writes equity_defaults.md)")
     args = parser.parse_args()
+    if args.rewrite:
+        import json
+
+        stored = json.loads((args.out / f"{_results_name(args)}.json").read_text())
+        args.merged, args.rare = stored.get("merged", []), stored["settings"]["rare_fraction"]
+        write(args, stored["likelihood_runs"], stored["training_runs"], stored["seconds"], stored["settings"]["seeds"],
+              stored["settings"]["epochs"], echo=False, machine_info=stored["machine"])
+        return
     torch.set_num_threads(2)
     seeds = list(range(2 if args.quick else args.seeds))
     epochs = 8 if args.quick else args.epochs
@@ -411,7 +421,9 @@ def main() -> None:
             t0 = time.perf_counter()
             from sklearn.metrics import roc_auc_score
 
-            others = {k: v for k, v in default.likelihoods_.items() if k != "cluster"} if not args.quick else {}
+            # GFL on every estimator the default fit computed, beside the chosen one (whose rows are the main grid's)
+            others = ({f"{k} (auto)" if k in ("cluster", "combined") else k: v for k, v in default.likelihoods_.items()
+                       if k != default.likelihood} if not args.quick else {})
             aurocs = {k: float(roc_auc_score(task["rare_train"], 1 - v)) for k, v in default.likelihoods_.items()}
             if args.grid == "defaults":
                 with warnings.catch_warnings():
@@ -428,7 +440,7 @@ def main() -> None:
             for name, weights, sampler_weights, focal in chosen:
                 row = train_and_test(task, name, weights, seed, epochs, sampler_weights, focal)
                 train_rows.append({"task": task["name"], "likelihood_from": "efficientnet-lite0" if not args.quick else "raw pixels",
-                                   "default_auroc": aurocs[default.likelihood], **{f"auroc_{k}": v for k, v in aurocs.items()}, **row})
+                                   "default_likelihood": default.likelihood, "default_auroc": aurocs[default.likelihood], **{f"auroc_{k}": v for k, v in aurocs.items()}, **row})
             timing["train"] = timing.get("train", 0.0) + time.perf_counter() - t0
             print(f"{task['name']} seed {seed} done ({time.perf_counter() - started:.0f}s)", flush=True)
             write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=False)  # a stopped run keeps what it measured
@@ -471,12 +483,12 @@ def _aggregate(rows, keys, metrics):
     return out
 
 
-def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> None:
+def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True, machine_info: dict | None = None) -> None:
     auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
     estimators = [k for k in ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined", "paper", "previous")
                   if train_rows and f"auroc_{k}" in train_rows[0]]
     training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"] + [f"auroc_{k}" for k in estimators])
-    payload = {"machine": machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
+    payload = {"machine": machine_info or machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
                "seconds": timing, "merged": args.merged, "likelihood_auroc": auroc, "training": training, "likelihood_runs": auroc_rows, "training_runs": train_rows}
     sweep = bool(auroc)
     lines = [
@@ -513,8 +525,12 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True) -> Non
                      "'previous' below), "
                      "on EfficientNet-Lite0 embeddings; the oracle knows the style labels.\n")
     else:
-        lines.append("GFL, sampling and inverse-likelihood use the likelihoods of the default pipeline "
-                     + ("(raw pixels in --quick mode)" if args.quick else "on EfficientNet-Lite0 embeddings") + "; the oracle knows the style labels.\n")
+        chosen = sorted({r.get("default_likelihood", "cluster") for r in train_rows})  # runs before the field: cluster
+        lines.append("GFL rows without 'on', sampling and inverse-likelihood use the likelihood the default pipeline chose "
+                     f"(`DatasetEquity()`: {', '.join(chosen)}) "
+                     + ("(raw pixels in --quick mode)" if args.quick else "on EfficientNet-Lite0 embeddings")
+                     + "; 'GFL ... on X' rows the same fit's X column ('(auto)': the clusters of its t-SNE picture, HDBSCAN "
+                       "from 400 points); the oracle knows the style labels.\n")
     for task in sorted({r["task"] for r in training}):
         rows = [r for r in training if r["task"] == task]
         auroc_default = rows[0]["default_auroc"]
