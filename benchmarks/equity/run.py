@@ -19,8 +19,10 @@ The test set is half common, half rare style.
    inverse-likelihood weights; and the oracle that knows the style (upper bound).
    Reported: common-style, rare-style and worst-group (the lower of the two) test accuracy.
 
-Run:  python benchmarks/equity/run.py            (full, about 25 minutes on 2 cores)
-      python benchmarks/equity/run.py --grid defaults --no-sweep   (the shipped defaults, about 45 minutes)
+Run:  python benchmarks/equity/run.py --no-sweep   (the paper's grid and every estimator, seven tasks, 5 seeds: about
+                                                   55 minutes on 2 cores; without --no-sweep section 1's sweep adds more)
+      python benchmarks/equity/run.py --grid defaults --no-sweep   (the shipped defaults, about 30 minutes)
+      --rewrite (with --grid's choice): write the Markdown again from the stored JSON, measuring nothing
       python benchmarks/equity/run.py --quick    (smoke run, about a minute)
       --styles burst --no-photos --merge: measure one task and keep the file's rows of the others.
 Writes benchmarks/results/equity.md and equity.json (equity_defaults.* for --grid defaults,
