@@ -41,7 +41,9 @@ DIM, N_CLUSTERS = 1280, 30
 METHODS = {
     "tsne3d, openTSNE BH, landmarks (default)": {"projection": "tsne3d", "tsne_backend": "opentsne"},
     "tsne3d, openTSNE BH, all points": {"projection": "tsne3d", "tsne_backend": "opentsne", "tsne_max_samples": 0},
-    "tsne3d, scikit-learn (the authors')": {"projection": "tsne3d", "tsne_backend": "sklearn", "tsne_max_samples": 0},
+    # the authors' embeddings went into PCA as they were (as in bank_speed.py): no normalisation
+    "tsne3d, scikit-learn (the authors')": {"projection": "tsne3d", "tsne_backend": "sklearn", "tsne_max_samples": 0,
+                                            "normalize_embeddings": False},
     "tsne2d, openTSNE FFT, all points": {"projection": "tsne2d", "tsne_backend": "opentsne", "tsne_max_samples": 0},
     "pca (3 components)": {"projection": "pca"},
 }
