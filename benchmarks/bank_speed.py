@@ -138,7 +138,7 @@ def child(kind: str, method: str, n: int, seed: int, timeout: float) -> dict:
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
-        return {"kind": kind, "method": method, "n": n, "seed": seed, "error": f"over the {timeout:.0f} s budget"}
+        return {"kind": kind, "method": method, "n": n, "seed": seed, "error": f"over the {timeout:.0f} s budget", "budget_s": timeout}
     if done.returncode != 0:
         return {"kind": kind, "method": method, "n": n, "seed": seed, "error": (done.stderr.strip().splitlines() or ["?"])[-1]}
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -184,16 +184,15 @@ def _target_rows(groups: dict) -> list[list]:
         if mine and theirs:
             ratio = _median(theirs, "seconds") / _median(mine, "seconds")
             rows.append([f">= 5x scikit-learn's stack at 5,000 ({kind})", f"{ratio:.1f}x", "met" if ratio >= 5 else f"missed by {5 - ratio:.1f}x", ""])
-    mine, theirs = runs_of("planted", 50_000, DEFAULT), groups.get(("planted", 50_000, SKLEARN), [])
+    mine, theirs, stopped = runs_of("planted", 50_000, DEFAULT), runs_of("planted", 50_000, SKLEARN), groups.get(("planted", 50_000, SKLEARN), [])
     if mine and theirs:
-        done = [r for r in theirs if "seconds" in r]
-        if done:
-            ratio = _median(done, "seconds") / _median(mine, "seconds")
-            rows.append([">= 20x scikit-learn's stack at 50,000 (planted)", f"{ratio:.0f}x", "met" if ratio >= 20 else f"missed by {20 - ratio:.1f}x", ""])
-        else:
-            rows.append([">= 20x scikit-learn's stack at 50,000 (planted)",
-                         f"> {3600 / _median(mine, 'seconds'):.0f}x (scikit-learn: {theirs[0].get('error')}, the default {_median(mine, 'seconds'):.1f} s)",
-                         "met", ""])
+        ratio = _median(theirs, "seconds") / _median(mine, "seconds")
+        rows.append([">= 20x scikit-learn's stack at 50,000 (planted)", f"{ratio:.0f}x", "met" if ratio >= 20 else f"missed by {20 - ratio:.1f}x", ""])
+    elif mine and stopped:  # the stack ran out of its budget: the ratio is at least budget / ours
+        bound = stopped[0].get("budget_s", 3600.0) / _median(mine, "seconds")  # runs before budget_s was kept had 3600 s
+        rows.append([">= 20x scikit-learn's stack at 50,000 (planted)",
+                     f"> {bound:.0f}x (scikit-learn: {stopped[0].get('error')}, the default {_median(mine, 'seconds'):.1f} s)",
+                     "met" if bound >= 20 else "unknown", ""])
     for kind, n, seconds, gb in (("planted", 200_000, 300, 4), ("planted-mmap", 1_000_000, 1200, 12)):
         mine = runs_of(kind, n, DEFAULT)
         if mine:

@@ -33,11 +33,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import machine, markdown_table, write_results  # noqa: E402
-from run import _digits_variants, digits_embeddings, digits_task  # noqa: E402
+from run import EXTRA_STYLES, STYLES as COMPACT_STYLES, _digits_variants, digits_embeddings, digits_task  # noqa: E402
 
 from datasetequity.projection import unit_rows  # noqa: E402
 
-STYLES = ("invert", "blur", "night", "rotate", "speckle")
+STYLES = COMPACT_STYLES + EXTRA_STYLES
 FEATURES = (("embeddings", True), ("embeddings", False), ("raw", False), ("raw", True))
 TITLES = {("embeddings", True): "embeddings, normalised", ("embeddings", False): "embeddings, not normalised",
           ("raw", False): "raw pixels, not normalised", ("raw", True): "raw pixels, normalised"}
@@ -59,13 +59,10 @@ def evaluate(style: str, seed: int) -> list[dict]:
     """AUROC of each classifier, trained on the task's test digits (plain and styled), on the
     task's training images, for every feature space."""
     from sklearn.metrics import roc_auc_score
-    from sklearn.model_selection import train_test_split
 
-    fraction = 0.02 if style in ("rotate", "speckle") else 0.03
-    task = digits_task(style, seed, fraction, with_embeddings=True)
+    task = digits_task(style, seed, 0.02 if style in EXTRA_STYLES else 0.03, with_embeddings=True)
     variants = _digits_variants(style)
-    # the split digits_task made (same call, same seed): the labelled digits are its test digits
-    _, test_idx = train_test_split(np.arange(len(variants["y"])), test_size=0.4, stratify=variants["y"], random_state=seed)
+    test_idx = task["test_idx"]  # the labelled digits: the task's test digits, never among its training images
     labelled = {"embeddings": np.concatenate([digits_embeddings(style, "plain")[test_idx], digits_embeddings(style, "styled")[test_idx]]),
                 "raw": np.concatenate([variants["plain"][test_idx], variants["styled"][test_idx]]).reshape(2 * len(test_idx), -1)}
     scored = {"embeddings": task["embeddings"], "raw": task["raw"]}

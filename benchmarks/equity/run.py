@@ -121,7 +121,8 @@ def digits_task(style: str, seed: int, rare_fraction: float, with_embeddings: bo
     Xtr, Xte = pick(train_idx, rare_train), pick(test_idx, rare_test)
     to_tensor = lambda a: torch.tensor(a[:, None] / 16.0, dtype=torch.float32)  # noqa: E731
     task = {"name": f"digits/{style}", "train": (to_tensor(Xtr), torch.tensor(y[train_idx])), "test": (to_tensor(Xte), torch.tensor(y[test_idx])),
-            "rare_train": rare_train, "rare_test": rare_test, "raw": Xtr.reshape(len(Xtr), -1), "images": Xtr / 16.0, "n_classes": 10}
+            "rare_train": rare_train, "rare_test": rare_test, "raw": Xtr.reshape(len(Xtr), -1), "images": Xtr / 16.0, "n_classes": 10,
+            "train_idx": train_idx, "test_idx": test_idx}
     if with_embeddings:
         plain, styled = digits_embeddings(style, "plain"), digits_embeddings(style, "styled")
         task["embeddings"] = np.where(rare_train[:, None], styled[train_idx], plain[train_idx])
@@ -327,6 +328,14 @@ def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = Non
     return out
 
 
+def estimator_label(name: str) -> str:
+    """An estimator's name in the tables: '(auto)' marks the columns made from the default fit's
+    clusters (its t-SNE picture, --cluster auto), which the paper's DBSCAN rows are not."""
+    from datasetequity.likelihood import LOWER_OF
+
+    return f"{name} (auto)" if name == "cluster" or "cluster" in LOWER_OF.get(name, ()) else name
+
+
 def default_methods(task, default, paper, unnormalised_multiscale):
     """--grid defaults: the shipped defaults against the paper's pipeline, the other estimators and
     the previous default (multiscale without normalisation)."""
@@ -347,7 +356,7 @@ def default_methods(task, default, paper, unnormalised_multiscale):
     for name in ("cluster", "density", "multiscale", "groups", "combined"):
         if name == default.likelihood:
             continue
-        out.append((f"GFL η={eta:g} γ={gamma:g} on {name}{' (auto)' if name in ('cluster', 'combined') else ''}",
+        out.append((f"GFL η={eta:g} γ={gamma:g} on {estimator_label(name)}",
                     generalized_focal_weight(default.likelihoods_[name], eta=eta, gamma=gamma), None, False))
     out += [(f"GFL η={eta:g} γ={gamma:g} on multiscale, not normalised (the previous default)",
              generalized_focal_weight(unnormalised_multiscale, eta=eta, gamma=gamma), None, False),
@@ -424,8 +433,8 @@ def main() -> None:
             from sklearn.metrics import roc_auc_score
 
             # GFL on every estimator the default fit computed, beside the chosen one (whose rows are the main grid's)
-            others = ({f"{k} (auto)" if k in ("cluster", "combined") else k: v for k, v in default.likelihoods_.items()
-                       if k != default.likelihood} if not args.quick else {})
+            others = ({estimator_label(k): v for k, v in default.likelihoods_.items() if k != default.likelihood}
+                      if not args.quick else {})
             aurocs = {k: float(roc_auc_score(task["rare_train"], 1 - v)) for k, v in default.likelihoods_.items()}
             if args.grid == "defaults":
                 with warnings.catch_warnings():
