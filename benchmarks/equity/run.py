@@ -331,9 +331,9 @@ def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = Non
 def estimator_label(name: str) -> str:
     """An estimator's name in the tables: '(auto)' marks the columns made from the default fit's
     clusters (its t-SNE picture, --cluster auto), which the paper's DBSCAN rows are not."""
-    from datasetequity.likelihood import LOWER_OF
+    from datasetequity.likelihood import reads_clusters
 
-    return f"{name} (auto)" if name == "cluster" or "cluster" in LOWER_OF.get(name, ()) else name
+    return f"{name} (auto)" if reads_clusters(name) else name
 
 
 def default_methods(task, default, paper, unnormalised_multiscale):

@@ -205,6 +205,18 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
 LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined")
 # Estimators that are the lower of others (docs/method.md): the one place that says so.
 LOWER_OF = {"multiscale_groups": ("multiscale", "groups"), "combined": ("cluster", "multiscale")}
+
+
+def reads_clusters(estimator: str) -> bool:
+    """Whether an estimator's likelihood is made from the clusters (the t-SNE's, so the projection
+    must serve the clustering rather than only the picture).
+
+    >>> [reads_clusters(name) for name in ("cluster", "combined", "multiscale_groups")]
+    [True, True, False]
+    """
+    return estimator == "cluster" or "cluster" in LOWER_OF.get(estimator, ())
+
+
 MULTISCALE_SHARES = (0.01, 0.03, 0.06)
 GROUP_K = 10
 MIN_GROUP = 5

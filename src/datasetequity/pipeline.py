@@ -21,7 +21,8 @@ from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .config import DEPRECATED_NAMES, EmbedConfig
-from .likelihood import LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
+from .likelihood import (LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples,
+                         reads_clusters)
 from .neighbors import KNN_BACKENDS
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit,
                          check_max_samples, check_theta, project, resolve_dof, unit_rows)
@@ -339,16 +340,13 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     def _max_samples(self) -> int:
         if self.tsne_max_samples != "auto":
             return self.tsne_max_samples
-        return DEFAULT_MAX_SAMPLES if self._clusters_make_likelihood() else PICTURE_MAX_SAMPLES
-
-    def _clusters_make_likelihood(self) -> bool:
-        return self.likelihood == "cluster" or "cluster" in LOWER_OF.get(self.likelihood, ())
+        return DEFAULT_MAX_SAMPLES if reads_clusters(self.likelihood) else PICTURE_MAX_SAMPLES
 
     def _theta(self) -> float | None:
         """The Barnes-Hut angle to pass; None leaves the library's default (check_theta)."""
         if self.tsne_theta != "auto":
             return self.tsne_theta
-        return None if self._clusters_make_likelihood() or self.tsne_backend == "fft" else PICTURE_THETA
+        return None if reads_clusters(self.likelihood) or self.tsne_backend == "fft" else PICTURE_THETA
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "likelihood_"):
