@@ -166,8 +166,9 @@ def test_brace_patterns_expand_as_webdataset_writes_them():
     assert expand_braces("a/train-{000..002}.tar") == ["a/train-000.tar", "a/train-001.tar", "a/train-002.tar"]
     assert expand_braces("{x,y}-{08..10}") == ["x-08", "x-09", "x-10", "y-08", "y-09", "y-10"]
     assert expand_braces("plain.tar") == ["plain.tar"]
-    with pytest.raises(ValueError, match="first <= last"):
-        expand_braces("t-{5..2}.tar")
+    assert expand_braces("t-{5..2}.tar") == ["t-5.tar", "t-4.tar", "t-3.tar", "t-2.tar"]  # descending, as braceexpand
+    with pytest.raises(ValueError, match="brace pattern"):
+        expand_braces("t-{1,2.tar")
 
 
 def test_webdataset_lists_members_in_place_and_records_what_it_skips(shards):
