@@ -68,6 +68,16 @@ def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarr
     return array
 
 
+def id_text(value, where: str) -> str:
+    """One sample id as text: a null is refused (``where`` names its file and row), and an
+    integral float keeps its integer form (``7.0`` -> ``"7"``, as the id was written)."""
+    if value is None or (isinstance(value, float) and value != value):
+        raise ValueError(f"{where}: the sample id is null; every sample needs an id")
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return str(value)
+
+
 def check_sample_ids(sample_ids, n: int) -> list[str]:
     """Return the ids as a list of str, or raise on a wrong count or a duplicate."""
     ids = [str(s) for s in sample_ids]

@@ -45,7 +45,9 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
         for column in ("sample_id", "embedding"):
             if column not in table.column_names:
                 raise ValueError(f"{path}: expected columns 'sample_id' and 'embedding', got {table.column_names}")
-        sample_ids = [str(s) for s in table.column("sample_id").to_pylist()]
+        from .._validation import id_text
+
+        sample_ids = [id_text(s, f"{path} row {row} (column 'sample_id')") for row, s in enumerate(table.column("sample_id").to_pylist())]
         kind = table.schema.field("embedding").type
         lists = pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind)
         if not lists or not (pa.types.is_floating(kind.value_type) or pa.types.is_integer(kind.value_type)):
