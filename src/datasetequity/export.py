@@ -6,6 +6,7 @@ pickle) needs ``trust_pickle=True``; writing one (``dd3d``) is harmless.
 
 from __future__ import annotations
 
+import json
 import pickle
 from pathlib import Path
 
@@ -239,6 +240,10 @@ def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str
     if fill_missing not in FILL_MISSING:
         raise ValueError(f"fill_missing must be one of {FILL_MISSING}, got {fill_missing!r}")
     eta, gamma = check_gfl_parameters(eta, gamma)
+    out, annotations = Path(out), Path(annotations)
+    if out.resolve() == annotations.resolve() or (out.exists() and annotations.exists() and out.samefile(annotations)):
+        raise ValueError(f"--out {str(out)!r} is the annotation file itself; the export writes a copy and never touches the "
+                         "original: name another file")
     data = read_coco(annotations)
     likelihood = dict(zip(bank.sample_ids, bank.likelihood(bank.sample_ids).tolist()))
     missing = [str(image["id"]) for image in data["images"] if str(image["id"]) not in likelihood]
@@ -251,8 +256,16 @@ def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str
         image["datasetequity"] = {"likelihood": float(value), "weight": float(generalized_focal_weight(value, eta=eta, gamma=gamma))}
     data["datasetequity"] = {"estimator": (bank.meta.get("parameters") or {}).get("likelihood", "cluster"), "eta": eta,
                              "gamma": gamma, "weight": "(eta + (1 - likelihood) ** gamma) / (eta + 1)", "filled": len(missing)}
-    write_json_atomic(out, data)
+    _write_json_compact(out, data)
     return {"format": "coco", "images": len(data["images"]), "filled": len(missing), "out": str(out)}
+
+
+def _write_json_compact(path: Path, data) -> None:
+    """JSON as annotation files are written: compact, UTF-8 (no \\u escapes), written to disk in
+    chunks as it is encoded (never the whole text in memory), atomically."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as handle:
+            json.dump(data, handle, ensure_ascii=False, separators=(",", ":"), allow_nan=False)
 
 
 def import_authors_pickle(path, *, trust_pickle: bool = False) -> LikelihoodBank:

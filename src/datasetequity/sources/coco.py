@@ -11,12 +11,33 @@ from pathlib import Path
 from .base import Sample, Source
 from .registry import register_source
 
-__all__ = ["CocoSource", "category_column", "read_coco"]
+__all__ = ["CocoSource", "category_column", "category_columns", "read_coco"]
+
+# The columns every COCO sample has, and the bank's own: no category count may take their names.
+_FIXED_COLUMNS = ("file_name", "width", "height", "n_objects", "n_crowd")
 
 
 def category_column(name: str) -> str:
     """The bank column of a category's object count: ``n_`` + the name, non-alphanumerics as ``_``."""
     return "n_" + re.sub(r"[^0-9A-Za-z]+", "_", str(name)).strip("_").lower()
+
+
+def category_columns(categories: dict) -> dict:
+    """Category id -> its count column, unique and clear of the fixed and bank columns.
+
+    A name whose column would be another's (``traffic light`` and ``traffic-light``) or a
+    fixed one (a category named ``objects`` or ``crowd``) gets its category id appended
+    (``n_traffic_light_10``), all of the colliding ones alike, so the name says which it is.
+    """
+    from ..bank import CORE_COLUMNS
+
+    base = {cid: category_column(name) for cid, name in categories.items()}
+    taken = Counter(base.values())
+    reserved = set(_FIXED_COLUMNS) | set(CORE_COLUMNS)
+    columns = {cid: f"{column}_{cid}" if taken[column] > 1 or column in reserved else column for cid, column in base.items()}
+    if len(set(columns.values())) != len(columns) or reserved & set(columns.values()):  # an id-suffixed name met another
+        columns = {cid: f"n_category_{cid}" for cid in base}
+    return columns
 
 
 def read_coco(path) -> dict:
@@ -54,7 +75,9 @@ class CocoSource(Source):
     ``root`` (SOURCE) is the folder the ``file_name`` entries are relative to, unless
     ``images`` names another. Metadata: ``file_name``, ``width``, ``height``, ``n_objects``
     (annotations, crowd ones included), ``n_crowd`` and one ``n_<category>`` count per
-    category of the file (0 where an image has none), from the annotations.
+    category of the file (0 where an image has none), from the annotations. Column names are
+    unique (:func:`category_columns`); ``bank.json`` records which column counts which
+    category id (``source.category_columns``).
     """
 
     name = "coco"
@@ -70,11 +93,15 @@ class CocoSource(Source):
             raise FileNotFoundError(f"COCO images folder {str(self.images)!r} does not exist")
 
     def describe(self) -> dict:
-        return super().describe() | {"annotations": str(self.annotations.resolve()), "images": str(self.images.resolve())}
+        return super().describe() | {"annotations": str(self.annotations.resolve()), "images": str(self.images.resolve()),
+                                     "category_columns": {column: cid for cid, column in self._columns().items()}}
+
+    def _columns(self) -> dict:
+        categories = {c.get("id"): c.get("name", str(c.get("id"))) for c in self.data.get("categories", []) if isinstance(c, dict)}
+        return category_columns(categories)
 
     def samples(self) -> list[Sample]:
-        categories = {c.get("id"): c.get("name", str(c.get("id"))) for c in self.data.get("categories", []) if isinstance(c, dict)}
-        columns = {cid: category_column(name) for cid, name in categories.items()}
+        columns = self._columns()
         counts: dict[str, Counter] = {}
         crowd: Counter = Counter()
         for annotation in self.data.get("annotations", []):
