@@ -17,7 +17,7 @@ __all__ = ["main"]
 # Dataset flags -> the source option each sets (``--version`` is the nuScenes table version).
 _SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras"),
                  ("allow_outside_root", "allow_outside_root"), ("annotations", "annotations"), ("images", "images"),
-                 ("image_column", "image_column"), ("id_column", "id_column"))
+                 ("image_column", "image_column"), ("id_column", "id_column"), ("image_key", "image_key"))
 
 
 def _auto_or(convert, expected: str):
@@ -123,18 +123,19 @@ def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
                              "docs/method.md#defaults)")
 
 
-def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
-    from .config import EmbedConfig
+def _add_source_flags(parser: argparse.ArgumentParser) -> None:
+    """How SOURCE is read: the same flags for analyze, embed and score (score defaults them to the bank's)."""
     from .sources import available_sources
 
     g = parser.add_argument_group("input")
     g.add_argument("--dataset", choices=available_sources(), default=None,
                    help="how to read SOURCE (default: folder for a directory, manifest for a .csv/.jsonl file)")
     g.add_argument("--allow-outside-root", action="store_true", default=None,
-                   help="manifest: let paths point outside the manifest's folder")
+                   help="manifest, hf: let image paths point outside the manifest's (dataset's) folder")
     g.add_argument("--split", default=None,
                    help="dataset split: kitti train|val|trainval|test; nuscenes train|val|test|mini_train|mini_val|all; "
-                        "waymo training|validation|testing; bdd100k train|val|test (default: the training split)")
+                        "waymo training|validation|testing; bdd100k train|val|test; hf train|validation|test (and the "
+                        "names datasets reads as them: training, valid, val, dev, testing, eval) (default: the training split)")
     g.add_argument("--split-file", default=None, help="kitti: a file of frame ids; nuscenes: a file of scene names (one per line)")
     g.add_argument("--version", dest="dataset_version", default=None, help="nuscenes table version, e.g. v1.0-trainval, v1.0-mini (default: v1.0-trainval)")
     g.add_argument("--cameras", default=None,
@@ -144,6 +145,15 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--image-column", default=None, help="hf: the column holding the images (default: image)")
     g.add_argument("--id-column", default=None,
                    help="hf: the column holding the sample ids (default: id when there is one, else the row index, with a warning)")
+    g.add_argument("--image-key", default=None,
+                   help="webdataset: the member suffix that is each sample's image when samples hold several (left.jpg, "
+                        "rgb.png; 'jpg;png' takes the first present) (default: the sample's one image member)")
+
+
+def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
+    from .config import EmbedConfig
+
+    _add_source_flags(parser)
     # One flag per EmbedConfig field, with the field's own help text.
     EmbedConfig.add_arguments(parser.add_argument_group("embedding"))
     parser.add_argument("--weights", dest="weights", default=None, help=argparse.SUPPRESS)  # deprecated: --checkpoint
@@ -264,11 +274,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="also write the table as CSV")
 
     p = sub.add_parser("score", help="score new images against a bank without refitting",
-                       description="Embed SOURCE with the bank's own model and preprocessing, place each image by its nearest "
-                                   "training embeddings (cluster, likelihood, weight; openTSNE transform for the coordinates), and "
-                                   "flag images farther from the training data than the training samples' own nearest neighbours.")
+                       description="Embed SOURCE with the bank's own model and preprocessing, and place each image by its "
+                                   "nearest training embeddings in the fitted PCA space: cluster, every likelihood and the "
+                                   "weight from a distance-weighted vote of the k nearest, coordinates at the median of their "
+                                   "coordinates, and a novel flag for images farther from the training data than the training "
+                                   "samples' own nearest neighbours. SOURCE is read as the bank's source was (its --dataset and "
+                                   "source flags are the defaults); a flag given here wins, and one that would put the images "
+                                   "in another space than the bank's (other cameras) is refused.")
     p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze (it holds the embedding store), or its bank.parquet")
-    p.add_argument("source", metavar="SOURCE", help="folder of images, a manifest, or a dataset root with --dataset")
+    p.add_argument("source", metavar="SOURCE", help="folder of images, a manifest, or a dataset root (read as the bank's source was)")
     p.add_argument("--out", type=Path, required=True, help="Parquet file for the scores")
     p.add_argument("--k", type=int, default=5, help="training neighbours that vote on the cluster (default: %(default)s)")
     p.add_argument("--novelty-quantile", type=float, default=0.99,
@@ -280,8 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, 64 on CUDA)")
     p.add_argument("--workers", type=int, default=None, help="DataLoader decode workers")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
-    p.add_argument("--dataset", default=None, help="read SOURCE with this adapter (see analyze --help)")
-    p.add_argument("--split", default=None, help="dataset split")
+    _add_source_flags(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
     p = sub.add_parser("quality", help="how well embedding neighbourhoods agree with a metadata column",
@@ -328,13 +341,22 @@ def _load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
         raise SystemExit(f"datasetequity: error: {path} is not valid TOML: {error}")
     except UnicodeDecodeError as error:
         raise SystemExit(f"datasetequity: error: {path} is not UTF-8 text (TOML files are): {error}")
-    data = data.get("datasetequity", data)
+    if "datasetequity" in data:
+        outside = sorted(k for k in data if k != "datasetequity")
+        if outside:
+            raise SystemExit(f"datasetequity: error: {path}: settings both at the top level ({', '.join(outside)}) and in a "
+                             "[datasetequity] table; put them all in one place")
+        data = data["datasetequity"]
     if not isinstance(data, dict):
         raise SystemExit(f"datasetequity: error: {path}: [datasetequity] must be a table of settings")
     actions = {a.dest: a for a in parser._actions if a.dest not in ("help", "config", "out")}
     config = {}
+    spelled: dict = {}
     for key, value in data.items():
         dest = key.replace("-", "_")
+        if dest in spelled:
+            raise SystemExit(f"datasetequity: error: {path}: {spelled[dest]!r} and {key!r} are the same setting; give it once")
+        spelled[dest] = key
         if dest not in actions:
             raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(actions)}")
         action = actions[dest]
@@ -397,7 +419,9 @@ def _embed_config(args):
     return EmbedConfig.from_namespace(args)
 
 
-def _dataset_options(args) -> dict:
+def _dataset_options(args, *, needs_dataset: bool = True) -> dict:
+    """The source options the flags give; without ``--dataset`` they are refused (``needs_dataset``;
+    score takes its dataset from the bank instead)."""
     from .sources import resolve_source  # noqa: F401 - registers the sources
 
     options = {}
@@ -409,7 +433,7 @@ def _dataset_options(args) -> dict:
             options[key] = value
     given = [f"--{flag.replace('_', '-').replace('dataset-', '')}" for flag, key in _SOURCE_FLAGS
              if getattr(args, flag, None) is not None and key != "allow_outside_root"]
-    if given and not args.dataset:
+    if given and not args.dataset and needs_dataset:
         raise ValueError(f"{', '.join(given)} needs --dataset")
     return options
 
@@ -453,10 +477,10 @@ def _run_analyze(args) -> int:
     config = _embed_config(args)
     result = analyze(args.source, args.out, embed=config, dataset_options=_dataset_options(args), progress=not args.quiet,
                      **_fit_options(args))
-    _save_config(args.out, args, config)
-    if result.interrupted:
+    if result.interrupted:  # nothing of the run's outputs is replaced: only the store holds the new work
         print(f"interrupted: {result.embedded} images embedded and kept under {args.out}; run the same command to resume", file=sys.stderr)
         return 130
+    _save_config(args.out, args, config)
     if args.report:
         from .report import write_report
 
@@ -474,6 +498,10 @@ def _run_embed(args) -> int:
     config = _embed_config(args)
     samples, embeddings, result = embed_source(args.source, args.out, embed=config, dataset_options=_dataset_options(args),
                                                progress=not args.quiet)
+    if result.interrupted:  # a sample list of the images done so far would be taken for the whole source
+        print(f"interrupted: {result.embedded} images embedded and kept in {args.out / 'store'}; no sample list or export "
+              "written. Run the same command to resume", file=sys.stderr)
+        return 130
     _write_sample_list(args.out, samples, result)
     _save_config(args.out, args, config)
     if args.export:
@@ -481,7 +509,7 @@ def _run_embed(args) -> int:
     if not args.quiet:
         print(f"embedded {result.embedded} new, {result.reused} reused, {len(result.errors)} skipped (errors.csv) "
               f"into {args.out / 'store' / result.model_id}")
-    return 130 if result.interrupted else 0
+    return 0
 
 
 def _write_sample_list(out: Path, samples, result) -> None:
@@ -616,8 +644,14 @@ def _split_ids(split_file, folder: Path, bank) -> list[str]:
 
     if split_file is not None:
         return read_split_file(split_file)
+    from .bank import file_digest
+
     ids = list(bank.sample_ids)
     errors = folder / "errors.csv"
+    recorded = (bank.meta.get("files") or {}).get("errors.csv")
+    if recorded is not None and (not errors.is_file() or file_digest(errors) != recorded):
+        raise ValueError(f"{errors} is not the errors.csv the run that made this bank wrote (missing, or replaced by another "
+                         "run): the ids it skipped cannot be known. Run analyze again, or pass --split-file")
     if errors.is_file():
         with open(errors, newline="", encoding="utf-8") as handle:
             ids += [row["sample_id"] for row in csv.DictReader(handle)]
@@ -661,9 +695,7 @@ def _run_explain(args) -> int:
 def _run_score(args) -> int:
     from .score import score
 
-    options = {"dataset": args.dataset} if args.dataset else {}
-    if args.split:
-        options["split"] = args.split
+    options = _dataset_options(args, needs_dataset=False)
     table = score(args.bank, args.source, args.out, k=args.k, novelty_quantile=args.novelty_quantile, eta=args.eta, gamma=args.gamma,
                   batch_size=args.batch_size, workers=args.workers, device=args.device, progress=not args.quiet,
                   dataset_options=options, model=args.model)
@@ -763,8 +795,15 @@ def main(argv=None) -> int:
         where = f"{_printable(error.filename)}: " if error.filename else ""
         print(f"datasetequity: error: {where}{error.strerror or error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:
         out = getattr(args, "out", None)
+        if interrupt.args:  # the command said what it kept
+            print(f"datasetequity: {_printable(interrupt.args[0])}; run the same command to resume", file=sys.stderr)
+            return 130
+        if args.command == "score":
+            print(f"datasetequity: interrupted; nothing written (the new embeddings are kept in {_printable(args.bank)}'s "
+                  "store), run the same command to resume", file=sys.stderr)
+            return 130
         kept = f"; what was embedded is kept in {_printable(out)}, run the same command to resume" if out else ""
         print(f"datasetequity: interrupted{kept}", file=sys.stderr)
         return 130

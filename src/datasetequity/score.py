@@ -19,7 +19,7 @@ from ._validation import check_embeddings
 from .bank import LikelihoodBank, resolve_bank_folder
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
-__all__ = ["bank_embeddings", "knn_agreement", "score"]
+__all__ = ["bank_embeddings", "knn_agreement", "score", "source_options_for_scoring"]
 
 
 def bank_embeddings(bank: LikelihoodBank, folder) -> np.ndarray:
@@ -64,8 +64,12 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
         raise ValueError(f"the bank was embedded with {info.get('model')!r}; scoring with {model!r} would compare different spaces")
     config = EmbedConfig.from_record(info, device=device, batch_size=batch_size, workers=workers)
     fitted = DatasetEquity.load(folder)
-    samples, new, _ = embed_source(source, folder, embed=config, dataset_options=dataset_options, progress=progress,
-                                   errors_file="score_errors.csv", expected_model_id=info["id"])
+    dataset_options = source_options_for_scoring(bank.meta.get("source") or {}, dataset_options)
+    samples, new, result = embed_source(source, folder, embed=config, dataset_options=dataset_options, progress=progress,
+                                        errors_file="score_errors.csv", expected_model_id=info["id"])
+    if result.interrupted:  # a table of the images done so far would pass for the whole source's
+        raise KeyboardInterrupt(f"scoring interrupted after {result.embedded} new embeddings (kept in {folder / 'store'}); "
+                                "nothing written")
     if not samples:
         raise ValueError(f"no new image could be embedded; see {folder / 'score_errors.csv'}")
     table = fitted.place(new, k=k, novelty_quantile=novelty_quantile, sample_ids=[s.sample_id for s in samples])
@@ -77,6 +81,59 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
         with atomic_path(out) as tmp:
             table.to_parquet(tmp, index=False)
     return table
+
+
+# Options that choose the same thing together: one given means the other is not taken from the bank.
+_TOGETHER = ({"split", "split_file"}, {"annotations", "images"})
+# Options whose value decides which images make one sample's embedding: another value is another space.
+_VIEW_OPTIONS = ("cameras",)
+
+
+def _option_value(key: str, value):
+    if key == "cameras":
+        return tuple(c.strip() for c in value.split(",") if c.strip()) if isinstance(value, str) else tuple(value)
+    return value
+
+
+def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
+    """The options to read a scoring source with: those given, the rest from how the bank's
+    own source was read (``bank.json``'s ``source``).
+
+    Without ``dataset`` the bank's dataset is used when it was a registered dataset (not a
+    plain folder or manifest, which are told apart by SOURCE itself). An option that decides
+    which images make one sample (``cameras``) must equal the bank's: a sample made of other
+    cameras would be compared with embeddings of another kind, so it is refused, as is a
+    multi-camera bank scored from another kind of source.
+    """
+    from .sources import resolve_source  # noqa: F401 - registers the sources
+    from .sources.registry import source_options
+
+    given = {k: v for k, v in dict(given or {}).items() if v is not None}
+    bank_dataset = recorded.get("name")
+    if "dataset" not in given and bank_dataset not in (None, "folder", "manifest"):
+        given["dataset"] = bank_dataset
+    dataset = given.get("dataset")
+    if dataset is None or dataset != bank_dataset:
+        views = recorded.get("cameras")
+        if views is not None and len(views) > 1:
+            raise ValueError(f"the bank's samples are the combined embeddings of cameras {', '.join(views)} ({bank_dataset}); "
+                             f"images read as {dataset or 'a folder or manifest'} would be single images in another space. "
+                             f"Score with --dataset {bank_dataset}")
+        return given
+    accepted = set(source_options(dataset))
+    for key, value in recorded.items():
+        if key not in accepted or value is None or key in given:
+            continue
+        if any(key in group and group & set(given) for group in _TOGETHER):
+            continue
+        given[key] = value
+    for key in _VIEW_OPTIONS:
+        if key in recorded and recorded[key] is not None and key in given:
+            if _option_value(key, given[key]) != _option_value(key, recorded[key]):
+                raise ValueError(f"the bank's samples combine {key} {', '.join(_option_value(key, recorded[key]))}; scoring "
+                                 f"with {key} {', '.join(_option_value(key, given[key]))} would put the images in another "
+                                 f"space. Score with the bank's --{key} (the default)")
+    return given
 
 
 def knn_agreement(embeddings, labels, k: int = 10) -> dict:

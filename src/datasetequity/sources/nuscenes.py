@@ -104,7 +104,7 @@ class NuScenesSource(Source):
 
     def describe(self) -> dict:
         return super().describe() | {"version": self.version, "split": self.split, "cameras": list(self.cameras),
-                                     "split_file": str(self.split_file) if self.split_file else None}
+                                     "split_file": str(Path(self.split_file).resolve()) if self.split_file else None}
 
     def _scene_names(self, scenes: list) -> set[str]:
         if self.split_file is not None:
