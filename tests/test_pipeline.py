@@ -115,11 +115,24 @@ def test_fit_keeps_the_sample_ids_for_the_bank():
     ids = [f"frame_{i:03d}" for i in range(len(X))]
     bank = DatasetEquity(projection="none", eps=3.0).fit(X, sample_ids=ids).to_bank()
     assert bank.sample_ids == ids
-    with pytest.warns(FutureWarning, match="sample_ids"):
-        old_style = DatasetEquity(projection="none", eps=3.0).fit(X, ids)
-    assert old_style.to_bank().sample_ids == ids  # was "0".."39", silently
+    # The second argument is scikit-learn's y and is ignored (its one release as the ids is over):
+    # a bank without ids is refused, never keyed by row numbers.
+    with pytest.raises(ValueError, match="no sample ids"):
+        DatasetEquity(projection="none", eps=3.0).fit(X, ids).to_bank()
     with pytest.raises(ValueError, match="no sample ids"):
         DatasetEquity(projection="none", eps=3.0).fit(X).to_bank()
+
+
+def _sklearn_checks():
+    from sklearn.utils.estimator_checks import parametrize_with_checks
+
+    # No check is expected to fail: an entry here would need its reason, and none is needed.
+    return parametrize_with_checks([DatasetEquity(projection="pca", likelihood="cluster")], expected_failed_checks=lambda e: {})
+
+
+@_sklearn_checks()
+def test_scikit_learn_estimator_checks(estimator, check):
+    check(estimator)
 
 
 def test_estimator_is_a_scikit_learn_estimator():

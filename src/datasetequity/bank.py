@@ -152,6 +152,19 @@ def resolve_bank_folder(path) -> Path:
     return folder
 
 
+def _check_chosen_column(table: pd.DataFrame, meta: dict, table_path: Path) -> None:
+    """bank.json's ``parameters.likelihood`` must name the estimator whose column is the table's
+    ``likelihood``: weights and exports read the column, score the parameter."""
+    name = (meta.get("parameters") or {}).get("likelihood")
+    column = f"likelihood_{name}"
+    if name is None or column not in table or "likelihood" not in table:
+        return
+    chosen = table["likelihood"].to_numpy(dtype=np.float64)
+    if not np.allclose(chosen, table[column].to_numpy(dtype=np.float64), rtol=0, atol=1e-12, equal_nan=True):
+        raise ValueError(f"{table_path.parent / META_FILE} says the likelihood is {name!r}, but the table's likelihood column is "
+                         f"not its {column}: was bank.json edited? Refit to choose another estimator")
+
+
 class LikelihoodBank:
     """Per-sample likelihoods keyed by sample id.
 
@@ -306,18 +319,21 @@ class LikelihoodBank:
             table = pq.read_table(table_path).to_pandas()
         except Exception as error:  # pyarrow raises several types for a damaged file
             raise ValueError(f"{table_path} is not a readable Parquet bank: {error}") from None
+        _check_chosen_column(table, meta, table_path)
         if "fingerprint" in table:
             # Format 1 joined a sample's fingerprints with spaces; 2 keeps a list.
             table["fingerprint"] = [value.split() if isinstance(value, str) else list(value) if value is not None else []
                                     for value in table["fingerprint"]]
         return cls(table, meta)
 
-    def save(self, folder, *, fitted: dict | None = None) -> Path:
+    def save(self, folder, *, fitted: dict | None = None, companions: dict | None = None) -> Path:
         """Write ``bank.parquet`` and ``bank.json`` (and ``fitted.npz``, the arrays
         :meth:`DatasetEquity.load` needs, when given) into ``folder``; return the folder.
 
         Each file is written atomically, and ``bank.json`` last, holding the digests of the
         others: a reader detects a table or fitted model that does not go with it.
+        ``companions`` (name -> path of a file already written beside it, such as the run's
+        ``errors.csv``) have their digests recorded too.
         """
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -336,6 +352,8 @@ class LikelihoodBank:
         with atomic_path(folder / BANK_FILE) as tmp:
             pq.write_table(pa.Table.from_pandas(self._table, preserve_index=False), tmp)
             files[BANK_FILE] = file_digest(tmp)
+        for name, path in (companions or {}).items():
+            files[name] = file_digest(path)
         meta["files"] = files
         write_json_atomic(folder / META_FILE, meta.to_dict())
         self.meta = meta

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import hashlib
+import json
 import platform
 import time
 import warnings
@@ -262,16 +263,13 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         """Fit on ``X`` (n_samples, n_features); returns ``self``.
 
         ``y`` is ignored, as scikit-learn's unsupervised estimators do; the rows' ids go in
-        ``sample_ids`` and are kept for :meth:`to_bank`. (``fit(X, ids)`` used to take the ids
-        second: for one release such a ``y`` is still taken as the ids, with a warning.)
+        ``sample_ids`` and are kept for :meth:`to_bank`.
         """
-        if y is not None and sample_ids is None:
-            warnings.warn("DatasetEquity.fit(X, ids): pass the ids as fit(X, sample_ids=ids); the second argument is "
-                          "scikit-learn's y, which this estimator ignores. Taken as the sample ids for this release.",
-                          FutureWarning, stacklevel=2)
-            sample_ids = y
         self.validate()
         ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        # scikit-learn's own input checks (sparse, complex, object and empty input refused in its
+        # words; n_features_in_ set), then ours (non-finite rows named by their sample id).
+        X = _validate_data(self, X)
         X = check_embeddings(X, ids=ids)
         if ids is not None:
             ids = check_sample_ids(ids, X.shape[0])
@@ -441,6 +439,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         arrays = {"space": np.ascontiguousarray(self.space_, dtype=np.float32)}
         if self.pca_ is not None:
             arrays.update(pca_mean=self.pca_.mean, pca_components=self.pca_.components)
+        # What binds the state to its bank by content: the rows' ids, in the order of "space",
+        # and the parameters it was fitted with (load() checks both against the bank).
+        if self.sample_ids_ is not None:
+            arrays["sample_ids"] = np.asarray(self.sample_ids_, dtype=str)
+        arrays["parameters"] = np.asarray(_canonical_json(self.params_))
         return arrays
 
     @classmethod
@@ -468,6 +471,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
                 arrays = {key: arrays[key] for key in arrays.files}
         except Exception as error:
             raise ValueError(f"{fitted} is not a readable fitted model: {error}") from None
+        arrays = _bound_to_bank(arrays, bank, fitted, checked_by_digest=digest is not None)
         params = bank.meta.get("parameters", {})
         names = cls().get_params().keys()
         model = cls(**{k: v for k, v in params.items() if k in names and k not in ("eps",)})
@@ -475,6 +479,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         if len(arrays["space"]) != len(table):
             raise ValueError(f"{fitted} holds {len(arrays['space'])} samples, the bank {len(table)}: they do not belong together")
         model.sample_ids_ = table["sample_id"].tolist()
+        model.n_features_in_ = int(arrays["pca_mean"].shape[0] if "pca_mean" in arrays else arrays["space"].shape[1])
         dims = 3 if params.get("projection") in ("tsne3d", "pca") else 2 if params.get("projection") == "tsne2d" else 0
         model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
         model.space_ = arrays["space"]
@@ -504,6 +509,54 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"])
         model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()))
         return model
+
+
+def _canonical_json(value) -> str:
+    from ._io import _json_default
+
+    return json.dumps(json.loads(json.dumps(value, default=_json_default)), sort_keys=True)
+
+
+def _bound_to_bank(arrays: dict, bank: LikelihoodBank, fitted: Path, *, checked_by_digest: bool) -> dict:
+    """The fitted arrays in the bank's row order, after checking that they are this bank's.
+
+    The state records the ids of its rows and its parameters; a bank whose rows were reordered
+    (re-saved through the API) gets the rows realigned by id, and one with other samples, or a
+    bank.json whose parameters were edited, is refused. State written before it recorded them
+    is trusted only while bank.json's digest of it holds.
+    """
+    ids = bank.to_pandas()["sample_id"].astype(str).to_numpy()
+    if "sample_ids" not in arrays:
+        if not checked_by_digest:
+            raise ValueError(f"{fitted} cannot be shown to belong to the bank beside it (bank.json records no digest of it, "
+                             "and it predates the ids it now records): run analyze on the folder again to rewrite it")
+        return arrays
+    fitted_ids = arrays["sample_ids"].astype(str)
+    if len(fitted_ids) != len(ids) or not np.array_equal(np.sort(fitted_ids), np.sort(ids)):
+        extra = sorted(set(ids) - set(fitted_ids))[:3]
+        raise ValueError(f"{fitted} was fitted on other samples than bank.parquet holds ({len(fitted_ids)} against {len(ids)}"
+                         + (f"; e.g. {extra} are not in it" if extra else "") + "): run the command that made the bank again")
+    if "parameters" in arrays:
+        recorded = json.loads(str(arrays["parameters"]))
+        stated = json.loads(_canonical_json(bank.meta.get("parameters", {})))
+        changed = sorted(k for k in set(recorded) | set(stated) if recorded.get(k) != stated.get(k))
+        if changed:
+            raise ValueError(f"bank.json's parameters are not those the fitted state beside it was fitted with ({', '.join(changed)} "
+                             f"differ: fitted with {', '.join(f'{k}={recorded.get(k)!r}' for k in changed[:3])}); was bank.json "
+                             "edited? Refit (analyze or cluster) to change parameters")
+    if not np.array_equal(fitted_ids, ids):  # the same samples in another order: follow the bank's
+        order = {sample_id: row for row, sample_id in enumerate(fitted_ids)}
+        rows = np.fromiter((order[i] for i in ids), dtype=np.int64, count=len(ids))
+        arrays = {**arrays, "space": arrays["space"][rows], "sample_ids": fitted_ids[rows]}
+    return arrays
+
+
+def _validate_data(estimator, X):
+    try:
+        from sklearn.utils.validation import validate_data
+    except ImportError:  # scikit-learn < 1.6
+        return estimator._validate_data(X, reset=True, dtype=[np.float64, np.float32], force_all_finite=False)
+    return validate_data(estimator, X, reset=True, dtype=[np.float64, np.float32], ensure_all_finite=False)
 
 
 def _is_real(value) -> bool:
@@ -602,7 +655,7 @@ def embed_source(source, out, *, embed: EmbedConfig | None = None, dataset_optio
                              expected_model_id=expected_model_id)
 
 
-def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file="errors.csv",
+def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file: str | None = "errors.csv",
                   expected_model_id: str | None = None):
     from .decode import DEFAULT_MAX_PIXELS
     from .engines import embed_items
@@ -623,6 +676,7 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
 
     start = time.perf_counter()
     samples = source.samples()
+    _check_metadata(samples)
     result.errors.extend(getattr(source, "skipped", []))
     if not samples:
         looked = f" (looked for {', '.join(source.extensions)})" if getattr(source, "extensions", None) else ""
@@ -692,7 +746,11 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
         elif all(fp in store for fp in fps):
             kept.append(sample)
     result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
-    _write_errors(out / errors_file, result.errors)
+    # An interrupted pass replaces nothing: the errors it saw are only part of the run's (the
+    # store keeps what it embedded, and the same command resumes). analyze writes its errors
+    # itself, with the bank (errors_file None).
+    if errors_file is not None and not report.interrupted:
+        _write_errors(out / errors_file, result.errors)
     start = time.perf_counter()
     embeddings = store.combined([image_fps[s.sample_id] for s in kept], config.view_combine)
     result.timings["load"] = time.perf_counter() - start
@@ -700,6 +758,42 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
     result.source = source.describe()
     result.image_fingerprints = {s.sample_id: image_fps[s.sample_id] for s in kept}
     return kept, embeddings, result
+
+
+def _check_metadata(samples) -> None:
+    """Metadata the bank can hold, settled before any image is embedded.
+
+    A source column named like one of the bank's own (``cluster_id``, ``x``,
+    ``likelihood_cluster``...) would be dropped or would replace it: it is renamed
+    ``source_<name>``, with a warning naming it. A column whose values mix kinds (text for
+    some samples, numbers for others) cannot be written to Parquet: it is kept as text, with
+    a warning, instead of failing at the end of the run.
+    """
+    from .bank import CORE_COLUMNS
+
+    names = {key for sample in samples for key in sample.metadata}
+    reserved = set(CORE_COLUMNS) | {"fingerprint"}
+    for name in sorted(names & reserved):
+        new = f"source_{name}"
+        while new in names:
+            new = f"source_{new}"
+        warnings.warn(f"the source's metadata column {name!r} is one of the bank's own columns: kept as {new!r}", UserWarning,
+                      stacklevel=3)
+        for sample in samples:
+            if name in sample.metadata:
+                sample.metadata[new] = sample.metadata.pop(name)
+        names.add(new)
+    kinds: dict = {}
+    for sample in samples:
+        for key, value in sample.metadata.items():
+            if value is not None:
+                kinds.setdefault(key, set()).add("bool" if isinstance(value, bool) else "number" if isinstance(value, (int, float))
+                                                 else "text" if isinstance(value, str) else type(value).__name__)
+    for key in sorted(k for k, found in kinds.items() if len(found) > 1):
+        warnings.warn(f"metadata column {key!r} holds {' and '.join(sorted(kinds[key]))} values: kept as text", UserWarning, stacklevel=3)
+        for sample in samples:
+            if sample.metadata.get(key) is not None:
+                sample.metadata[key] = str(sample.metadata[key])
 
 
 class _ReadError(OSError):
@@ -734,10 +828,12 @@ def analyze(source, out, *, embed: EmbedConfig | None = None, dataset_options: d
     config, fit_options = _split_options(options, embed)
     estimator = _estimator(fit_options)
     with RunLock(out):
-        samples, embeddings, result = _embed_source(source, out, config, dataset_options=dataset_options, progress=progress)
+        samples, embeddings, result = _embed_source(source, out, config, dataset_options=dataset_options, progress=progress,
+                                                    errors_file=None)
         if result.interrupted:
             return result
         if not samples:
+            _write_errors(result.out / "errors.csv", result.errors)
             raise ValueError(f"no image could be embedded; see {result.out / 'errors.csv'} for the reasons")
         metadata = pd.DataFrame([s.metadata for s in samples]) if any(s.metadata for s in samples) else pd.DataFrame(index=range(len(samples)))
         # Which stored embeddings the bank was fitted on: quality and reruns need them.
@@ -745,7 +841,7 @@ def analyze(source, out, *, embed: EmbedConfig | None = None, dataset_options: d
         meta = {"model": result.model, "source": result.source}
         result.bank = fit_bank(
             [s.sample_id for s in samples], embeddings, result.out, paths=[s.relpath for s in samples],
-            metadata=metadata, meta=meta, errors=len(result.errors), timings=result.timings, estimator=estimator,
+            metadata=metadata, meta=meta, errors=result.errors, timings=result.timings, estimator=estimator,
         )
         return result
 
@@ -765,10 +861,15 @@ def _fields(cls):
     return fields(cls)
 
 
-def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors: int = 0, timings=None,
+def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors=0, timings=None,
              estimator: DatasetEquity | None = None, **fit_options) -> LikelihoodBank:
     """Fit :class:`DatasetEquity` on embeddings and save the bank (and the fitted model
-    :meth:`DatasetEquity.load` reads) under ``out``."""
+    :meth:`DatasetEquity.load` reads) under ``out``.
+
+    ``errors`` is the count of skipped inputs, or their ``(sample_id, path, stage, reason)``
+    rows: then ``errors.csv`` is written with the bank, only once the fit has succeeded, and
+    ``bank.json`` records its digest, so a bank never stands beside another run's errors.
+    """
     if estimator is None:
         estimator = _estimator(fit_options)
     elif fit_options:
@@ -786,10 +887,14 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
         {
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "versions": package_versions(),
-            "skipped_inputs": errors,
+            "skipped_inputs": errors if isinstance(errors, int) else len(errors),
             "warnings": [str(w.message) for w in caught if issubclass(w.category, UserWarning)],
         }
     )
     bank = estimator.to_bank(paths=paths, metadata=metadata, meta=record)
-    bank.save(out, fitted=estimator.fitted_arrays())
+    companions = {}
+    if not isinstance(errors, int):
+        _write_errors(Path(out) / "errors.csv", errors)
+        companions["errors.csv"] = Path(out) / "errors.csv"
+    bank.save(out, fitted=estimator.fitted_arrays(), companions=companions)
     return bank
