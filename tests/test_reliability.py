@@ -10,6 +10,7 @@ bad input, outputs that other users can read.
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -370,3 +371,227 @@ def test_zero_and_empty_values_are_refused_not_clamped(sample_folder, tmp_path, 
     empty.save(tmp_path / "empty")
     assert main(["weights", str(tmp_path / "empty"), "--out", str(tmp_path / "w.csv")]) == 0
     assert "nan" not in capsys.readouterr().out
+
+
+# == Round three: an interrupted or edited run never leaves a wrong result behind ==============
+# The CLI with Ctrl-C handled as in a terminal (see _SLOW_PROJECTION); small shards and one image
+# per batch, so that a signal lands mid-embedding.
+_INTERRUPTIBLE = """
+import signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)
+from datasetequity.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+_SLOW = ["--workers", "0", "--batch-size", "1", "--shard-size", "2"]
+
+
+def _interrupt_after_first_shard(store_folder, *args):
+    already = len(_shards(store_folder))
+    process = _cli(*args, command=[sys.executable, "-c", _INTERRUPTIBLE])
+    _wait_for(lambda: len(_shards(store_folder)) > already, process)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=180)
+    return process.returncode, stderr.decode()
+
+
+@pytest.fixture(scope="module")
+def pca_run(sample_folder, tmp_path_factory):
+    """A finished run over the sample (PCA projection: quick), copied by tests that change it."""
+    out = tmp_path_factory.mktemp("r3") / "run"
+    assert main(["analyze", str(sample_folder), "--out", str(out), "--projection", "pca", "--quiet", "--no-report"]) == 0
+    return out
+
+
+def _copy_run(run, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(run, tmp_path / "run"))
+
+
+def test_r3_1_ctrl_c_during_score_writes_nothing_and_exits_130(pca_run, tmp_path, china):
+    run = _copy_run(pca_run, tmp_path)
+    write_photos(tmp_path / "new", china, 40, seed=7)  # images the store has not seen
+    out = tmp_path / "scores.parquet"
+    code, text = _interrupt_after_first_shard(run, "score", run, tmp_path / "new", "--out", out, "--batch-size", "1", "--workers", "0", "--quiet")
+    assert code == 130 and "Traceback" not in text, text[-2000:]  # was 0, with 8 of 45 rows written
+    assert not out.exists() and "nothing written" in text
+
+
+def test_r3_2_an_interrupted_rerun_replaces_none_of_the_runs_outputs(sample_folder, tmp_path, china):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(sample_folder, data)
+    (data / "broken.jpg").write_bytes(b"not an image")
+    out = tmp_path / "run"
+    assert main(["analyze", str(data), "--out", str(out), "--projection", "pca", "--quiet", "--no-report"]) == 0
+    before = {name: (out / name).read_bytes() for name in ("bank.parquet", "bank.json", "errors.csv", "config.toml", "fitted.npz")}
+    write_photos(data / "more", china, 30, seed=3)
+    code, text = _interrupt_after_first_shard(out, "analyze", data, "--out", out, "--projection", "tsne3d", "--quiet", "--no-report", *_SLOW)
+    assert code == 130, text[-2000:]
+    assert {name: (out / name).read_bytes() for name in before} == before  # errors.csv and config.toml were replaced
+    # The dd3d export's guard reads the run's own errors.csv: a replaced one is refused.
+    (out / "errors.csv").write_text("sample_id,path,stage,reason\n", encoding="utf-8")
+    assert main(["export", str(out), "--format", "dd3d", "--out", str(tmp_path / "x.pkl")]) == 2
+    assert not (tmp_path / "x.pkl").exists()
+
+
+def test_r3_3_ctrl_c_during_embed_keeps_the_store_and_writes_no_sample_list(sample_folder, tmp_path):
+    out = tmp_path / "emb"
+    code, text = _interrupt_after_first_shard(out, "embed", sample_folder, "--out", out, "--export", tmp_path / "e.parquet", "--quiet", *_SLOW)
+    assert code == 130 and "interrupted" in text, text[-2000:]
+    assert not (out / "samples.parquet").exists() and not (tmp_path / "e.parquet").exists()
+    assert _shards(out)  # the work is kept
+    with pytest.raises(SystemExit, match="not an 'embed' output folder"):  # no 8-sample bank from it
+        main(["cluster", str(out), "--out", str(tmp_path / "bank"), "--quiet"])
+
+
+def test_r3_4_a_bank_resaved_with_its_rows_reordered_still_scores_right(pca_run, tmp_path, sample_folder):
+    from datasetequity.score import score
+
+    run = _copy_run(pca_run, tmp_path)
+    bank = LikelihoodBank.load(run)
+    LikelihoodBank(bank.to_pandas().sort_values("likelihood", kind="stable"), bank.meta).save(run)
+    table = score(run, sample_folder, progress=False).set_index("sample_id")
+    stored = LikelihoodBank.load(run).to_pandas().set_index("sample_id")
+    assert (table["nearest_id"] == table.index).all()  # was 45 of 45 matched to the wrong neighbour
+    np.testing.assert_allclose(table["likelihood"], stored.loc[table.index, "likelihood"])
+    # A bank of other samples than the fitted state's is refused, not placed against.
+    LikelihoodBank(bank.to_pandas().iloc[:40], bank.meta).save(run)
+    with pytest.raises(ValueError, match="fitted on other samples"):
+        score(run, sample_folder, progress=False)
+
+
+@pytest.mark.parametrize("key,value", [("likelihood", "density"), ("normalize_embeddings", False)])
+def test_r3_5_an_edited_bank_json_is_refused(pca_run, tmp_path, sample_folder, key, value, capsys):
+    from datasetequity.score import score
+
+    run = _copy_run(pca_run, tmp_path)
+    meta = json.loads((run / "bank.json").read_text())
+    meta["parameters"][key] = value
+    (run / "bank.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="edited"):
+        score(run, sample_folder, progress=False)
+    if key == "likelihood":  # weights and exports read the table's column: the same refusal
+        assert main(["weights", str(run), "--out", str(tmp_path / "w.csv")]) == 2
+        assert "edited" in capsys.readouterr().err
+
+
+def test_r3_6_toml_settings_in_two_places_or_two_spellings_are_refused(sample_folder, tmp_path, capsys):
+    cases = {"mixed.toml": ('seed = 3\n[datasetequity]\nmin_samples = 4\n', r"both at the top level \(seed\)"),
+             "spelled.toml": ('min-samples = 3\nmin_samples = 4\n', "'min-samples' and 'min_samples' are the same setting")}
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(SystemExit, match=message):
+            main(["analyze", str(sample_folder), "--out", str(tmp_path / "o"), "--config", str(tmp_path / name)])
+
+
+def test_r3_7_a_duplicate_key_inside_one_shard_is_recorded(tmp_path, flower):
+    import io
+    import tarfile
+
+    from datasetequity.sources import create_source
+
+    def jpeg(k):
+        buffer = io.BytesIO()
+        Image.fromarray(flower[k * 20:k * 20 + 64, :96]).save(buffer, "JPEG")
+        return buffer.getvalue()
+
+    with tarfile.open(tmp_path / "dup.tar", "w") as tar:
+        for name, data in (("a.jpg", jpeg(0)), ("b.jpg", jpeg(1)), ("a.jpg", jpeg(2))):
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    source = create_source("webdataset", tmp_path / "dup.tar")
+    assert [s.sample_id for s in source.samples()] == ["a", "b"]
+    assert [row[0] for row in source.skipped] == ["a"] and "appears twice in the shard" in source.skipped[0][3]
+
+
+def test_r3_8_15_metadata_named_like_bank_columns_or_of_mixed_kinds_is_kept(sample_folder, tmp_path):
+    photos = sorted(sample_folder.rglob("*.jpg"))[:12]
+    rows = [{"id": f"f{k}", "path": str(p), "cluster_id": k % 3, "x": 0.5 * k, "likelihood_cluster": "mine",
+             "weather": "rain" if k % 2 else 3} for k, p in enumerate(photos)]
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    with pytest.warns(UserWarning) as caught:
+        result = analyze(tmp_path / "m.jsonl", tmp_path / "run", progress=False, projection="pca", dataset_options={"allow_outside_root": True})
+    messages = " ".join(str(w.message) for w in caught)
+    assert "'cluster_id' is one of the bank's own columns: kept as 'source_cluster_id'" in messages
+    assert "'weather' holds number and text values: kept as text" in messages
+    table = LikelihoodBank.load(tmp_path / "run").to_pandas().set_index("sample_id")
+    assert table.loc["f4", "source_cluster_id"] == 1 and table.loc["f4", "source_x"] == 2.0
+    assert table.loc["f4", "source_likelihood_cluster"] == "mine" and table.loc["f4", "weather"] == "3"
+    assert table["cluster_id"].dtype.kind == "i" and len(result.bank) == 12
+
+
+def test_r3_9_null_ids_are_refused_and_integral_ids_stay_integral(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datasetequity.embedding.precomputed import load_precomputed
+
+    vectors = pa.FixedSizeListArray.from_arrays(pa.array(np.arange(12, dtype=np.float32)), 4)
+    pq.write_table(pa.table({"sample_id": pa.array([1.0, None, 3.0]), "embedding": vectors}), tmp_path / "null.parquet")
+    with pytest.raises(ValueError, match="row 1 .*sample id is null"):
+        load_precomputed(tmp_path / "null.parquet")
+    pq.write_table(pa.table({"sample_id": pa.array([1.0, 2.0, 3.0]), "embedding": vectors}), tmp_path / "float.parquet")
+    assert load_precomputed(tmp_path / "float.parquet")[0] == ["1", "2", "3"]  # was "1.0", "2.0", "3.0"
+
+
+def test_r3_9_hf_null_ids_are_refused_by_row(tmp_path, flower):
+    datasets = pytest.importorskip("datasets", reason="the dev extra installs datasets")
+    import io
+
+    from datasetequity.sources import create_source
+
+    buffer = io.BytesIO()
+    Image.fromarray(flower[:64, :96]).save(buffer, "JPEG")
+    data = datasets.Dataset.from_dict({"image": [{"bytes": buffer.getvalue(), "path": None}] * 3, "uid": [7, None, 9]},
+                                      features=datasets.Features({"image": datasets.Image(), "uid": datasets.Value("int64")}))
+    data.to_parquet(str(tmp_path / "d.parquet"))
+    with pytest.raises(ValueError, match="row 1 .*'uid'.*null"):
+        create_source("hf", tmp_path / "d.parquet", id_column="uid").samples()
+
+
+def test_r3_10_embeddings_of_huge_magnitude_give_the_same_likelihoods():
+    from sklearn.datasets import make_blobs
+
+    X, _ = make_blobs([60, 20, 5], n_features=16, random_state=0)
+    ids = [str(i) for i in range(len(X))]
+    plain = DatasetEquity(projection="pca").fit(X.astype(np.float32), sample_ids=ids)
+    huge = DatasetEquity(projection="pca").fit((X * 1e30).astype(np.float32), sample_ids=ids)
+    assert (huge.likelihood_ < 1).any()  # was 1.0 everywhere: the norms overflowed float32
+    np.testing.assert_allclose(huge.likelihood_, plain.likelihood_, atol=1e-3)
+
+
+_UNREACHABLE = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_MAX_ATTEMPTS": "1",
+                "AWS_RETRY_MODE": "standard"}
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]  # closed again once the probe is: nothing listens there
+
+
+@pytest.mark.parametrize("source,dataset", [("s3://photos/folder", None), ("s3://photos/shards/train-{000..001}.tar", "webdataset"),
+                                            ("s3://photos/shards", "webdataset")])
+def test_r3_12_an_unreachable_store_is_one_line_and_exit_3(tmp_path, source, dataset):
+    pytest.importorskip("s3fs", reason="the dev extra installs s3fs")
+    env = {**os.environ, **_UNREACHABLE, "AWS_ENDPOINT_URL": f"http://127.0.0.1:{_closed_port()}"}
+    command = [*CLI, "analyze", source, "--out", str(tmp_path / "run"), "--quiet"] + (["--dataset", dataset] if dataset else [])
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=240)
+    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert re.search(r"(cannot|could not) (list|reach|read)", done.stderr) and "s3://photos" in done.stderr
+
+
+def test_r3_13_14_hf_in_object_storage_and_an_unreachable_ray_address_are_refused(sample_folder, tmp_path, capsys):
+    assert main(["analyze", "s3://bucket/hf", "--dataset", "hf", "--out", str(tmp_path / "a"), "--quiet"]) == 2
+    assert "read from local disk only" in capsys.readouterr().err
+    from datasetequity.engines.ray import check_reachable
+
+    start = time.monotonic()
+    with pytest.raises(ConnectionError, match=r"cannot reach the Ray cluster at '127\.0\.0\.1:\d+'"):
+        check_reachable(f"127.0.0.1:{_closed_port()}", timeout=5)
+    assert time.monotonic() - start < 10

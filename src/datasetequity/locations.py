@@ -63,6 +63,27 @@ def join(base: str, relative: str) -> str:
     return base.rstrip("/") + "/" + relative.lstrip("/")
 
 
+class reaching:
+    """``with reaching(url, "list"):`` around a call to object storage: a missing object or a
+    denied access stays what it is (the caller names it), anything else (no network, no such
+    host, a server error: botocore's and aiohttp's exceptions are not OSErrors) becomes a
+    :class:`StorageError` naming the URL, which the CLI reports with exit 3, not a traceback."""
+
+    def __init__(self, url: str, doing: str = "reach"):
+        self.url, self.doing = url, doing
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        if error is None or isinstance(error, (FileNotFoundError, PermissionError, IsADirectoryError, StorageError,
+                                               ValueError, TypeError, ImportError, KeyboardInterrupt)):
+            return False
+        if isinstance(error, Exception):
+            raise StorageError(f"{self.url}: could not {self.doing} the storage: {type(error).__name__}: {error}") from None
+        return False
+
+
 def remember(url: str, info: dict) -> None:
     """Keep a listing's info of ``url`` for :func:`remote_fingerprint`."""
     _KNOWN[url] = info

@@ -70,6 +70,26 @@ def actor_options(backend, *, gpu: bool) -> dict:
     return options
 
 
+CONNECT_TIMEOUT_S = 10.0
+
+
+def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse, within ``timeout`` seconds, a Ray address nothing answers at: ``ray.init`` would
+    wait on it without bound. ``auto`` and addresses without a port are left to Ray."""
+    import socket
+
+    text = address.split("://", 1)[-1].rstrip("/")
+    host, _, port = text.rpartition(":")
+    if address == "auto" or not host or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as error:
+        raise ConnectionError(f"cannot reach the Ray cluster at {address!r} (--ray-address / RAY_ADDRESS) within "
+                              f"{timeout:g} s: {error.strerror or error}") from None
+
+
 def ray_batches(items, backend, *, batch_size: int = 32, max_pixels: int, address: str | None = None,
                 concurrency: int | None = None, num_gpus: float | None = None, num_cpus: int | None = None):
     """Yield ``(indices, vectors, bad)`` like the local engine, computed on Ray."""
@@ -78,6 +98,8 @@ def ray_batches(items, backend, *, batch_size: int = 32, max_pixels: int, addres
     address = address or os.environ.get("RAY_ADDRESS")
     started_here = not ray.is_initialized()
     if started_here:
+        if address:
+            check_reachable(address)
         kwargs = {"address": address} if address else {"num_cpus": num_cpus or os.cpu_count() or 1}
         ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True, **kwargs)
     try:

@@ -22,7 +22,18 @@ def unit_rows(embeddings) -> np.ndarray:
     [[0.6000000238418579, 0.800000011920929], [0.0, 0.0]]
     """
     rows = np.asarray(embeddings, dtype=np.float32)
-    norms = np.linalg.norm(rows, axis=1, keepdims=True)
+    with np.errstate(over="ignore", under="ignore"):
+        norms = np.linalg.norm(rows, axis=1, keepdims=True)
+    # The squares of float32 values above ~1e19 overflow (and below ~1e-23 vanish), which makes
+    # a norm inf (or 0): those rows are divided by their largest magnitude first.
+    extreme = ~np.isfinite(norms[:, 0]) | ((norms[:, 0] == 0) & np.any(rows != 0, axis=1))
+    if extreme.any():
+        scale = np.abs(rows[extreme]).max(axis=1, keepdims=True)
+        scaled = rows[extreme] / scale
+        norms[extreme] = scale * np.linalg.norm(scaled, axis=1, keepdims=True)
+        unit = rows / np.where(norms > 0, norms, 1.0)
+        unit[extreme] = scaled / np.linalg.norm(scaled, axis=1, keepdims=True)
+        return unit
     return rows / np.where(norms > 0, norms, 1.0)
 
 

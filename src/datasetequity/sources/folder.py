@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..locations import StorageError, is_url, remember, url_filesystem
+from ..locations import StorageError, is_url, reaching, remember, url_filesystem
 from .base import IMAGE_EXTENSIONS, Sample, Source, printable_name
 from .registry import register_source
 
@@ -78,9 +78,11 @@ class FolderSource(Source):
             raise FileNotFoundError(f"image folder {self.root!r} does not exist (no such bucket or prefix)") from None
         except PermissionError as error:
             raise PermissionError(f"cannot list the image folder {self.root!r}: access denied ({error})") from None
-        except OSError as error:
+        except Exception as error:  # no network, no such host, a server error: botocore's are not OSErrors
             raise StorageError(f"cannot list the image folder {self.root!r}: {type(error).__name__}: {error}") from None
-        if not listed and not fs.exists(prefix):
+        with reaching(self.root, "list"):
+            exists = bool(listed) or fs.exists(prefix)
+        if not exists:
             raise FileNotFoundError(f"image folder {self.root!r} does not exist (no such bucket or prefix)")
         found: dict[str, Sample] = {}
         base = prefix.rstrip("/") + "/"
