@@ -72,7 +72,7 @@ def real_photos(seeds) -> list[dict]:
     night, y = group == "night", np.unique(group, return_inverse=True)[1]
     rows: dict[tuple, list] = {}
     for seed in seeds:
-        points = project(embeddings, "tsne3d", seed=seed).points
+        points = project(embeddings, "tsne3d", seed=seed, normalize=False).points
         for method, options in SETTINGS:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -107,7 +107,7 @@ def main() -> None:
         true_l = sizes[y] / sizes.max()
         rare = sizes[y] < 0.1 * sizes.max()
         start = time.perf_counter()
-        points = project(X, "tsne3d", seed=seed).points
+        points = project(X, "tsne3d", seed=seed, normalize=False).points
         timings.append(time.perf_counter() - start)
         for method, options in SETTINGS:
             with warnings.catch_warnings():

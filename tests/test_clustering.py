@@ -80,8 +80,10 @@ def test_knee_eps_is_larger_than_median_on_heavy_tails(points3d):
 
 
 def test_given_eps_is_recorded(points3d):
-    result = cluster_points(points3d, eps=0.7)
+    result = cluster_points(points3d, eps=0.7, method="dbscan")
     assert result.params == {"min_samples": 5, "eps": 0.7, "eps_source": "given"}
+    # With the default method, a given eps picks DBSCAN whatever the count (HDBSCAN would ignore it).
+    assert cluster_points(np.tile(points3d, (3, 1)), eps=0.7).params["cluster_used"] == "dbscan"
 
 
 def test_min_samples_above_n_is_capped_and_recorded():
@@ -140,7 +142,7 @@ def test_dbscan_memory_is_estimated_and_refused_above_the_limit():
     assert 0.8 * expected < mean < 1.05 * expected and needed > 25_000 * mean * 8
     with pytest.raises(MemoryError, match=r"would hold about .* GB of neighbourhoods .* above the limit"):
         cluster_points(X, eps=1.0, max_dbscan_bytes=1_000_000)
-    result = cluster_points(X, eps=0.3)
+    result = cluster_points(X, eps=0.3, method="dbscan")
     assert result.params["dbscan_memory_estimate_bytes"] > 0
 
 

@@ -338,3 +338,31 @@ def test_coco_export_is_compact_utf8_and_leaves_every_field(colliding_coco, tmp_
     assert main(["export", str(run), "--format", "coco", "--annotations", str(annotations), "--out", str(annotations),
                  "--fill-missing", "common"]) == 2
     assert "is the annotation file itself" in capsys.readouterr().err and annotations.read_bytes() == before
+
+
+def test_the_functions_defaults_are_the_estimators():
+    import inspect
+
+    from datasetequity import DatasetEquity
+    from datasetequity.clustering import cluster_points
+    from datasetequity.likelihood import neighbourhood_likelihoods
+    from datasetequity.projection import project
+
+    estimator = DatasetEquity()
+    params = estimator.get_params()
+    # What the estimator's "auto" resolves to where the clusters are the likelihood, as they are
+    # for a caller who clusters project()'s points.
+    clustering = DatasetEquity(likelihood="cluster")
+    resolved = {**params, "tsne_max_samples": clustering._max_samples(), "tsne_theta": clustering._theta()}
+    names = {
+        project: {"method": "projection", "normalize": "normalize_embeddings", "pca_components": "pca_components",
+                  "perplexity": "perplexity", "seed": "seed", "n_jobs": "n_jobs", "tsne_backend": "tsne_backend",
+                  "tsne_max_samples": "tsne_max_samples", "tsne_dof": "tsne_dof", "tsne_theta": "tsne_theta"},
+        cluster_points: {"method": "cluster", "eps": "eps", "min_samples": "min_samples", "eps_method": "eps_method",
+                         "eps_quantile": "eps_quantile", "min_cluster_size": "min_cluster_size", "hdbscan_backend": "hdbscan_backend"},
+        neighbourhood_likelihoods: {"density_k": "density_k", "seed": "seed", "backend": "knn_backend"},
+    }
+    for function, mapping in names.items():
+        signature = inspect.signature(function).parameters
+        for argument, parameter in mapping.items():
+            assert signature[argument].default == resolved[parameter], f"{function.__name__}({argument}=) against {parameter}"

@@ -150,3 +150,177 @@ def test_second_run_on_the_same_folder_is_refused(sample_folder, tmp_path):
             analyze(sample_folder / "night", tmp_path / "out", progress=False)
     # Released: the next run goes ahead.
     assert len(analyze(sample_folder / "night", tmp_path / "out", progress=False).bank) == 3
+
+
+# -- Messages that name the value and what was expected (reliability round three) -------------
+def _coco_with(tmp_path, flower, file_name, extra_annotation=None):
+    import json
+
+    (tmp_path / "images").mkdir(exist_ok=True)
+    Image.fromarray(flower[:64, :96]).save(tmp_path / "images" / "a.jpg")
+    data = {"images": [{"id": 1, "file_name": file_name}], "annotations": [{"id": 1, "image_id": 1, "category_id": 1}],
+            "categories": [{"id": 1, "name": "car"}]}
+    if extra_annotation:
+        data["annotations"].append(extra_annotation)
+    (tmp_path / "ann.json").write_text(json.dumps(data))
+    return tmp_path / "ann.json"
+
+
+def _small_bank(tmp_path):
+    from datasetequity.cli import main
+
+    np.save(tmp_path / "e.npy", np.random.default_rng(0).normal(size=(40, 8)).astype(np.float32))
+    assert main(["cluster", str(tmp_path / "e.npy"), "--out", str(tmp_path / "bank"), "--projection", "pca", "--quiet"]) == 0
+    return tmp_path / "bank"
+
+
+@pytest.mark.parametrize("case", ["images_url", "file_name_up", "file_name_absolute", "unknown_image_id", "thumbnails",
+                                  "place_ids", "zero_vectors", "out_is_a_folder", "disk_full", "non_utf8_manifest",
+                                  "pca_components", "toml_type", "ids_for_parquet", "explain_list", "config_paths",
+                                  "hf_schema", "hf_truncated", "gzip_named_tar", "wds_truncated_key", "score_read_only"])
+def test_messages_name_the_value_and_what_was_expected(case, tmp_path, flower, capsys, monkeypatch):
+    from datasetequity.cli import main
+    from datasetequity.sources import create_source
+
+    def one_line_error(argv, *expected):
+        assert main([str(a) for a in argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("datasetequity: error: ") and err.count("\n") == 1, err
+        for text in expected:
+            assert text in err, err
+
+    if case == "images_url":
+        annotations = _coco_with(tmp_path, flower, "a.jpg")
+        with pytest.raises(ValueError, match="--images 's3://bucket/images': the coco source reads .* local disk only"):
+            create_source("coco", tmp_path / "images", annotations=str(annotations), images="s3://bucket/images")
+    elif case in ("file_name_up", "file_name_absolute"):
+        name = "../ann.json" if case == "file_name_up" else str(tmp_path / "ann.json")
+        annotations = _coco_with(tmp_path, flower, name)
+        with pytest.raises(ValueError, match="has file_name .* outside the images folder"):
+            create_source("coco", tmp_path / "images", annotations=str(annotations)).samples()
+    elif case == "unknown_image_id":
+        annotations = _coco_with(tmp_path, flower, "a.jpg", {"id": 2, "image_id": 99, "category_id": 1})
+        with pytest.warns(UserWarning, match="1 annotation.* name image ids that are not in 'images' \\(99\\)"):
+            samples = create_source("coco", tmp_path / "images", annotations=str(annotations)).samples()
+        assert samples[0].metadata["n_objects"] == 1
+    elif case == "thumbnails":
+        from datasetequity.cli import main
+
+        with pytest.raises(SystemExit):
+            main(["report", str(tmp_path), "--thumbnails", "x"])
+        from datasetequity.report import ReportLimits
+
+        with pytest.raises(ValueError, match=r"max_hover_thumbnails \(--thumbnails\) must be an integer >= 0, got -1"):
+            ReportLimits(max_hover_thumbnails=-1)
+    elif case == "place_ids":
+        X = np.random.default_rng(0).normal(size=(30, 4))
+        model = DatasetEquity(projection="pca").fit(X, sample_ids=[str(i) for i in range(30)])
+        with pytest.raises(ValueError, match="place\\(\\) got 2 sample ids for 3 new embeddings"):
+            model.place(X[:3], sample_ids=["a", "b"])
+    elif case == "zero_vectors":
+        X = np.random.default_rng(0).normal(size=(30, 4))
+        X[3] = 0
+        with pytest.warns(UserWarning, match="1 embedding\\(s\\) are all zeros \\(the first: '3'\\)"):
+            DatasetEquity(projection="pca").fit(X, sample_ids=[str(i) for i in range(30)])
+    elif case == "out_is_a_folder":  # was ".bank.csv.5vjh7n7b.tmp: Is a directory"
+        bank = _small_bank(tmp_path)
+        (tmp_path / "folder").mkdir()
+        one_line_error(["weights", bank, "--out", tmp_path / "folder"], f"{tmp_path / 'folder'}: is a folder", "expected the path of a file")
+    elif case == "disk_full":
+        import errno
+
+        from datasetequity import _io
+
+        bank = _small_bank(tmp_path)
+        monkeypatch.setattr(_io.tempfile, "mkstemp", lambda **kw: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device", f"{kw['dir']}/.x.tmp")))
+        one_line_error(["weights", bank, "--out", tmp_path / "w.csv"], f"{tmp_path / 'w.csv'}: No space left on device",
+                       "run the same command again")
+    elif case == "non_utf8_manifest":
+        (tmp_path / "m.csv").write_bytes("id,path\nnuit,caf\xe9.jpg\n".encode("latin-1"))
+        one_line_error(["analyze", tmp_path / "m.csv", "--out", tmp_path / "run"], f"manifest '{tmp_path / 'm.csv'}' is not UTF-8")
+    elif case == "pca_components":  # was scikit-learn's "n_components=3 must be between 0 and min(n_samples, n_features)=1"
+        np.save(tmp_path / "e.npy", np.random.default_rng(0).normal(size=(40, 8)).astype(np.float32))
+        one_line_error(["cluster", tmp_path / "e.npy", "--out", tmp_path / "b", "--pca-components", "1"],
+                       "pca_components (--pca-components) must be at least 3 for projection 'tsne3d'")
+    elif case == "toml_type":  # was "argument --eps: invalid float value"
+        (tmp_path / "c.toml").write_text('eps = "abc"\n')
+        with pytest.raises(SystemExit, match=r"c.toml: eps = 'abc' is not a number"):
+            main(["cluster", str(tmp_path / "e.npy"), "--out", str(tmp_path / "b"), "--config", str(tmp_path / "c.toml")])
+    elif case == "ids_for_parquet":  # was ignored
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        vectors = pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(12, np.float32) + 1), 4)
+        pq.write_table(pa.table({"sample_id": ["a", "b", "c"], "embedding": vectors}), tmp_path / "e.parquet")
+        (tmp_path / "ids.txt").write_text("x\ny\nz\n")
+        one_line_error(["cluster", tmp_path / "e.parquet", "--ids", tmp_path / "ids.txt", "--out", tmp_path / "b"],
+                       "--ids applies to .npy matrices only")
+    elif case == "explain_list":
+        from datasetequity import LikelihoodBank
+
+        bank = LikelihoodBank.from_arrays(list("abc"), labels=np.array([0, 0, 1]), metadata=pd.DataFrame({"tags": [["x"], ["y"], []]}))
+        bank.save(tmp_path / "bank")
+        one_line_error(["explain", tmp_path / "bank", "--by", "tags"], "column 'tags' holds lists")
+    elif case == "config_paths":  # a run's config.toml names its files absolute, to be reused from anywhere
+        np.save(tmp_path / "e.npy", np.random.default_rng(0).normal(size=(40, 8)).astype(np.float32))
+        monkeypatch.chdir(tmp_path)
+        assert main(["cluster", "e.npy", "--out", "run", "--projection", "pca", "--quiet"]) == 0
+        assert f'embeddings = "{tmp_path / "e.npy"}"' in (tmp_path / "run" / "config.toml").read_text()
+    elif case in ("hf_schema", "hf_truncated"):
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        image = pa.array([{"bytes": b"x", "path": None}], pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+        (tmp_path / "d").mkdir()
+        pq.write_table(pa.table({"image": image, "uid": ["a"], "label": [1]}), tmp_path / "d" / "train-00000-of-00002.parquet")
+        second = tmp_path / "d" / "train-00001-of-00002.parquet"
+        if case == "hf_schema":  # was "error: label"
+            pq.write_table(pa.table({"image": image, "uid": ["b"]}), second)
+            expected = "has no column(s) ['label'], which"
+        else:  # was pyarrow's message without the file's name
+            pq.write_table(pa.table({"image": image, "uid": ["b"], "label": [2]}), second)
+            second.write_bytes(second.read_bytes()[:40])
+            expected = "train-00001-of-00002.parquet is not a readable Parquet file"
+        one_line_error(["analyze", tmp_path / "d", "--dataset", "hf", "--id-column", "uid", "--out", tmp_path / "run"], expected)
+    elif case == "gzip_named_tar":  # was "an unlistable folder"
+        import gzip
+        import tarfile
+
+        buffer = io.BytesIO()
+        with tarfile.open(fileobj=buffer, mode="w") as tar:
+            data = _save(Image.fromarray(flower[:64, :96]), tmp_path / "a.jpg", "JPEG")
+            info = tarfile.TarInfo("a.jpg")
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+        (tmp_path / "s.tar").write_bytes(gzip.compress(buffer.getvalue()))
+        one_line_error(["analyze", tmp_path / "s.tar", "--dataset", "webdataset", "--out", tmp_path / "run"],
+                       "gzip-compressed data under a .tar name")
+    elif case == "wds_truncated_key":  # the dd3d export's missing ids: the sample key, not the tar member
+        import tarfile
+
+        with tarfile.open(tmp_path / "s.tar", "w") as tar:
+            for key in ("k0", "k1"):
+                data = _save(Image.fromarray(flower[:64, :96]), tmp_path / "a.jpg", "JPEG")
+                info = tarfile.TarInfo(f"{key}.jpg")
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+        with tarfile.open(tmp_path / "s.tar") as tar:
+            last = tar.getmembers()[-1]
+        (tmp_path / "s.tar").write_bytes((tmp_path / "s.tar").read_bytes()[:last.offset_data + last.size // 2])
+        source = create_source("webdataset", tmp_path / "s.tar")
+        assert [s.sample_id for s in source.samples()] == ["k0"] and [row[0] for row in source.skipped] == ["k1"]
+    elif case == "score_read_only":  # score keeps its lock, store and errors beside --out
+        from datasetequity import analyze, score as score_module
+        from datasetequity.score import score
+
+        folder = tmp_path / "images"
+        folder.mkdir()
+        for k in range(12):
+            Image.fromarray(flower[k * 10:k * 10 + 96, k * 10:k * 10 + 128]).save(folder / f"f{k}.jpg")
+        analyze(folder, tmp_path / "bank", progress=False, projection="pca")
+        before = sorted(p.name for p in (tmp_path / "bank").rglob("*"))
+        monkeypatch.setattr(score_module, "_writable", lambda folder: False)
+        with pytest.warns(UserWarning, match="cannot be written: the new embeddings, the lock and score_errors.csv go to"):
+            table = score(tmp_path / "bank", folder, tmp_path / "out" / "s.parquet", progress=False)
+        assert len(table) == 12 and (tmp_path / "out" / "s.score" / "store").is_dir()
+        assert sorted(p.name for p in (tmp_path / "bank").rglob("*")) == before

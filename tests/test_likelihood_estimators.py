@@ -280,7 +280,8 @@ def test_a_bank_older_than_an_estimator_gets_it_computed_on_load(planted, tmp_pa
     params = {k: v for k, v in bank.meta["parameters"].items() if k != "normalize_embeddings"}  # as banks before normalisation recorded
     old = LikelihoodBank(bank.to_pandas().drop(columns=["likelihood_groups", "likelihood_multiscale_groups"]),
                          {**bank.meta.to_dict(), "parameters": params})
-    old.save(tmp_path / "old", fitted=model.fitted_arrays())
+    # and a fitted state of before it recorded its parameters
+    old.save(tmp_path / "old", fitted={k: v for k, v in model.fitted_arrays().items() if k != "parameters"})
     loaded = DatasetEquity.load(tmp_path / "old")
     assert loaded.normalize_embeddings is False and loaded.pca_.normalize is False
     for name in LIKELIHOOD_ESTIMATORS:

@@ -16,7 +16,7 @@ def blobs():
 
 def test_tsne3d_is_pca_then_opentsne_with_pca_init(blobs):
     X, _ = blobs
-    projected = project(X, "tsne3d", seed=7, n_jobs=2)
+    projected = project(X, "tsne3d", seed=7, n_jobs=2, normalize=False)  # the reference sees X itself
     ours, params = projected.points, projected.params
     reduced = PCA(n_components=50, svd_solver="full", random_state=7).fit_transform(X).astype(np.float32)
     reference = openTSNE.TSNE(
@@ -61,14 +61,16 @@ def test_sklearn_backend(blobs):
 
 def test_pca_and_none(blobs):
     X, _ = blobs
-    points = project(X, "pca").points
+    points = project(X, "pca", normalize=False).points
     assert points.shape == (200, 3)
     reference = PCA(n_components=3, svd_solver="full").fit_transform(X)
     # PCA components are defined up to sign.
     np.testing.assert_allclose(np.abs(points), np.abs(reference), rtol=1e-3, atol=1e-3)
-    projected = project(X, "none")
+    projected = project(X, "none", normalize=False)
     raw, _ = projected.points, projected.params
     np.testing.assert_allclose(raw, X.astype(np.float32))
+    # The default divides each row by its norm, as DatasetEquity does.
+    np.testing.assert_allclose(project(X, "none").points, X / np.linalg.norm(X, axis=1, keepdims=True), rtol=1e-5)
 
 
 def test_pca_components_capped_by_n_and_dims():

@@ -36,7 +36,9 @@ def test_ray_engine_matches_local_and_resumes(ray_local, sample_folder, analyzed
     assert result.embedded == 45 and [e[0] for e in result.errors] == ["broken"]
     local, remote = _store(analyzed.out), _store(out)
     fingerprints = [fp for fps in LikelihoodBank.load(analyzed.out).to_pandas()["fingerprint"] for fp in fps]
-    np.testing.assert_allclose(remote.get(fingerprints), local.get(fingerprints), rtol=1e-5, atol=1e-6)
+    # The actor runs torch on its own thread count, so sums are taken in another order: seen here,
+    # one value in 57,600 off by 2e-6 (2e-5 relative) on one machine, none on another.
+    np.testing.assert_allclose(remote.get(fingerprints), local.get(fingerprints), rtol=1e-4, atol=1e-5)
     assert len(remote.shards()) == 3  # 16 + 16 + 13: the same shard layout as a local run
     # A rerun embeds nothing, like the local engine; a grown folder embeds only what is new.
     again = analyze(folder, out, engine="ray", progress=False)

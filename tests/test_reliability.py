@@ -460,6 +460,15 @@ def test_r3_4_a_bank_resaved_with_its_rows_reordered_still_scores_right(pca_run,
     LikelihoodBank(bank.to_pandas().iloc[:40], bank.meta).save(run)
     with pytest.raises(ValueError, match="fitted on other samples"):
         score(run, sample_folder, progress=False)
+    # A fitted state of the previous release (no ids, no parameters) is trusted while bank.json's
+    # digest of it holds, and refused once a re-save has dropped that digest.
+    with np.load(pca_run / "fitted.npz") as arrays:
+        previous = {k: arrays[k] for k in arrays.files if k not in ("sample_ids", "parameters")}
+    bank.save(run, fitted=previous)
+    assert DatasetEquity.load(run).space_.shape[0] == 45
+    LikelihoodBank(bank.to_pandas(), bank.meta).save(run)
+    with pytest.raises(ValueError, match="cannot be shown to belong to the bank"):
+        DatasetEquity.load(run)
 
 
 @pytest.mark.parametrize("key,value", [("likelihood", "density"), ("normalize_embeddings", False)])
@@ -587,8 +596,9 @@ def test_r3_12_an_unreachable_store_is_one_line_and_exit_3(tmp_path, source, dat
 
 
 def test_r3_13_14_hf_in_object_storage_and_an_unreachable_ray_address_are_refused(sample_folder, tmp_path, capsys):
-    assert main(["analyze", "s3://bucket/hf", "--dataset", "hf", "--out", str(tmp_path / "a"), "--quiet"]) == 2
-    assert "read from local disk only" in capsys.readouterr().err
+    for dataset in ("hf", "kitti", "coco"):  # was AttributeError: 'str' object has no attribute 'exists'
+        assert main(["analyze", "s3://bucket/data", "--dataset", dataset, "--out", str(tmp_path / "a"), "--quiet"]) == 2
+        assert f"the {dataset} source reads local files only" in capsys.readouterr().err
     from datasetequity.engines.ray import check_reachable
 
     start = time.monotonic()

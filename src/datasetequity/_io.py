@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_path", "file_blake2b", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "file_blake2b", "json_default", "write_json_atomic", "write_text_atomic"]
 
 
 def file_blake2b(path) -> str:
@@ -43,10 +44,19 @@ def _umask() -> int:
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path beside ``path``; on success fsync it and rename it over ``path``."""
+    """Yield a temporary path beside ``path``; on success fsync it and rename it over ``path``.
+
+    A failure to write (a folder where the file should be, a read-only folder, a full disk) is
+    raised naming ``path``, the file the user asked for, never the temporary file.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder; expected the path of a file to write", str(path))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as error:
+        raise _naming(error, path) from None
     # mkstemp creates 0600; an output must be readable as any file the user makes (umask).
     os.fchmod(fd, 0o666 & ~_umask())
     os.close(fd)
@@ -56,10 +66,17 @@ def atomic_path(path: str | os.PathLike):
             os.fsync(handle.fileno())
         os.replace(tmp, path)
         _fsync_dir(path.parent)
-    except BaseException:
+    except BaseException as error:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(error, OSError) and error.filename in (tmp, str(tmp)):
+            raise _naming(error, path) from None
         raise
+
+
+def _naming(error: OSError, path: Path) -> OSError:
+    """The same error, naming the file the user asked for."""
+    return type(error)(error.errno, error.strerror or str(error), str(path))
 
 
 def write_text_atomic(path, text: str) -> None:
@@ -68,10 +85,11 @@ def write_text_atomic(path, text: str) -> None:
 
 
 def write_json_atomic(path, obj) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=json_default) + "\n")
 
 
-def _json_default(value):
+def json_default(value):
+    """JSON for the values a bank records: numpy scalars and arrays, paths."""
     import numpy as np
 
     if isinstance(value, np.generic):

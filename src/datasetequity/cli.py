@@ -366,6 +366,15 @@ def _load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
             raise SystemExit(f"datasetequity: error: {path}: {key} must be one of {list(action.choices)}, got {value!r}")
         if isinstance(value, (dict, list)):
             raise SystemExit(f"datasetequity: error: {path}: {key} must be a single value, got {value!r}")
+        convert = action.type if callable(action.type) and action.type is not str else None
+        if convert is not None and isinstance(value, str):
+            # argparse would convert a text default itself, and blame the flag: name the file and key.
+            try:
+                value = convert(value)
+            except (ValueError, TypeError, argparse.ArgumentTypeError) as error:
+                expected = {int: "an integer", float: "a number"}.get(convert)
+                what = f"is not {expected}" if expected else f"is refused: {error}"
+                raise SystemExit(f"datasetequity: error: {path}: {key} = {value!r} {what}") from None
         config[dest] = value
     return config
 
@@ -375,6 +384,10 @@ def _subparser(parser, name):
         if isinstance(action, argparse._SubParsersAction):
             return action.choices[name]
     raise KeyError(name)
+
+
+# Settings that name files: config.toml records them absolute.
+_PATH_KEYS = frozenset({"source", "embeddings", "ids", "annotations", "images", "split_file", "checkpoint"})
 
 
 def _save_config(out: Path, args: argparse.Namespace, config=None) -> None:
@@ -387,10 +400,14 @@ def _save_config(out: Path, args: argparse.Namespace, config=None) -> None:
     values.pop("weights", None)
     if config is not None:
         values.update(asdict(config))
+    from .locations import is_url
+
     lines = [f"# resolved configuration of this run (datasetequity {__version__})"]
     for key, value in sorted(values.items()):
         if key in ("command", "config", "out", "quiet", "export", "report", "eta", "gamma", "max_points", "thumbnails") or value is None:
             continue
+        if key in _PATH_KEYS and not is_url(str(value)):
+            value = str(Path(value).resolve())  # the file reused from another folder is still the same file
         if isinstance(value, bool):
             text = "true" if value else "false"
         elif isinstance(value, (int, float)):
@@ -580,6 +597,8 @@ def _run_cluster(args) -> int:
 
         metadata = pd.DataFrame({"fingerprint": fingerprints})
     else:
+        if args.ids is not None and args.embeddings.suffix.lower() != ".npy":
+            raise ValueError(f"--ids applies to .npy matrices only; {args.embeddings} carries its ids in its sample_id column")
         ids, embeddings = load_precomputed(args.embeddings, args.ids)
         if ids is None:
             ids = [str(i) for i in range(len(embeddings))]  # the documented default: row numbers
@@ -792,8 +811,15 @@ def main(argv=None) -> int:
         return 3
     except OSError as error:
         # An output that cannot be written: --out a file, a read-only folder, a full disk.
+        import errno
+
         where = f"{_printable(error.filename)}: " if error.filename else ""
-        print(f"datasetequity: error: {where}{error.strerror or error}", file=sys.stderr)
+        hint = ""
+        if error.errno in (errno.ENOSPC, errno.EDQUOT):
+            hint = "; free some space and run the same command again (what was embedded is kept and reused)"
+        elif error.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+            hint = "; write the outputs to a folder you may write to (--out)"
+        print(f"datasetequity: error: {where}{error.strerror or error}{hint}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as interrupt:
         out = getattr(args, "out", None)

@@ -136,7 +136,7 @@ def auto_eps(points: np.ndarray, min_samples: int, method: str = "quantile", qua
 def cluster_points(
     points,
     *,
-    method: str = "dbscan",
+    method: str = "auto",
     eps: float | None = None,
     min_samples: int = 5,
     eps_method: str = "quantile",
@@ -150,9 +150,10 @@ def cluster_points(
     Parameters
     ----------
     points : array-like of shape (n_samples, n_dims)
-    method : {"auto", "dbscan", "hdbscan"}, default="dbscan"
-        ``"auto"``: HDBSCAN from ``AUTO_HDBSCAN_FROM`` (400) points, DBSCAN below; the method
-        used is recorded in ``params["cluster_used"]``.
+    method : {"auto", "dbscan", "hdbscan"}, default="auto"
+        ``"auto"`` (:class:`DatasetEquity`'s default): HDBSCAN from ``AUTO_HDBSCAN_FROM``
+        (400) points, DBSCAN below or whenever ``eps`` is given; the method used is recorded
+        in ``params["cluster_used"]``. The paper's is ``"dbscan"``.
     eps : float, optional
         DBSCAN neighbourhood radius. When omitted it is chosen by :func:`auto_eps` and
         the chosen value is recorded in ``params``.
@@ -201,7 +202,8 @@ def cluster_points(
         # No neighbourhood to speak of: one sample is its own cluster.
         return ClusteringResult(np.zeros(1, dtype=np.int64), params)
     if method == "auto":
-        method = "hdbscan" if n >= AUTO_HDBSCAN_FROM else "dbscan"
+        # A given eps is DBSCAN's radius: it picks DBSCAN (HDBSCAN would silently ignore it).
+        method = "dbscan" if eps is not None or n < AUTO_HDBSCAN_FROM else "hdbscan"
         params["cluster_used"] = method
 
     if method == "dbscan":

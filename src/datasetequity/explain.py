@@ -40,7 +40,12 @@ def explain(bank: LikelihoodBank, by: str, edges=(0.1, 0.25, 0.5)) -> pd.DataFra
     if by not in table.columns:
         extra = [c for c in table.columns if c not in CORE_COLUMNS]
         raise KeyError(f"the bank has no column {by!r}; its metadata columns are {extra}")
+    if table[by].map(lambda v: isinstance(v, (list, tuple, np.ndarray))).any():
+        raise ValueError(f"column {by!r} holds lists (several values per sample), not one value per sample: explain needs "
+                         "one value per sample")
     edges = sorted(float(e) for e in edges)
+    if not edges:
+        raise ValueError("band edges (--bands) must name at least one edge in (0, 1), got none")
     if any(not 0 < e < 1 for e in edges):
         raise ValueError(f"band edges must lie strictly between 0 and 1, got {edges}")
     bounds = [0.0, *edges, np.inf]

@@ -237,6 +237,10 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         check_positive_int(self.min_samples, "min_samples")
         check_positive_int(self.pca_components, "pca_components")
+        dims = TSNE_DIMS.get(self.projection)
+        if dims is not None and self.pca_components < dims:
+            raise ValueError(f"pca_components (--pca-components) must be at least {dims} for projection {self.projection!r}: "
+                             f"t-SNE starts from the first {dims} of those components (PCA initialisation); got {self.pca_components}")
         check_positive_int(self.density_k, "density_k")
         check_positive_int(self.seed, "seed", minimum=0)
         if not isinstance(self.normalize_embeddings, (bool, np.bool_)):
@@ -271,6 +275,11 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         # words; n_features_in_ set), then ours (non-finite rows named by their sample id).
         X = _validate_data(self, X)
         X = check_embeddings(X, ids=ids)
+        zero = ~np.any(X != 0, axis=1)
+        if zero.any() and self.normalize_embeddings:
+            first = ids[int(np.flatnonzero(zero)[0])] if ids is not None else int(np.flatnonzero(zero)[0])
+            warnings.warn(f"{int(zero.sum())} embedding(s) are all zeros (the first: {first!r}): they have no direction, so "
+                          "normalisation leaves them at the origin, all alike; was the model's output empty?", UserWarning, stacklevel=2)
         if ids is not None:
             ids = check_sample_ids(ids, X.shape[0])
         self.timings_ = {}
@@ -370,6 +379,8 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         """
         self._check_fitted()
         ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        if ids is not None and len(ids) != np.shape(X_new)[0]:
+            raise ValueError(f"place() got {len(ids)} sample ids for {np.shape(X_new)[0]} new embeddings: one id per row")
         X_new = check_embeddings(X_new, "new embeddings", ids=ids)
         n_features = self.pca_.mean.shape[0] if self.pca_ is not None else self.space_.shape[1]
         if X_new.shape[1] != n_features:
@@ -512,9 +523,9 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
 
 
 def _canonical_json(value) -> str:
-    from ._io import _json_default
+    from ._io import json_default
 
-    return json.dumps(json.loads(json.dumps(value, default=_json_default)), sort_keys=True)
+    return json.dumps(json.loads(json.dumps(value, default=json_default)), sort_keys=True)
 
 
 def _bound_to_bank(arrays: dict, bank: LikelihoodBank, fitted: Path, *, checked_by_digest: bool) -> dict:

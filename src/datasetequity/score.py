@@ -11,6 +11,9 @@ training samples' own nearest-neighbour distances.
 
 from __future__ import annotations
 
+import errno
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -43,7 +46,9 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
 
     ``bank_folder`` is the run folder or its ``bank.parquet``. The new images' embeddings
     go into the bank folder's store (so scoring again is cheap); images that cannot be used
-    are listed in ``score_errors.csv`` there. ``model``, if given, must be the bank's model:
+    are listed in ``score_errors.csv`` there; when the bank's folder cannot be written (a
+    shared, read-only bank) they go to ``<out stem>.score/`` beside ``out`` instead, with a
+    warning. ``model``, if given, must be the bank's model:
     a mismatch is refused. Returns the table also written to ``out`` (Parquet) when given,
     with ``path`` and ``weight`` added.
     """
@@ -65,13 +70,14 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     config = EmbedConfig.from_record(info, device=device, batch_size=batch_size, workers=workers)
     fitted = DatasetEquity.load(folder)
     dataset_options = source_options_for_scoring(bank.meta.get("source") or {}, dataset_options)
-    samples, new, result = embed_source(source, folder, embed=config, dataset_options=dataset_options, progress=progress,
+    work = folder if _writable(folder) else _work_folder(folder, out)
+    samples, new, result = embed_source(source, work, embed=config, dataset_options=dataset_options, progress=progress,
                                         errors_file="score_errors.csv", expected_model_id=info["id"])
     if result.interrupted:  # a table of the images done so far would pass for the whole source's
-        raise KeyboardInterrupt(f"scoring interrupted after {result.embedded} new embeddings (kept in {folder / 'store'}); "
+        raise KeyboardInterrupt(f"scoring interrupted after {result.embedded} new embeddings (kept in {work / 'store'}); "
                                 "nothing written")
     if not samples:
-        raise ValueError(f"no new image could be embedded; see {folder / 'score_errors.csv'}")
+        raise ValueError(f"no new image could be embedded; see {work / 'score_errors.csv'}")
     table = fitted.place(new, k=k, novelty_quantile=novelty_quantile, sample_ids=[s.sample_id for s in samples])
     table.insert(1, "path", [s.relpath for s in samples])
     table["weight"] = generalized_focal_weight(table["likelihood"].to_numpy(), eta=eta, gamma=gamma)
@@ -134,6 +140,32 @@ def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
                                  f"with {key} {', '.join(_option_value(key, given[key]))} would put the images in another "
                                  f"space. Score with the bank's --{key} (the default)")
     return given
+
+
+def _writable(folder: Path) -> bool:
+    """Whether score may keep its lock, store and errors in the bank's folder (tried, not
+    asked: permission bits do not tell for root or a read-only mount)."""
+    import tempfile
+
+    try:
+        for place in (folder, folder / "store"):
+            if place.is_dir():
+                with tempfile.TemporaryFile(dir=place):
+                    pass
+        return True
+    except OSError:
+        return False
+
+
+def _work_folder(folder: Path, out) -> Path:
+    """Where score keeps its lock, store and errors when the bank's folder is read-only: beside ``out``."""
+    if out is None:
+        raise PermissionError(errno.EACCES, "the bank's folder cannot be written (score keeps its lock, new embeddings and "
+                              "errors there); pass out= so that they go beside it", str(folder))
+    out = Path(out)
+    work = out.parent / f"{out.stem}.score"
+    warnings.warn(f"{folder} cannot be written: the new embeddings, the lock and score_errors.csv go to {work}", UserWarning, stacklevel=3)
+    return work
 
 
 def knn_agreement(embeddings, labels, k: int = 10) -> dict:

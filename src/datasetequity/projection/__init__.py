@@ -74,7 +74,7 @@ def project(
     tsne_max_samples: int | None = DEFAULT_MAX_SAMPLES,
     tsne_dof: float | str = "auto",
     tsne_theta: float | None = None,
-    normalize: bool = False,
+    normalize: bool = True,
 ) -> Projection:
     """Project embeddings for clustering.
 
@@ -99,7 +99,9 @@ def project(
     tsne_max_samples : int or None, default=5000
         Above this many samples t-SNE embeds a seeded random subset and places the rest
         at the median of their 5 nearest subset members' coordinates
-        (:mod:`.landmarks`); 0/None: never.
+        (:mod:`.landmarks`); 0/None: never. The default is what :class:`DatasetEquity`'s
+        ``"auto"`` takes when the clusters are the likelihood, as they are for a caller who
+        clusters these points.
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel; "auto" is scikit-learn's choice,
         ``max(1, dims - 1)`` (2 in 3-D), and 1 for the fft backend.
@@ -107,9 +109,11 @@ def project(
         Barnes-Hut opening angle in (0, 1] (openTSNE's ``theta``, scikit-learn's ``angle``):
         larger is faster and coarser; None: 0.5, both libraries' default. The fft backend
         takes None only.
-    normalize : bool, default=False
+    normalize : bool, default=True
         Divide each embedding by its Euclidean norm first (cosine geometry): every later
-        step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only.
+        step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only. The
+        default is :class:`DatasetEquity`'s (``normalize_embeddings``); False keeps
+        magnitudes, as the paper did.
 
     Returns
     -------

@@ -27,6 +27,12 @@ class ReportLimits:
     """
 
     def __init__(self, max_points=20_000, max_hover_thumbnails=400, gallery_clusters=5, gallery_images=8):
+        flags = {"max_points": "--max-points", "max_hover_thumbnails": "--thumbnails", "gallery_clusters": None, "gallery_images": None}
+        for name, value in (("max_points", max_points), ("max_hover_thumbnails", max_hover_thumbnails),
+                            ("gallery_clusters", gallery_clusters), ("gallery_images", gallery_images)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                flag = f" ({flags[name]})" if flags[name] else ""
+                raise ValueError(f"{name}{flag} must be an integer >= 0, got {value!r}")
         self.max_points, self.max_hover_thumbnails = max_points, max_hover_thumbnails
         self.gallery_clusters, self.gallery_images = gallery_clusters, gallery_images
 

@@ -148,6 +148,8 @@ class Source(abc.ABC):
     """
 
     name = "source"
+    # Whether ``root`` may be an object-storage URL; the others read local files only.
+    reads_urls = False
 
     def __init__(self, root):
         from ..locations import is_url

@@ -86,6 +86,13 @@ class CocoSource(Source):
         super().__init__(root)
         if annotations is None:
             raise ValueError("the coco source needs its annotation file: --annotations instances_train.json")
+        from ..locations import is_url
+
+        for flag, value in (("--annotations", annotations), ("--images", images)):
+            if is_url(value):
+                raise ValueError(f"{flag} {value!r}: the coco source reads its annotation file and images from local disk only")
+        if is_url(self.root):
+            raise ValueError(f"{self.root!r}: the coco source reads its images from local disk only")
         self.annotations = Path(annotations)
         self.images = Path(images) if images is not None else self.root
         self.data = read_coco(self.annotations)
@@ -104,17 +111,32 @@ class CocoSource(Source):
         columns = self._columns()
         counts: dict[str, Counter] = {}
         crowd: Counter = Counter()
+        known = {str(image["id"]) for image in self.data["images"]}
+        unknown: Counter = Counter()
         for annotation in self.data.get("annotations", []):
             if not isinstance(annotation, dict) or "image_id" not in annotation:
                 continue
             key = str(annotation["image_id"])
+            if key not in known:
+                unknown[key] += 1
+                continue
             counts.setdefault(key, Counter())[annotation.get("category_id")] += 1
             crowd[key] += int(bool(annotation.get("iscrowd", 0)))
+        if unknown:
+            import warnings
+
+            shown = ", ".join(list(unknown)[:5]) + (f" and {len(unknown) - 5} more" if len(unknown) > 5 else "")
+            warnings.warn(f"{self.annotations}: {sum(unknown.values())} annotation(s) name image ids that are not in 'images' "
+                          f"({shown}); they are counted for no image", UserWarning, stacklevel=2)
         samples = []
+        folder = self.images.resolve()
         for image in self.data["images"]:
             key = str(image["id"])
             mine = counts.get(key, Counter())
             path = self.images / image["file_name"]
+            if Path(image["file_name"]).is_absolute() or not path.resolve().is_relative_to(folder):
+                raise ValueError(f"{self.annotations}: image {image['id']!r} has file_name {image['file_name']!r}, outside the "
+                                 f"images folder {str(folder)!r} (--images); file names must be relative to it")
             metadata = {
                 "file_name": image["file_name"], "width": image.get("width"), "height": image.get("height"),
                 "n_objects": int(sum(mine.values())), "n_crowd": crowd.get(key, 0),

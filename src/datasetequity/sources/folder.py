@@ -22,6 +22,7 @@ class FolderSource(Source):
     """
 
     name = "folder"
+    reads_urls = True
 
     def __init__(self, root, extensions=IMAGE_EXTENSIONS):
         super().__init__(root)

@@ -205,9 +205,6 @@ class HFSource(Source):
                  allow_outside_root: bool = False):
         super().__init__(root)
         self.allow_outside_root = bool(allow_outside_root)
-        if isinstance(self.root, str):  # an object-storage URL
-            raise ValueError(f"{self.root}: Hugging Face datasets are read from local disk only (their images are read by row "
-                             "group in place); copy the dataset folder to a local disk first")
         if not self.root.exists():
             raise FileNotFoundError(f"Hugging Face dataset {str(self.root)!r} does not exist")
         self.files, self.split = hf_data_files(self.root, split)
@@ -226,6 +223,22 @@ class HFSource(Source):
         self.metadata_columns = [f.name for f in schema if f.name not in (self.image_column, self.id_column) and
                                  (pa.types.is_integer(f.type) or pa.types.is_floating(f.type) or pa.types.is_string(f.type)
                                   or pa.types.is_large_string(f.type) or pa.types.is_boolean(f.type))]
+
+    def _read(self, path: Path, columns: list):
+        """One data file's columns, with errors that name it: a file of another schema than the
+        split's first, or one that cannot be read (truncated, not Parquet/Arrow)."""
+        try:
+            schema = _schema(path)
+        except Exception as error:  # pyarrow raises several types for a damaged file
+            raise ValueError(f"{path} is not a readable {'Arrow' if path.suffix == '.arrow' else 'Parquet'} file: {error}") from None
+        missing = [c for c in [*columns, self.image_column] if c not in schema.names]
+        if missing:
+            raise ValueError(f"{path} has no column(s) {missing}, which {self.files[0]} has: the files of one split must share "
+                             f"one schema (its columns: {schema.names})")
+        try:
+            return (*_open_table(path, columns), *_null_images(path, self.image_column))
+        except Exception as error:
+            raise ValueError(f"{path} cannot be read: {type(error).__name__}: {error}") from None
 
     def _image_file(self, data_file: Path, row: int, text: str) -> Path:
         """An Image value's ``path`` (its bytes null): absolute, or relative to the dataset's
@@ -255,10 +268,9 @@ class HFSource(Source):
         samples, position = [], 0
         columns = ([self.id_column] if self.id_column else []) + self.metadata_columns
         for path in self.files:
-            table, groups, rows = _open_table(path, columns)
+            table, groups, rows, nulls, image_paths = self._read(path, columns)
             values = table.to_pydict()
             relpath = self._relpath(path)
-            nulls, image_paths = _null_images(path, self.image_column)
             for i in range(table.num_rows):
                 sample_id = _id_text(values[self.id_column][i], path, i, self.id_column) if self.id_column else str(position)
                 metadata = {name: values[name][i] for name in self.metadata_columns}

@@ -28,6 +28,7 @@ class ManifestSource(Source):
     """
 
     name = "manifest"
+    reads_urls = True
 
     def __init__(self, manifest, allow_outside_root: bool = False):
         self.allow_outside_root = allow_outside_root
@@ -47,6 +48,13 @@ class ManifestSource(Source):
         return {"name": self.name, "root": str(self.root.resolve()), "manifest": str(self.manifest.resolve())}
 
     def _text(self) -> str:
+        try:
+            return self._read_text()
+        except UnicodeDecodeError as error:
+            raise ValueError(f"manifest {str(self.manifest)!r} is not UTF-8 text (byte {error.start}: {error.reason}); "
+                             "save it as UTF-8") from None
+
+    def _read_text(self) -> str:
         if not is_url(self.manifest):
             with open(self.manifest, encoding="utf-8-sig", newline="") as handle:
                 return handle.read()

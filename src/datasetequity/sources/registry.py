@@ -32,6 +32,12 @@ def create_source(name: str, root, **options) -> Source:
         factory = _REGISTRY[name]
     except KeyError:
         raise ValueError(f"unknown dataset {name!r}; expected one of {available_sources()}") from None
+    from ..locations import is_url
+
+    if is_url(str(root)) and not getattr(factory, "reads_urls", False):
+        readers = ", ".join(n for n in available_sources() if getattr(_REGISTRY[n], "reads_urls", False))
+        raise ValueError(f"{root}: the {name} source reads local files only (object storage: {readers}); copy the dataset "
+                         "to a local disk first")
     accepted = source_options(name)
     unknown = [key for key in options if key not in accepted]
     if unknown:

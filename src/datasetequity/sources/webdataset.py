@@ -88,6 +88,7 @@ class WebDatasetSource(Source):
     """
 
     name = "webdataset"
+    reads_urls = True
 
     def __init__(self, root, image_key: str | None = None):
         self.pattern = str(root)
@@ -161,8 +162,10 @@ class WebDatasetSource(Source):
                         if not info.isfile():
                             continue
                         if info.offset_data + info.size > size:
-                            self.skipped.append((relpath + ":" + info.name, relpath, "list",
-                                                 f"truncated shard: member {info.name} ends past the end of the file"))
+                            # Recorded under its sample's key, the id training code knows it by.
+                            cut_key = _key_and_suffix(info.name)[0] or info.name
+                            self.skipped.append((printable_name(cut_key), relpath, "list",
+                                                 f"truncated shard: member {printable_name(info.name)} ends past the end of the file"))
                             break
                         key, suffix = _key_and_suffix(info.name)
                         if key is None:  # no dot in the base name: no sample's member (WebDataset skips it too)
