@@ -605,3 +605,17 @@ def test_r3_13_14_hf_in_object_storage_and_an_unreachable_ray_address_are_refuse
     with pytest.raises(ConnectionError, match=r"cannot reach the Ray cluster at '127\.0\.0\.1:\d+'"):
         check_reachable(f"127.0.0.1:{_closed_port()}", timeout=5)
     assert time.monotonic() - start < 10
+
+
+def test_r3_11_the_coco_export_never_overwrites_its_annotation_file(tmp_path, photos, capsys):
+    from fakes import make_coco
+
+    images, annotations, _ = make_coco(tmp_path / "coco", photos)
+    np.save(tmp_path / "e.npy", np.random.default_rng(0).normal(size=(20, 8)).astype(np.float32))
+    assert main(["cluster", str(tmp_path / "e.npy"), "--out", str(tmp_path / "bank"), "--projection", "pca", "--quiet"]) == 0
+    before = annotations.read_bytes()
+    for out in (annotations, annotations.parent / ".." / annotations.parent.name / annotations.name):
+        assert main(["export", str(tmp_path / "bank"), "--format", "coco", "--annotations", str(annotations), "--out", str(out),
+                     "--fill-missing", "common"]) == 2
+        assert "is the annotation file itself" in capsys.readouterr().err
+    assert annotations.read_bytes() == before  # the README's promise: the original is never touched
