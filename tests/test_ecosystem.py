@@ -126,7 +126,7 @@ def test_help_of_every_command_runs(command, capsys):
     with pytest.raises(SystemExit) as exit_:
         main([command, "--help"])
     assert exit_.value.code == 0
-    text = capsys.readouterr().out
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
     assert "usage:" in text and "openTSNE transform" not in text
 
 
