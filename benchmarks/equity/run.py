@@ -55,6 +55,10 @@ BURST = "burst"  # rare scenes as bursts of near-duplicate frames (burst_task)
 # scattered (each rare image unlike the others: rotated a random quarter turn, or speckled),
 # and bursts of jittered near-duplicate frames (driving data's rare scenes).
 EXTRA_STYLES = ("rotate", "speckle")
+# Rare kinds that driving data holds, for benchmarks/peers.py: partly covered objects (a gray
+# occluder over a quarter of the digit), sun glare (a saturated bright spot) and motion blur
+# (a horizontal smear).
+DRIVING_STYLES = ("occlude", "glare", "motion")
 GFL_GRID = [(eta, gamma) for eta in (0.3, 0.5, 1.0, 3.0) for gamma in (2.0, 5.0)]
 PROJECTIONS = ("tsne3d", "tsne2d", "pca", "none")
 CLUSTERINGS = (("dbscan", {}), ("hdbscan", {}))
@@ -76,6 +80,20 @@ def stylise_digits(images: np.ndarray, style: str, rng) -> np.ndarray:
     if style == "speckle":
         mask = rng.random(images.shape) < 0.25
         return np.where(mask, rng.choice([0.0, 16.0], size=images.shape), images)
+    if style == "occlude":  # a 4x4 gray occluder somewhere over the digit's 6x6 core
+        out = images.copy()
+        for image, (top, left) in zip(out, rng.integers(1, 4, size=(len(images), 2))):
+            image[top:top + 4, left:left + 4] = 9.0
+        return out
+    if style == "glare":  # a saturated spot (sigma 1.2 px) at a random place
+        yy, xx = np.mgrid[0:8, 0:8]
+        centres = rng.uniform(1.5, 5.5, size=(len(images), 2))
+        spots = np.exp(-((yy - centres[:, :1, None]) ** 2 + (xx - centres[:, 1:, None]) ** 2) / (2 * 1.2 ** 2))
+        return np.clip(images + 24.0 * spots, 0, 16)
+    if style == "motion":  # a 3-pixel horizontal smear
+        from scipy.ndimage import uniform_filter1d
+
+        return np.clip(uniform_filter1d(images, size=3, axis=2) * 1.3, 0, 16)
     # "night": low contrast, lifted black level, sensor noise
     return np.clip(images * 0.25 + 2.0 + rng.normal(0, 0.6, images.shape), 0, 16)
 
