@@ -207,6 +207,25 @@ LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "groups", "multisca
 LOWER_OF = {"multiscale_groups": ("multiscale", "groups"), "combined": ("cluster", "multiscale")}
 
 
+# What each estimator's L says, in words: bank.json records the chosen one's, the report shows it.
+ESTIMATOR_MEANINGS = {
+    "cluster": "the size of the sample's cluster over the largest cluster's (the paper's |C_i| / max |C_j|): how many "
+               "samples share its appearance, against the most common appearance",
+    "density": "how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in the PCA "
+               "space; 1 at or above the median density): low where a sample has few close neighbours",
+    "multiscale": "the k-NN density against the median's at several data-chosen scales, the lowest of them: low for "
+                  "scattered images and for compact rare groups, which are dense at small scales but empty at a scale "
+                  "larger than the group",
+    "groups": "the size of the sample's group of mutual nearest neighbours against a fixed share of the data (1 for "
+              "groups larger than it, and for groups too small to judge)",
+    "multiscale_groups": "the lower of multiscale (the k-NN density against the median's, at several scales) and groups "
+                         "(the size of the sample's group of mutual nearest neighbours): says that a sample ranks rare, "
+                         "and how far; it is not a count of the samples that share its appearance",
+    "combined": "the lower of cluster (its cluster's size over the largest cluster's) and multiscale (the k-NN density "
+                "against the median's, at several scales)",
+}
+
+
 def reads_clusters(estimator: str) -> bool:
     """Whether an estimator's likelihood is made from the clusters (the t-SNE's, so the projection
     must serve the clustering rather than only the picture).

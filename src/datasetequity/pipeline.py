@@ -22,7 +22,7 @@ from ._validation import check_embeddings, check_positive_int, check_sample_ids
 from .bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from .config import DEPRECATED_NAMES, EmbedConfig
-from .likelihood import (LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples,
+from .likelihood import (ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples,
                          reads_clusters)
 from .neighbors import KNN_BACKENDS
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit,
@@ -432,7 +432,9 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         if ids is None:
             raise ValueError("no sample ids: pass sample_ids= to fit() or to_bank() "
                              "(row numbers would not be stable ids; pass [str(i) for i in range(n)] to use them anyway)")
-        record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_}}
+        record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_},
+                  # What the bank's likelihood column means, in words (ESTIMATOR_MEANINGS).
+                  "likelihood_meaning": {"estimator": self.likelihood, "meaning": ESTIMATOR_MEANINGS[self.likelihood]}}
         record.update(meta or {})
         estimators = pd.DataFrame({f"likelihood_{name}": values for name, values in self.likelihoods_.items()})
         if metadata is not None:

@@ -44,6 +44,25 @@ def test_report_data_holds_every_section(analyzed):
     assert data["weights"]["curves"][0]["eta"] == 0.1 and data["weights"]["curves"][0]["w"][-1] == pytest.approx(0.1 / 1.1, abs=1e-5)
 
 
+def test_the_report_speaks_of_the_chosen_likelihood(analyzed):
+    from datasetequity.likelihood import ESTIMATOR_MEANINGS
+    from datasetequity.report import render_report
+
+    bank = analyzed.bank
+    chosen = bank.meta["parameters"]["likelihood"]
+    assert bank.meta["likelihood_meaning"] == {"estimator": chosen, "meaning": ESTIMATOR_MEANINGS[chosen]}
+    data = report_data(bank, folder=analyzed.out)
+    table = bank.to_pandas()
+    rarest = data["galleries"]["rarest_samples"]
+    # The first gallery: the samples with the lowest value of the bank's own likelihood column.
+    assert [im["id"] for im in rarest[:3]] == table.nsmallest(3, "likelihood", keep="first")["sample_id"].tolist()
+    assert all(im["src"].startswith("data:image/jpeg;base64,") for im in rarest)
+    html = render_report(bank, folder=analyzed.out)
+    header = html[html.index("<header>"):html.index("</header>")]
+    assert f"<b>{chosen}</b>" in header and "|C<sub>i</sub>|" not in header
+    assert html.index("Rarest samples (by") < html.index("Rarest clusters (cluster")  # the script draws it first
+
+
 def test_downsampling_keeps_the_rarest_and_says_so(analyzed):
     data = report_data(analyzed.bank, limits=ReportLimits(max_points=10, max_hover_thumbnails=4), thumbnails=False)
     assert data["scatter"]["shown"] == 10 and data["scatter"]["total"] == 45

@@ -207,11 +207,22 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
     rare_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.head(limits.gallery_clusters).itertuples()]
     big_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.tail(min(3, len(clusters))).iloc[::-1].itertuples()]
     galleries = {"rarest": gallery(rare_rows, "rarest"), "largest": gallery(big_rows, "largest")}
+    # The rarest samples by the bank's own likelihood, whatever made it: the page's first gallery.
+    rarest = table.nsmallest(limits.gallery_images * 2, "likelihood", keep="first")
+    galleries["rarest_samples"] = [{"id": str(table["sample_id"].iloc[i]), "likelihood": float(table["likelihood"].iloc[i]),
+                                    "cluster": int(table["cluster_id"].iloc[i]),
+                                    "src": _data_uri(load_thumbnail(root, table["path"].iloc[i], 112, _member(table, i))) if thumbnails else None}
+                                   for i in (table.index.get_loc(k) for k in rarest.index)]
     if len(noise):
         galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
 
     estimators = _disagreements(table, root, limits.gallery_images if thumbnails else 0)
     estimators["chosen"] = params.get("likelihood", "cluster")
+    from ..likelihood import ESTIMATOR_MEANINGS
+
+    chosen = estimators["chosen"]
+    meaning = (bank.meta.get("likelihood_meaning") or {}).get("meaning") or ESTIMATOR_MEANINGS.get(chosen, "")
+    estimators["meaning"] = meaning
 
     edges = np.linspace(0, 1, 21)
     hist, _ = np.histogram(table["likelihood"], bins=edges)

@@ -67,7 +67,8 @@ def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAUL
     fig, ax = plt.subplots(figsize=(5.4, 3.2))
     edges = np.array(hist["edges"])
     ax.bar(edges[:-1], hist["counts"], width=np.diff(edges), align="edge", color="#3d7cb8", edgecolor="white")
-    ax.set_xlabel("likelihood L = |C_i| / max |C_j|")
+    chosen = data["estimators"]["chosen"]
+    ax.set_xlabel("likelihood L = |C_i| / max |C_j| (cluster)" if chosen == "cluster" else f"likelihood L ({chosen})")
     ax.set_ylabel("samples")
     ax.set_title("Likelihood of each sample", fontsize=10)
     save(fig, "likelihood_histogram")

@@ -18,7 +18,7 @@ _PAGE = """<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{title}</title><style>{css}</style></head>
 <body data-status="loading">
-<header><h1>{title}</h1><p>Appearance likelihood of every training sample (DatasetEquity): L = |C<sub>i</sub>| / max<sub>j</sub> |C<sub>j</sub>|, weight W = (&eta; + (1 &minus; L)<sup>&gamma;</sup>) / (&eta; + 1).</p></header>
+<header><h1>{title}</h1><p>Appearance likelihood L of every training sample (DatasetEquity), by the estimator <b>{estimator}</b>: {meaning}. Weight W = (&eta; + (1 &minus; L)<sup>&gamma;</sup>) / (&eta; + 1).</p></header>
 <main>
 <section id="summary"><h2>Summary</h2><div class="cards" id="cards"></div><div id="warnings"></div>
 <details><summary class="note">all parameters</summary><table id="params"></table></details></section>
@@ -51,7 +51,8 @@ def render_report(bank: LikelihoodBank, *, folder=None, limits: ReportLimits | N
     # in the payload (JSON's \\u escapes read back as the same characters).
     payload = (json.dumps(data, separators=(",", ":"), allow_nan=False, default=str)
                .replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026"))
-    return _PAGE.format(title=_html.escape(data["title"]), css=_asset("report.css"), js=_asset("report.js"), data=payload)
+    return _PAGE.format(title=_html.escape(data["title"]), css=_asset("report.css"), js=_asset("report.js"), data=payload,
+                        estimator=_html.escape(data["estimators"]["chosen"]), meaning=_html.escape(data["estimators"]["meaning"]))
 
 
 def write_report(bank: LikelihoodBank, out, *, folder=None, **options) -> Path:

@@ -136,7 +136,20 @@
   // ---- galleries, attributes, skipped inputs ------------------------------------------------
   function galleries() {
     const root = document.getElementById("galleries");
-    for (const [title, groups] of [["Rarest clusters", D.galleries.rarest], ["Largest clusters", D.galleries.largest], ["Noise samples", D.galleries.noise || []]]) {
+    const rarest = D.galleries.rarest_samples || [];
+    if (rarest.length) {  // by the bank's own likelihood, first
+      root.append(el("h3", {}, `Rarest samples (by ${D.estimators.chosen}, the likelihood column)`));
+      const box = el("div", { class: "gallery" }), strip = el("div", { class: "strip" });
+      for (const im of rarest) {
+        const fig = el("figure");
+        fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: "image not readable" }));
+        fig.append(el("figcaption", {}, `L=${fmt(im.likelihood)}`));
+        strip.append(fig);
+      }
+      box.append(strip);
+      root.append(box);
+    }
+    for (const [title, groups] of [["Rarest clusters (cluster L = |C_i| / max |C_j|)", D.galleries.rarest], ["Largest clusters", D.galleries.largest], ["Noise samples", D.galleries.noise || []]]) {
       if (!groups.length) continue;
       root.append(el("h3", {}, title));
       for (const g of groups) {
