@@ -538,7 +538,7 @@ def _bound_to_bank(arrays: dict, bank: LikelihoodBank, fitted: Path, *, checked_
     bank.json whose parameters were edited, is refused. State written before it recorded them
     is trusted only while bank.json's digest of it holds.
     """
-    ids = bank.to_pandas()["sample_id"].astype(str).to_numpy()
+    ids = np.asarray(bank.sample_ids, dtype=str)
     if "sample_ids" not in arrays:
         if not checked_by_digest:
             raise ValueError(f"{fitted} cannot be shown to belong to the bank beside it (bank.json records no digest of it, "

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import tarfile
 from pathlib import Path
 
-from ..locations import StorageError, is_url, reaching, remember, url_filesystem
+from ..locations import is_url, reaching, remember, url_filesystem
 from .base import IMAGE_EXTENSIONS, Sample, Source, TarMember, printable_name
 from .registry import register_source
 
@@ -151,6 +152,12 @@ class WebDatasetSource(Source):
         keys: dict[str, dict] = {}
         handle, size = self._open(shard)
         relpath = self._relpath(shard)
+        # A remote shard read as a stream: a lost connection is a StorageError naming it (exit 3).
+        with reaching(str(shard), "read") if is_url(str(shard)) else contextlib.nullcontext():
+            self._read_members(shard, handle, size, relpath, keys)
+        return keys
+
+    def _read_members(self, shard, handle, size: int, relpath: str, keys: dict) -> None:
         try:
             with handle:
                 head = handle.read(2)
@@ -187,13 +194,6 @@ class WebDatasetSource(Source):
             self.skipped.append((relpath, relpath, "list", f"shard unreadable past this point ({error}); members listed before it are kept"))
         except (FileNotFoundError, PermissionError) as error:
             self.skipped.append((relpath, relpath, "list", f"shard not readable: {error}"))
-        except (ValueError, StorageError):
-            raise
-        except Exception as error:
-            if not is_url(str(shard)):
-                raise
-            raise StorageError(f"{shard}: could not read the storage: {type(error).__name__}: {error}") from None
-        return keys
 
     def _image_of(self, key: str, entry: dict, relpath: str):
         """The member that is the sample's image, or None (recorded in ``skipped``)."""

@@ -134,19 +134,23 @@
   }
 
   // ---- galleries, attributes, skipped inputs ------------------------------------------------
+  function thumbnailStrip(images) {  // a row of thumbnails, each with its L
+    const strip = el("div", { class: "strip" });
+    for (const im of images) {
+      const fig = el("figure");
+      fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: "image not readable" }));
+      fig.append(el("figcaption", {}, `L=${fmt(im.likelihood)}`));
+      strip.append(fig);
+    }
+    return strip;
+  }
   function galleries() {
     const root = document.getElementById("galleries");
     const rarest = D.galleries.rarest_samples || [];
     if (rarest.length) {  // by the bank's own likelihood, first
       root.append(el("h3", {}, `Rarest samples (by ${D.estimators.chosen}, the likelihood column)`));
-      const box = el("div", { class: "gallery" }), strip = el("div", { class: "strip" });
-      for (const im of rarest) {
-        const fig = el("figure");
-        fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: "image not readable" }));
-        fig.append(el("figcaption", {}, `L=${fmt(im.likelihood)}`));
-        strip.append(fig);
-      }
-      box.append(strip);
+      const box = el("div", { class: "gallery" });
+      box.append(thumbnailStrip(rarest));
       root.append(box);
     }
     for (const [title, groups] of [["Rarest clusters (cluster L = |C_i| / max |C_j|)", D.galleries.rarest], ["Largest clusters", D.galleries.largest], ["Noise samples", D.galleries.noise || []]]) {
@@ -155,14 +159,7 @@
       for (const g of groups) {
         const box = el("div", { class: "gallery" });
         box.append(el("div", { class: "note" }, `${g.cluster === null ? "noise" : "cluster " + g.cluster}: ${g.size} samples, L = ${fmt(g.likelihood)}`));
-        const strip = el("div", { class: "strip" });
-        for (const im of g.images) {
-          const fig = el("figure");
-          fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: "image not readable" }));
-          fig.append(el("figcaption", {}, `L=${fmt(im.likelihood)}`));
-          strip.append(fig);
-        }
-        box.append(strip);
+        box.append(thumbnailStrip(g.images));
         root.append(box);
       }
     }
