@@ -1,4 +1,5 @@
 import json
+import re
 import subprocess
 import sys
 
@@ -97,6 +98,27 @@ def test_weights_command(analyzed, tmp_path, capsys):
     assert "wrote 45 weights" in capsys.readouterr().out
     assert main(["weights", str(analyzed.out), "--out", str(tmp_path / "w.parquet")]) == 0
     assert len(pd.read_parquet(tmp_path / "w.parquet")) == 45
+
+
+def test_weights_tail_share_chooses_one_eta_for_the_set(tmp_path, capsys):
+    from datasetequity.weights import tail_share
+
+    likelihood = np.r_[np.full(4, 0.2), np.linspace(0.8, 1.0, 196)]
+    LikelihoodBank.from_arrays([f"s{i}" for i in range(200)], likelihood=likelihood).save(tmp_path / "bank")
+    out = tmp_path / "w.csv"
+    assert main(["weights", str(tmp_path / "bank"), "--tail-share", "0.25", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    eta = float(re.search(r"pass --eta (\S+) to score", printed).group(1))
+    assert 0.01 <= eta < 0.1 and "4 samples have L < 0.5; they hold 25.0% of the total weight" in printed
+    table = pd.read_csv(out)
+    np.testing.assert_allclose(table["weight"], generalized_focal_weight(likelihood, eta=eta, gamma=2), rtol=1e-5)
+    assert tail_share(likelihood, eta=eta) == pytest.approx(0.25, abs=1e-5)
+    # without --tail-share the shipped curve, and the tail's share is said
+    assert main(["weights", str(tmp_path / "bank"), "--out", str(out)]) == 0
+    shipped = tail_share(likelihood, eta=0.1)
+    assert f"they hold {shipped:.1%} of the total weight" in capsys.readouterr().out and shipped < 0.25
+    assert main(["weights", str(tmp_path / "bank"), "--tail-share", "1.5", "--out", str(out)]) == 2
+    assert "share must be in (0, 1), got 1.5" in capsys.readouterr().err
 
 
 def test_sample_command(tmp_path, capsys):

@@ -18,7 +18,7 @@ import pandas as pd
 
 from ._io import atomic_path, file_blake2b, write_json_atomic
 from ._validation import check_probability_array
-from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, eta_for_tail_share, generalized_focal_weight, tail_share
 
 __all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "BankMeta", "LikelihoodBank", "resolve_bank_folder"]
 
@@ -413,6 +413,21 @@ class LikelihoodBank:
         weight, as the authors' code did for samples outside the bank).
         """
         return generalized_focal_weight(self.likelihood(ids, default), eta=eta, gamma=gamma)
+
+    def tail_share(self, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, below: float = TAIL_BELOW) -> float:
+        """Share of the bank's total weight that its samples with likelihood below ``below`` hold
+        (see :func:`datasetequity.weights.tail_share`)."""
+        return tail_share(self._table["likelihood"].to_numpy(dtype=np.float64), eta=eta, gamma=gamma, below=below)
+
+    def eta_for_tail_share(self, share: float, gamma: float = DEFAULT_GAMMA, eta_max: float = DEFAULT_ETA) -> float:
+        """The η at which the bank's samples with likelihood below 0.5 hold ``share`` of its total
+        weight, never above ``eta_max`` (see :func:`datasetequity.weights.eta_for_tail_share`).
+
+        One η for the whole training set: pass it as ``eta`` to :meth:`weights`, ``score``,
+        ``export`` and the torch wrappers so every sample, also those scored later, is weighed
+        on the same curve.
+        """
+        return eta_for_tail_share(self._table["likelihood"].to_numpy(dtype=np.float64), share, gamma=gamma, eta_max=eta_max)
 
     # -- tables -------------------------------------------------------------------------
     def to_pandas(self) -> pd.DataFrame:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .weights import DEFAULT_ETA, DEFAULT_GAMMA
+from .weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW
 
 __all__ = ["main"]
 
@@ -231,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
     p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="weight floor; W >= eta/(eta+1); 0 gives the focal form (default: %(default)s)")
     p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="focusing exponent (default: %(default)s)")
+    p.add_argument("--tail-share", type=float, default=None, metavar="S",
+                   help="lower η (from --eta, never below 0.01) until the samples with L < 0.5 hold this share of the total weight; "
+                        "stronger rare weights at a cost in common accuracy (benchmarks/results/weight_strength.md); prints the η "
+                        "to pass to score and export")
     p.add_argument("--out", type=Path, required=True, help="CSV (or .parquet) file to write")
     _add_preset_flag(p)
 
@@ -620,6 +624,11 @@ def _run_weights(args) -> int:
 
     bank = LikelihoodBank.load(args.bank)
     table = bank.to_pandas()[["sample_id", "likelihood"]]
+    chosen = ""
+    if args.tail_share is not None:
+        asked = args.eta
+        args.eta = bank.eta_for_tail_share(args.tail_share, gamma=args.gamma, eta_max=asked)
+        chosen = f" (chosen for a {args.tail_share:g} tail share; pass --eta {args.eta:.6g} to score and export for the same curve)"
     table["weight"] = bank.weights(table["sample_id"], eta=args.eta, gamma=args.gamma)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     from ._io import atomic_path
@@ -630,7 +639,10 @@ def _run_weights(args) -> int:
         else:
             table.to_csv(tmp, index=False)
     spread = f"; range {table['weight'].min():.4f}-{table['weight'].max():.4f}" if len(table) else "; the bank is empty"
-    print(f"wrote {len(table)} weights (eta={args.eta}, gamma={args.gamma}{spread}) to {args.out}")
+    tail = bank.tail_share(eta=args.eta, gamma=args.gamma)
+    below = int((table["likelihood"] < TAIL_BELOW).sum())
+    print(f"wrote {len(table)} weights (eta={args.eta:.6g}{chosen}, gamma={args.gamma}{spread}) to {args.out}\n"
+          f"{below} samples have L < {TAIL_BELOW:g}; they hold {tail:.1%} of the total weight")
     return 0
 
 

@@ -10,7 +10,8 @@ import numpy as np
 
 from ._validation import check_nonnegative, check_probability_array
 
-__all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "PAPER_ETA", "PAPER_GAMMA", "check_gfl_parameters", "generalized_focal_weight",
+__all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "EASIEST_ETA", "PAPER_ETA", "PAPER_GAMMA", "TAIL_BELOW", "TAIL_SHARE", "check_gfl_parameters",
+           "eta_for_tail_share", "generalized_focal_weight", "tail_share",
            "weight_bounds"]
 
 # The defaults, chosen by benchmarks/results/equity.md (docs/method.md#defaults): eta = 0.1 lets the
@@ -92,3 +93,87 @@ def weight_bounds(eta: float) -> tuple[float, float]:
     """
     eta = check_nonnegative(eta, "eta")
     return eta / (eta + 1.0), 1.0
+
+
+# The data-chosen eta (docs/method.md#weight-strength): the tail is the samples whose likelihood
+# is below TAIL_BELOW; eta is lowered from DEFAULT_ETA until the tail holds TAIL_SHARE of the
+# total weight, never below EASIEST_ETA (the rarest sample then weighs at most 101 times the commonest).
+TAIL_BELOW = 0.5
+TAIL_SHARE = 0.25
+EASIEST_ETA = 0.01
+
+
+def tail_share(p, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, below: float = TAIL_BELOW) -> float:
+    """Share of the total Generalized Focal Loss weight that the samples with ``p < below`` hold.
+
+    A ranking is not a weight: this says how much of the training signal the samples a
+    likelihood calls rare receive (0 when none is below ``below``).
+
+    Examples
+    --------
+    >>> round(tail_share([0.1, 0.9, 0.95, 1.0], eta=0.1, gamma=2.0), 3)
+    0.744
+    """
+    array = np.asarray(p, dtype=np.float64).ravel()
+    check_probability_array(array, "p")
+    weight = generalized_focal_weight(array, eta=eta, gamma=gamma)
+    total = float(weight.sum())
+    return float(weight[array < below].sum() / total) if total > 0 else 0.0
+
+
+def eta_for_tail_share(p, share: float = TAIL_SHARE, *, gamma: float = DEFAULT_GAMMA, below: float = TAIL_BELOW,
+                       eta_max: float = DEFAULT_ETA, eta_min: float = EASIEST_ETA) -> float:
+    r"""The η at which the samples with likelihood below ``below`` hold ``share`` of the total weight.
+
+    With :math:`a_i = (1 - p_i)^\gamma`, :math:`T` the tail ``p < below`` and :math:`n` the
+    number of samples, the tail's share of :math:`\sum_i W(p_i, \eta, \gamma)` is
+    :math:`(|T|\eta + \sum_T a_i) / (n\eta + \sum a_i)`, which falls as η grows; so
+
+    .. math:: \eta = \frac{\sum_T a_i - s \sum_i a_i}{s\,n - |T|}
+
+    clipped to ``[eta_min, eta_max]``. A dataset with no tail, or whose tail already holds
+    ``share`` at ``eta_max``, keeps ``eta_max`` (the weights are never made flatter than
+    that); one whose tail cannot reach ``share`` even at η = 0 gets ``eta_min``, which bounds
+    the rarest sample's weight to ``(eta_min + 1) / eta_min`` times the commonest's.
+
+    Parameters
+    ----------
+    p : array-like of shape (n_samples,)
+        Every sample's likelihood, in [0, 1] (the whole training set: η is a property of
+        the set, and one η serves every sample, also those scored later).
+    share : float, default=0.25
+        The tail's target share of the total weight, in (0, 1).
+    gamma : float, default=2.0
+    below : float, default=0.5
+        A sample is in the tail when its likelihood is below this.
+    eta_max, eta_min : float, default=0.1, 0.01
+
+    Returns
+    -------
+    eta : float
+
+    Examples
+    --------
+    >>> p = [0.2] * 2 + [0.95] * 98
+    >>> eta = eta_for_tail_share(p, 0.25)
+    >>> round(eta, 4), round(tail_share(p, eta), 3)
+    (0.0391, 0.25)
+    >>> eta_for_tail_share([0.9, 1.0, 0.97])  # no tail: the weights stay as flat as eta_max makes them
+    0.1
+    """
+    array = np.asarray(p, dtype=np.float64).ravel()
+    check_probability_array(array, "p")
+    share = float(share)
+    if not 0 < share < 1:
+        raise ValueError(f"share must be in (0, 1), got {share!r}")
+    gamma = check_nonnegative(gamma, "gamma")
+    eta_max, eta_min = check_nonnegative(eta_max, "eta_max"), check_nonnegative(eta_min, "eta_min")
+    if eta_min > eta_max:
+        raise ValueError(f"eta_min must not exceed eta_max, got {eta_min!r} > {eta_max!r}")
+    tail = array < float(below)
+    n, n_tail = array.size, int(tail.sum())
+    if n_tail == 0 or n_tail == n or share * n <= n_tail:  # nothing to rebalance, or the tail is no minority
+        return eta_max
+    a = (1.0 - array) ** gamma
+    eta = (float(a[tail].sum()) - share * float(a.sum())) / (share * n - n_tail)
+    return float(min(eta_max, max(eta_min, eta)))

@@ -42,6 +42,12 @@ def test_report_data_holds_every_section(analyzed):
     assert data["galleries"]["rarest"][0]["size"] <= data["galleries"]["largest"][0]["size"]
     assert all(im["src"].startswith("data:image/jpeg;base64,") for g in data["galleries"]["rarest"] for im in g["images"])
     assert data["weights"]["curves"][0]["eta"] == 0.1 and data["weights"]["curves"][0]["w"][-1] == pytest.approx(0.1 / 1.1, abs=1e-5)
+    # the rare tail's share of the weight, beside its head count: what the ranking gives in training signal
+    likelihood = analyzed.bank.to_pandas()["likelihood"].to_numpy()
+    weight = (0.1 + (1 - likelihood) ** 2) / 1.1
+    tail = data["weights"]["tail"]
+    assert tail["samples"] == int((likelihood < 0.5).sum()) and tail["below"] == 0.5
+    assert tail["weight_share"] == pytest.approx(weight[likelihood < 0.5].sum() / weight.sum())
 
 
 def test_the_report_speaks_of_the_chosen_likelihood(analyzed):
@@ -111,6 +117,7 @@ def test_report_renders_in_headless_chromium(report_run):
     assert drawn == {"scatter", "histogram", "sizes", "weights", "galleries", "attributes", "skipped"}
     rects = json.loads(unescape(attrs["data-rects"]))
     assert "broken.jpg: not a recognised image format" in dom.stdout  # the skipped input is listed
+    assert re.search(r"have L &lt; 0.5; under the chosen weights they hold \d+\.\d% of the total weight", dom.stdout)
 
     ARTIFACTS.mkdir(exist_ok=True)
     shot = ARTIFACTS / "report.png"

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
-from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
 
@@ -232,6 +232,10 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
     curves = [(eta, gamma)] + [c for c in STANDARD_CURVES if c != (eta, gamma)]
     p = np.linspace(0, 1, 101)
     errors = _read_errors(folder)
+    # A ranking is not a weight: how much of the training signal the samples the likelihood calls rare get.
+    likelihoods = table["likelihood"].to_numpy(dtype=np.float64)
+    tail = {"below": TAIL_BELOW, "samples": int(np.sum(likelihoods < TAIL_BELOW)),
+            "weight_share": tail_share(likelihoods, eta=eta, gamma=gamma) if n else 0.0}
     return {
         "title": f"datasetequity report: {counts['samples']} samples",
         "summary": {
@@ -244,7 +248,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
         "scatter": {"points": points, "thumbnails": thumbs, "shown": int(keep.size), "total": n, "three_d": bool(has_z)},
         "likelihood_histogram": {"edges": edges.round(3).tolist(), "counts": hist.tolist()},
         "cluster_sizes": {"edges": size_edges.tolist(), "counts": size_hist.tolist(), "sizes": sizes.tolist()[:2000]},
-        "weights": {"chosen": [eta, gamma], "curves": [{"eta": e, "gamma": g, "p": p.round(3).tolist(),
+        "weights": {"chosen": [eta, gamma], "tail": tail, "curves": [{"eta": e, "gamma": g, "p": p.round(3).tolist(),
                                                         "w": generalized_focal_weight(p, eta=e, gamma=g).round(5).tolist()} for e, g in curves]},
         "galleries": galleries,
         "estimators": estimators,

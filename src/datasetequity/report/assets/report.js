@@ -130,6 +130,10 @@
       legend.append(item);
     });
     axes(ctx, w, h, m, "likelihood p", "weight W", [0, 0.25, 0.5, 0.75, 1].map((p) => [m + p * (w - m - 14), String(p)]), 1);
+    const T = D.weights.tail, n = D.scatter.total;
+    legend.append(el("br"), el("span", { id: "weights-tail" },
+      `${T.samples} of ${n} samples (${(100 * T.samples / Math.max(n, 1)).toFixed(1)}%) have L < ${T.below}; under the chosen ` +
+      `weights they hold ${(100 * T.weight_share).toFixed(1)}% of the total weight.`));
     done("weights");
   }
 

@@ -1,0 +1,177 @@
+"""How strong must the weights be? The shipped GFL weights against a data-chosen eta, by training.
+
+A ranking is not a weight: a likelihood can rank the rare images first (AUROC 1.0) and still give
+them a small part of the training signal, because GFL's weight ratio is capped at (eta + 1) / eta
+and a neighbourhood likelihood says that an image ranks rare, not how rare it is. This benchmark
+trains the equity benchmark's small CNN (benchmarks/equity/run.py) on scikit-learn digits with a
+rare kind at 0.5%, 2% and 10% of the training set, the likelihood made by the default estimator
+(multiscale_groups on the normalised PCA-50 space) from EfficientNet-Lite0 embeddings and from raw
+pixels, and compares these weights:
+
+- plain cross-entropy, and the oracle (inverse kind frequency: the rare kind holds half the weight);
+- the shipped GFL weights (eta 0.1, gamma 2) on the likelihood;
+- GFL with a data-chosen eta (``eta_for_tail_share``): eta lowered from 0.1 (never below 0.01)
+  until the samples with likelihood < 0.5 hold a target share (25% or 50%) of the total weight.
+
+Per task: the oracle's gain in rare accuracy over plain training, each method's share of that gain,
+its common accuracy against plain's, and the rare images' share of the total weight beside the
+oracle's. Means over seeds.
+
+    python benchmarks/weight_strength.py [--seeds 5] [--kinds invert rotate ...] [--quick]
+
+Writes benchmarks/results/weight_strength.md and .json (a stopped run keeps the tasks it finished).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
+from _common import machine, markdown_table, write_results  # noqa: E402
+from run import DRIVING_STYLES, digits_task, train_and_test  # noqa: E402
+
+from datasetequity.likelihood import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.projection import fit_pca  # noqa: E402
+from datasetequity.weights import DEFAULT_ETA, DEFAULT_GAMMA, eta_for_tail_share, generalized_focal_weight  # noqa: E402
+
+KINDS = ("invert", "rotate", *DRIVING_STYLES)
+SHARES = (0.005, 0.02, 0.10)
+FEATURES = ("embeddings", "raw pixels")
+TARGETS = (0.25, 0.5)
+GAIN_THRESHOLD = 0.05  # the issue's bar: tasks where the oracle gains at least 5 points
+COMMON_LOSS = 0.01
+
+
+def _rare_share(rare: np.ndarray, weights: np.ndarray) -> float:
+    return float(weights[rare].sum() / weights.sum())
+
+
+def candidate_weights(likelihood: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
+    """(method, weights, eta) for the shipped weights and the data-chosen eta at each target share."""
+    out = [(f"GFL η={DEFAULT_ETA:g} γ={DEFAULT_GAMMA:g} (shipped)", generalized_focal_weight(likelihood, DEFAULT_ETA, DEFAULT_GAMMA), DEFAULT_ETA)]
+    for target in TARGETS:
+        eta = eta_for_tail_share(likelihood, target, gamma=DEFAULT_GAMMA)
+        out.append((f"GFL, η for a {target:.0%} tail share", generalized_focal_weight(likelihood, eta, DEFAULT_GAMMA), eta))
+    return out
+
+
+def run_task(kind: str, share: float, seed: int, epochs: int) -> list[dict]:
+    from sklearn.metrics import roc_auc_score
+
+    task = digits_task(kind, seed, share, with_embeddings=True)
+    rare = task["rare_train"]
+    base = {"kind": kind, "share": share, "seed": seed, "n_rare": int(rare.sum()), "n": int(len(rare))}
+    oracle = np.where(rare, (~rare).sum() / max(rare.sum(), 1), 1.0)
+    rows = [{**base, "features": "-", "method": "plain CE", **train_and_test(task, "plain CE", None, seed, epochs)},
+            {**base, "features": "-", "method": "oracle", "rare_weight_share": _rare_share(rare, oracle),
+             **train_and_test(task, "oracle", oracle / oracle.mean(), seed, epochs)}]
+    for features in FEATURES:
+        X = np.asarray(task["embeddings"] if features == "embeddings" else task["raw"], dtype=np.float32)
+        _, space = fit_pca(X, 50, seed, True)
+        likelihood = neighbourhood_likelihoods(space, seed=seed).multiscale_groups
+        auroc = float(roc_auc_score(rare, 1 - likelihood))
+        for method, weights, eta in candidate_weights(likelihood):
+            result = train_and_test(task, method, weights, seed, epochs)
+            rows.append({**base, "features": features, "auroc": auroc, "eta": eta, "rare_weight_share": _rare_share(rare, weights),
+                         "tail_size": int((likelihood < 0.5).sum()), **result, "method": method})
+    return rows
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Means over seeds per (kind, share, features, method), with each method's share of the oracle's gain."""
+    keys = sorted({(r["kind"], r["share"]) for r in rows}, key=lambda k: (KINDS.index(k[0]) if k[0] in KINDS else 99, k[1]))
+    out = []
+    for kind, share in keys:
+        here = [r for r in rows if (r["kind"], r["share"]) == (kind, share)]
+        seeds = sorted({r["seed"] for r in here})
+
+        def mean(method, features, field):
+            values = [r[field] for r in here if r["method"] == method and r["features"] == features and field in r]
+            return float(np.mean(values)) if values else float("nan")
+
+        plain_rare, plain_common = mean("plain CE", "-", "rare"), mean("plain CE", "-", "common")
+        gain = mean("oracle", "-", "rare") - plain_rare
+        for features, method in [("-", "plain CE"), ("-", "oracle")] + sorted({(r["features"], r["method"]) for r in here if r["features"] != "-"},
+                                                                             key=lambda fm: (FEATURES.index(fm[0]), fm[1])):
+            rare_acc = mean(method, features, "rare")
+            out.append({"kind": kind, "share": share, "features": features, "method": method, "seeds": len(seeds),
+                        "auroc": mean(method, features, "auroc"), "eta": mean(method, features, "eta"),
+                        "common": mean(method, features, "common"), "rare": rare_acc, "oracle_gain": gain,
+                        "gain_share": (rare_acc - plain_rare) / gain if gain > 0 else float("nan"),
+                        "common_delta": mean(method, features, "common") - plain_common,
+                        "rare_weight_share": mean(method, features, "rare_weight_share")})
+    return out
+
+
+def render(summary: list[dict], command: str, seconds: float, epochs: int) -> str:
+    info = machine()
+    fmt = lambda v, spec: "-" if v != v else format(v, spec)  # noqa: E731  (nan -> '-')
+    lines = ["# Weight strength: the shipped GFL weights against a data-chosen η, by training", "",
+             f"Command: `{command}` on {info['date']}, {info['cpu_count']} cores; datasetequity {info['versions']['datasetequity']}, "
+             f"torch {info['versions'].get('torch', '-')}. "
+             f"Time: {seconds:.0f} s.", "",
+             "Scikit-learn digits with a rare kind on the given share of the 1,078 training images (the rest plain); test set half "
+             f"plain, half rare. The equity benchmark's small CNN, {epochs} epochs, Adam. The likelihood is the default estimator "
+             "(multiscale_groups on the normalised PCA-50 space) of the features named; the oracle weighs each image by the inverse "
+             "frequency of its kind (the rare kind holds half the weight). 'share of gain': the method's rare-accuracy gain over "
+             "plain training against the oracle's (shown where the oracle gains); 'common Δ': its common accuracy minus plain's; "
+             "'rare weight': the rare images' share of the total weight. Means over seeds.", ""]
+    passing = {}
+    for kind, share in dict.fromkeys((r["kind"], r["share"]) for r in summary):
+        here = [r for r in summary if (r["kind"], r["share"]) == (kind, share)]
+        gain = here[0]["oracle_gain"]
+        lines += [f"## {kind} at {share:.1%} (oracle gain in rare accuracy {gain:+.3f}, {here[0]['seeds']} seeds)", ""]
+        table = []
+        for r in here:
+            table.append([r["features"], r["method"], fmt(r["auroc"], ".3f"), fmt(r["eta"], ".3f"), f"{r['common']:.3f}", f"{r['rare']:.3f}",
+                          fmt(r["gain_share"], ".2f"), f"{r['common_delta']:+.3f}", fmt(r["rare_weight_share"], ".1%")])
+            if gain >= GAIN_THRESHOLD and r["features"] != "-":
+                ok = r["gain_share"] >= 0.5 and r["common_delta"] >= -COMMON_LOSS
+                passing.setdefault((r["features"], r["method"]), []).append(ok)
+        lines += [markdown_table(["features", "method", "AUROC", "η", "common", "rare", "share of gain", "common Δ", "rare weight"], table), ""]
+    lines += ["## Summary", "",
+              f"Tasks where the oracle gains at least {GAIN_THRESHOLD:.0%} rare accuracy: how many of them each method wins at least half "
+              f"of that gain on, at no more than {COMMON_LOSS * 100:g} point of common accuracy.", ""]
+    lines.append(markdown_table(["features", "method", "tasks passed"],
+                                [[f, m, f"{sum(v)} of {len(v)}"] for (f, m), v in sorted(passing.items())]))
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--kinds", nargs="+", default=list(KINDS))
+    parser.add_argument("--shares", nargs="+", type=float, default=list(SHARES))
+    parser.add_argument("--quick", action="store_true", help="one kind, one share, 2 seeds, 5 epochs")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    if args.quick:
+        args.seeds, args.epochs, args.kinds, args.shares = 2, 5, ["invert"], [0.02]
+    command = "python benchmarks/weight_strength.py " + " ".join(sys.argv[1:])
+    rows: list[dict] = []
+    started = time.perf_counter()
+    name = "weight_strength-quick" if args.quick else "weight_strength"
+    for kind in args.kinds:
+        for share in args.shares:
+            for seed in range(args.seeds):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    rows += run_task(kind, share, seed, args.epochs)
+            summary = summarise(rows)
+            seconds = time.perf_counter() - started
+            write_results(name, {"command": command, "machine": machine(), "seconds": seconds, "runs": rows, "summary": summary},
+                          render(summary, command.strip(), seconds, args.epochs))
+            print(f"{kind} {share:.1%} done ({seconds:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
