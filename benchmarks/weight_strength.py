@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
-from _common import machine, markdown_table, write_results  # noqa: E402
+from _common import RESULTS, machine, markdown_table, write_results  # noqa: E402
 from run import DRIVING_STYLES, digits_task, train_and_test  # noqa: E402
 
 from datasetequity.likelihood import neighbourhood_likelihoods  # noqa: E402
@@ -111,8 +111,8 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
-def render(summary: list[dict], command: str, seconds: float, epochs: int) -> str:
-    info = machine()
+def render(summary: list[dict], command: str, seconds: float, epochs: int, info: dict | None = None) -> str:
+    info = info or machine()
     fmt = lambda v, spec: "-" if v != v else format(v, spec)  # noqa: E731  (nan -> '-')
     lines = ["# Weight strength: the shipped GFL weights against a data-chosen η, by training", "",
              f"Command: `{command}` on {info['date']}, {info['cpu_count']} cores; datasetequity {info['versions']['datasetequity']}, "
@@ -138,10 +138,26 @@ def render(summary: list[dict], command: str, seconds: float, epochs: int) -> st
                 passing.setdefault((r["features"], r["method"]), []).append(ok)
         lines += [markdown_table(["features", "method", "AUROC", "η", "common", "rare", "share of gain", "common Δ", "rare weight"], table), ""]
     lines += ["## Summary", "",
-              f"Tasks where the oracle gains at least {GAIN_THRESHOLD:.0%} rare accuracy: how many of them each method wins at least half "
-              f"of that gain on, at no more than {COMMON_LOSS * 100:g} point of common accuracy.", ""]
+              f"Tasks where the oracle gains at least {GAIN_THRESHOLD * 100:g} points of rare accuracy: how many of them each method wins "
+              f"at least half of that gain on, at no more than {COMMON_LOSS * 100:g} point of common accuracy.", ""]
     lines.append(markdown_table(["features", "method", "tasks passed"],
                                 [[f, m, f"{sum(v)} of {len(v)}"] for (f, m), v in sorted(passing.items())]))
+    methods = list(dict.fromkeys((r["features"], r["method"]) for r in summary if r["features"] != "-"))
+    table = []
+    for kind, share in dict.fromkeys((r["kind"], r["share"]) for r in summary):
+        here = {(r["features"], r["method"]): r for r in summary if (r["kind"], r["share"]) == (kind, share)}
+        gain = next(iter(here.values()))["oracle_gain"]
+        if gain < GAIN_THRESHOLD:
+            continue
+        cells = []
+        for key in methods:
+            r = here.get(key)
+            mark = "" if r is None or (r["gain_share"] >= 0.5 and r["common_delta"] >= -COMMON_LOSS) else " ✗"
+            cells.append("-" if r is None else f"{r['gain_share']:.2f} ({r['common_delta'] * 100:+.1f}){mark}")
+        table.append([f"{kind} {share:.1%}", f"{gain * 100:+.1f}", f"{here[('-', 'oracle')]['common_delta'] * 100:+.1f}", *cells])
+    lines += ["", "Per task: the share of the oracle's gain each method wins, its common accuracy change in points in brackets; "
+                  "✗ where it misses half the gain or loses more than a point.", ""]
+    lines.append(markdown_table(["task", "oracle gain (points)", "oracle common Δ", *[f"{m} ({f})" for f, m in methods]], table))
     return "\n".join(lines) + "\n"
 
 
@@ -152,7 +168,16 @@ def main() -> None:
     parser.add_argument("--kinds", nargs="+", default=list(KINDS))
     parser.add_argument("--shares", nargs="+", type=float, default=list(SHARES))
     parser.add_argument("--quick", action="store_true", help="one kind, one share, 2 seeds, 5 epochs")
+    parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/weight_strength.json")
     args = parser.parse_args()
+    if args.rewrite:
+        import json
+
+        stored = json.loads((RESULTS / "weight_strength.json").read_text())
+        epochs = int(stored.get("epochs", 20))
+        write_results("weight_strength", stored, render(summarise(stored["runs"]), stored["command"].strip(), stored["seconds"], epochs,
+                                                        stored["machine"]))
+        return
     torch.set_num_threads(2)
     if args.quick:
         args.seeds, args.epochs, args.kinds, args.shares = 2, 5, ["invert"], [0.02]
@@ -168,7 +193,7 @@ def main() -> None:
                     rows += run_task(kind, share, seed, args.epochs)
             summary = summarise(rows)
             seconds = time.perf_counter() - started
-            write_results(name, {"command": command, "machine": machine(), "seconds": seconds, "runs": rows, "summary": summary},
+            write_results(name, {"command": command, "machine": machine(), "seconds": seconds, "epochs": args.epochs, "runs": rows, "summary": summary},
                           render(summary, command.strip(), seconds, args.epochs))
             print(f"{kind} {share:.1%} done ({seconds:.0f} s)", flush=True)
 

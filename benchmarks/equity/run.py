@@ -32,6 +32,7 @@ equity-quick.* for --quick).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -224,6 +225,7 @@ def photo_task(seed: int, rare_fraction: float, per_class: int = 150):
 
 # ---- likelihoods ---------------------------------------------------------------------------------
 _BACKEND = None
+CACHE = Path(__file__).resolve().parents[1] / ".cache"  # benchmarks/.cache (git-ignored)
 
 
 def efficientnet_embeddings(images: np.ndarray) -> np.ndarray:
@@ -234,6 +236,14 @@ def efficientnet_embeddings(images: np.ndarray) -> np.ndarray:
     from datasetequity.embedding import EfficientNetLite0
 
     _BACKEND = _BACKEND or EfficientNetLite0()
+    # Cached on disk by the images' content and the model id (model, preprocessing, checkpoint
+    # digest), so the benchmarks that share these images embed them once.
+    import hashlib
+
+    digest = hashlib.blake2b(np.ascontiguousarray(images, dtype=np.float64).tobytes() + _BACKEND.model_id.encode(), digest_size=12).hexdigest()
+    cached = CACHE / f"embeddings-{digest}.npy"
+    if cached.is_file():
+        return np.load(cached, allow_pickle=False)
     out = []
     for start in range(0, len(images), 64):
         chunk = images[start : start + 64]
@@ -243,7 +253,12 @@ def efficientnet_embeddings(images: np.ndarray) -> np.ndarray:
             pil = Image.fromarray(pixels).convert("RGB")
             batch.append(_BACKEND.preprocess(pil))
         out.append(_BACKEND.embed(np.stack(batch)))
-    return np.vstack(out)
+    embeddings = np.vstack(out)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    partial = cached.with_suffix(f".{os.getpid()}.npy")
+    np.save(partial, embeddings, allow_pickle=False)
+    os.replace(partial, cached)
+    return embeddings
 
 
 def likelihood_sweep(features: dict, rare: np.ndarray, seed: int) -> list[dict]:
