@@ -167,3 +167,19 @@ def test_model_id_does_not_change_when_the_network_reveals_its_size():
     backend = Learns(checkpoint=None)
     before = backend.model_id
     assert backend.resolve_dim() == 7 and backend.model_id == before  # the store and the bank must agree on it
+
+
+@pytest.mark.parametrize("before, env, expected", [
+    ("", {}, "PASSIVE"),                              # waiting OpenMP threads sleep: two runs at once do not collapse
+    ("", {"OMP_WAIT_POLICY": "ACTIVE"}, "ACTIVE"),    # the user's choice is kept
+    ("import torch; ", {}, None),                     # torch already read the environment: nothing to change
+])
+def test_omp_wait_policy_is_passive_unless_chosen(before, env, expected):
+    import os
+    import subprocess
+    import sys
+
+    child_env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"} | env
+    code = f"{before}import os, datasetequity.embedding; print(os.environ.get('OMP_WAIT_POLICY'))"
+    out = subprocess.run([sys.executable, "-c", code], env=child_env, capture_output=True, text=True, check=True).stdout.split()
+    assert out[-1] == str(expected)

@@ -789,7 +789,10 @@ def _run_sample(args) -> int:
 
 def main(argv=None) -> int:
     from ._lock import RunLockedError
+    from ._threads import prefer_passive_omp_wait
     from .locations import StorageError
+
+    prefer_passive_omp_wait()  # before torch loads: a busy machine must not lose its cores to spinning threads
 
     parser = build_parser()
     args = parser.parse_args(argv)

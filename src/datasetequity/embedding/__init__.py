@@ -1,5 +1,9 @@
 """Embedding backends (registered by name), the batched embedding loop, precomputed input."""
 
+from .._threads import prefer_passive_omp_wait
+
+prefer_passive_omp_wait()  # before any backend imports torch: waiting OpenMP threads sleep instead of spinning
+
 from .base import RESIZE_MODES, EmbeddingBackend, Preprocess
 from .registry import available_embeddings, create_embedding, register_embedding
 from .efficientnet_lite import EfficientNetLite0, efficientnet_lite0_weights
