@@ -33,6 +33,9 @@ from embedding_throughput import make_folder  # noqa: E402
 TARGET = 2.5
 
 
+RUNTIME: list[str] = []  # --runtime onnx adds its flag to every embed command
+
+
 def _command(folder: Path, out: Path) -> list[str]:
     """The console script beside this Python (the venv's), as a user runs it."""
     script = Path(sys.executable).parent / "datasetequity"
@@ -41,7 +44,7 @@ def _command(folder: Path, out: Path) -> list[str]:
         if found is None:
             raise SystemExit("datasetequity is not installed in this environment (pip install -e .)")
         script = Path(found)
-    return [str(script), "embed", str(folder), "--out", str(out), "--quiet"]
+    return [str(script), "embed", str(folder), "--out", str(out), "--quiet", *RUNTIME]
 
 
 def _run_together(folder: Path, outs: list[Path], env: dict | None = None) -> list[float]:
@@ -71,7 +74,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-spinning", dest="spinning", action="store_false",
                         help="leave out the same runs with OMP_WAIT_POLICY=ACTIVE (threads that spin while they wait)")
+    parser.add_argument("--runtime", choices=("torch", "onnx"), default=None, help="embed's --runtime (default: embed's own)")
+    parser.add_argument("--name", default="embed_contention", help="results file name (default: %(default)s)")
     args = parser.parse_args()
+    if args.runtime:
+        RUNTIME.extend(["--runtime", args.runtime])
     work = Path(tempfile.mkdtemp(prefix="contention-"))
     try:
         folder = work / "images"
@@ -107,7 +114,7 @@ def main() -> None:
         "# Two embed runs at once", "",
         f"Command: `{command.strip()}` on {info['date']}, {info['cpu_count']} cores ({os.cpu_count()} seen by Python); "
         f"datasetequity {info['versions']['datasetequity']}, torch {info['versions'].get('torch', '-')}.", "",
-        f"`datasetequity embed FOLDER --out DIR --quiet` on {args.images} JPEGs of 1280x720, each run a fresh process (import, model "
+        f"`datasetequity embed FOLDER --out DIR --quiet{' --runtime ' + args.runtime if args.runtime else ''}` on {args.images} JPEGs of 1280x720, each run a fresh process (import, model "
         f"load, decode, inference, store), medians of {args.repeats} rounds. Target: each of two runs at once within {TARGET}x of one "
         f"alone (2x is a fair share of the cores). The shipped runs leave OMP_WAIT_POLICY unset, so datasetequity sets it to "
         f"PASSIVE (waiting OpenMP threads sleep); the ACTIVE rows make them spin, as torch's threads did before.", "",
@@ -115,7 +122,7 @@ def main() -> None:
         "Every round (alone s; together s): " + "; ".join(f"{a:.1f}; {t[0]:.1f}, {t[1]:.1f}" for a, t in zip(alone, together)),
         *([""] + ["ACTIVE rounds: " + "; ".join(f"{a:.1f}; {t[0]:.1f}, {t[1]:.1f}" for a, t in zip(spin_alone, spin_together))]
           if spin_alone else []), ""])
-    write_results("embed_contention", {"machine": info, "images": args.images, "repeats": args.repeats, "alone_s": alone,
+    write_results(args.name, {"runtime": args.runtime, "machine": info, "images": args.images, "repeats": args.repeats, "alone_s": alone,
                                        "together_s": together, "ratio": ratio, "target": TARGET,
                                        "active_alone_s": spin_alone, "active_together_s": spin_together}, text)
     print(text)
