@@ -4,6 +4,12 @@ The method of DatasetEquity (ICCV 2023 workshop): embed every image, project (PC
 3-D t-SNE), cluster, and give each sample the likelihood |C_i| / max_j |C_j| of its
 cluster; training then weights each sample's loss by the Generalized Focal Loss weight
 W(p, eta, gamma) = (eta + (1 - p)^gamma) / (eta + 1).
+
+The default likelihood is not the paper's cluster size but ``multiscale_groups``, read from
+neighbourhoods in the PCA space (no t-SNE or clustering needed): the lower of a multi-scale
+k-NN density ratio and the size of the sample's group of mutual nearest neighbours
+(``likelihood.ESTIMATOR_MEANINGS`` says what each estimator's L means; the benchmarks chose
+it). ``--defaults paper`` / ``DatasetEquity.from_preset("paper")`` gives the paper's pipeline.
 """
 
 __version__ = "0.1.0"

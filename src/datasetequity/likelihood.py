@@ -1,8 +1,12 @@
-"""Cluster-size likelihood of the DatasetEquity paper.
+"""Likelihood estimators: the paper's cluster size, and the neighbourhood estimators.
 
-Each sample's likelihood is its cluster's size over the largest cluster's size (eq. 3),
-and its probability is its cluster's size over the number of samples (eq. 1). What a
-noise sample's "cluster" is depends on the noise policy.
+``cluster_likelihood``: the DatasetEquity paper's. Each sample's likelihood is its cluster's
+size over the largest cluster's size (eq. 3), and its probability is its cluster's size over
+the number of samples (eq. 1). What a noise sample's "cluster" is depends on the noise policy.
+
+``neighbourhood_likelihoods``: density, multiscale and groups, read from nearest neighbours
+in the PCA space without clustering; ``multiscale_groups``, the lower of the last two, is the
+default. ``ESTIMATOR_MEANINGS`` says in words what each estimator's L means.
 """
 
 from __future__ import annotations
