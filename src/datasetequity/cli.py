@@ -161,8 +161,7 @@ def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
 
 def _add_report_flags(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("report")
-    g.add_argument("--eta", type=float, default=DEFAULT_ETA, help="η of the highlighted weight curve (default: %(default)s)")
-    g.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="γ of the highlighted weight curve (default: %(default)s)")
+    _add_weight_flags(g, "the highlighted weight curve")
     g.add_argument("--max-points", type=int, default=20_000, help="most points drawn in the scatter; the rarest are always kept (default: %(default)s)")
     g.add_argument("--thumbnails", type=int, default=400, help="most scatter points with a hover thumbnail (default: %(default)s)")
 
@@ -189,6 +188,14 @@ def _add_common(parser: argparse.ArgumentParser, out_help: str) -> None:
     parser.add_argument("--config", type=Path, default=None,
                         help="TOML file setting any of these flags (keys as the flag names, '-' or '_'); flags given on the command line win")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+
+
+def _add_weight_flags(parser, what: str) -> None:
+    """--eta and --gamma of the GFL weight (paper eq. 4), declared once for every command that makes weights."""
+    parser.add_argument("--eta", type=float, default=DEFAULT_ETA,
+                        help=f"GFL η of {what}: the floor, W >= η/(η+1); 0 gives the focal form (default: %(default)s)")
+    parser.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
+                        help=f"GFL γ of {what}: larger weighs common samples down harder (default: %(default)s)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,8 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("weights", help="per-sample Generalized Focal Loss weights from a bank",
                        description="Write sample_id, likelihood, weight with W = (eta + (1 - L)^gamma) / (eta + 1) (paper eq. 4).")
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
-    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="weight floor; W >= eta/(eta+1); 0 gives the focal form (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="focusing exponent (default: %(default)s)")
+    _add_weight_flags(p, "the weights")
     p.add_argument("--tail-share", type=float, default=None, metavar="S",
                    help="lower η (from --eta, never below 0.01) until the samples with L < 0.5 hold this share of the total weight; "
                         "stronger rare weights at a cost in common accuracy (benchmarks/results/weight_strength.md); prints the η "
@@ -258,8 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "does for unknown samples (default: %(default)s)")
     p.add_argument("--annotations", type=Path, default=None,
                    help="coco: the annotation file to copy, each image gaining datasetequity.likelihood and .weight")
-    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="coco: GFL η of the weight (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="coco: GFL γ of the weight (default: %(default)s)")
+    _add_weight_flags(p, "coco: the weight")
     _add_preset_flag(p)
 
     p = sub.add_parser("import-pkl", help="turn the authors' cluster-info pickle into a bank, for comparison",
@@ -291,8 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=5, help="training neighbours that vote on the cluster (default: %(default)s)")
     p.add_argument("--novelty-quantile", type=float, default=0.99,
                    help="novel = nearest training distance above this quantile of the training samples' own (default: %(default)s)")
-    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="GFL η for the weight column (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="GFL γ for the weight column (default: %(default)s)")
+    _add_weight_flags(p, "the weight column")
     _add_preset_flag(p)
     p.add_argument("--model", default=None, help="refuse to run unless this is the bank's model")
     p.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, 64 on CUDA)")
@@ -321,8 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="projection, likelihood_histogram, cluster_sizes, weight_curves and gallery, as PNG and PDF.")
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
     p.add_argument("--out", type=Path, required=True, help="folder for the figures")
-    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="η of the highlighted weight curve (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA, help="γ of the highlighted weight curve (default: %(default)s)")
+    _add_weight_flags(p, "the highlighted weight curve")
     _add_preset_flag(p)
 
     p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
