@@ -3,11 +3,10 @@
 PyTorch's CPU kernels run on OpenMP threads that, by default, spin while they wait for work.
 Alone on a machine that costs little; beside another busy process (a second embed run, a
 training job, the DataLoader's decoding workers) the spinning threads take the cores the others
-need: two ``datasetequity embed`` runs at once on 2 cores each took 3.9 times as long as one
-alone with spinning threads (OMP_WAIT_POLICY=ACTIVE; 3.55 with the variable unset, before this
-module) and 1.75 times with OMP_WAIT_POLICY=PASSIVE, which makes waiting threads sleep
-(``benchmarks/results/embed_contention.md``). Alone, PASSIVE was as fast: wall 0.95 and CPU
-0.83 of the unset run's, medians of 5 paired runs.
+need: two ``datasetequity embed`` runs at once on 2 cores each took 3.88 times as long as
+one alone with spinning threads (OMP_WAIT_POLICY=ACTIVE) and 1.75 times with
+OMP_WAIT_POLICY=PASSIVE, which makes waiting threads sleep; one run alone was no slower
+(``benchmarks/results/embed_contention.md``).
 """
 
 from __future__ import annotations

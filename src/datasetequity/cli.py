@@ -629,8 +629,7 @@ def _run_weights(args) -> int:
     table = bank.to_pandas()[["sample_id", "likelihood"]]
     chosen = ""
     if args.tail_share is not None:
-        asked = args.eta
-        args.eta = bank.eta_for_tail_share(args.tail_share, gamma=args.gamma, eta_max=asked)
+        args.eta = bank.eta_for_tail_share(args.tail_share, gamma=args.gamma, eta_max=args.eta)
         chosen = f" (chosen for a {args.tail_share:g} tail share; pass --eta {args.eta:.6g} to score and export for the same curve)"
     table["weight"] = bank.weights(table["sample_id"], eta=args.eta, gamma=args.gamma)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -172,7 +172,7 @@ def eta_for_tail_share(p, share: float = TAIL_SHARE, *, gamma: float = DEFAULT_G
         raise ValueError(f"eta_min must not exceed eta_max, got {eta_min!r} > {eta_max!r}")
     tail = array < float(below)
     n, n_tail = array.size, int(tail.sum())
-    if n_tail == 0 or n_tail == n or share * n <= n_tail:  # nothing to rebalance, or the tail is no minority
+    if n_tail == 0 or share * n <= n_tail:  # nothing to rebalance, or the tail already holds its head count's share
         return eta_max
     a = (1.0 - array) ** gamma
     eta = (float(a[tail].sum()) - share * float(a.sum())) / (share * n - n_tail)

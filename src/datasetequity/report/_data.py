@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
+from ..likelihood import ESTIMATOR_MEANINGS
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
@@ -218,8 +219,6 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
 
     estimators = _disagreements(table, root, limits.gallery_images if thumbnails else 0)
     estimators["chosen"] = params.get("likelihood", "cluster")
-    from ..likelihood import ESTIMATOR_MEANINGS
-
     chosen = estimators["chosen"]
     meaning = (bank.meta.get("likelihood_meaning") or {}).get("meaning") or ESTIMATOR_MEANINGS.get(chosen, "")
     estimators["meaning"] = meaning
