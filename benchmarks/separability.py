@@ -14,7 +14,8 @@ Classifiers: an RBF SVM on 50 principal components (C in 1, 10, 100) and a logis
 on the standardised features; the table gives the best of them *on the scored images*, an
 optimistic ceiling. Features as likelihoods.md: EfficientNet-Lite0 embeddings and raw pixels,
 each divided by its norm or not. Digit kinds only (the burst and photo kinds reach AUROC >= 0.98
-without labels there).
+without labels there): the compact and scattered kinds of likelihoods.md and the driving kinds of
+peers.md (occlude, glare, motion).
 
     python benchmarks/separability.py [--seeds 3]
 
@@ -33,11 +34,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import machine, markdown_table, write_results  # noqa: E402
-from run import EXTRA_STYLES, STYLES as COMPACT_STYLES, _digits_variants, digits_embeddings, digits_task  # noqa: E402
+from run import DRIVING_STYLES, EXTRA_STYLES, STYLES as COMPACT_STYLES, _digits_variants, digits_embeddings, digits_task  # noqa: E402
 
 from datasetequity.projection import unit_rows  # noqa: E402
 
-STYLES = COMPACT_STYLES + EXTRA_STYLES
+STYLES = COMPACT_STYLES + EXTRA_STYLES + DRIVING_STYLES
 FEATURES = (("embeddings", True), ("embeddings", False), ("raw", False), ("raw", True))
 TITLES = {("embeddings", True): "embeddings, normalised", ("embeddings", False): "embeddings, not normalised",
           ("raw", False): "raw pixels, not normalised", ("raw", True): "raw pixels, normalised"}
@@ -60,7 +61,7 @@ def evaluate(style: str, seed: int) -> list[dict]:
     task's training images, for every feature space."""
     from sklearn.metrics import roc_auc_score
 
-    task = digits_task(style, seed, 0.02 if style in EXTRA_STYLES else 0.03, with_embeddings=True)
+    task = digits_task(style, seed, 0.03 if style in COMPACT_STYLES else 0.02, with_embeddings=True)
     variants = _digits_variants(style)
     test_idx = task["test_idx"]  # the labelled digits: the task's test digits, never among its training images
     labelled = {"embeddings": np.concatenate([digits_embeddings(style, "plain")[test_idx], digits_embeddings(style, "styled")[test_idx]]),
