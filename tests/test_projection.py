@@ -105,6 +105,7 @@ def test_default_perplexity():
         ({"method": "umap"}, ValueError, "projection must be one of"),
         ({"pca_components": 0}, ValueError, "pca_components must be >= 1"),
         ({"tsne_backend": "cuml"}, ValueError, "t-SNE backend must be one of"),
+        ({"tsne_backend": "fft"}, ValueError, "fft t-SNE backend was removed"),
     ],
 )
 def test_bad_arguments(blobs, kwargs, error, match):

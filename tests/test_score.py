@@ -133,3 +133,24 @@ def test_banks_made_with_a_checkpoint_or_onnx_are_scored_with_that_model(sample_
         torch.save(state, tmp_path / "tuned.pth")
         with pytest.raises(ValueError, match="model id"):
             score(tmp_path / "run", images, progress=False)
+
+
+def test_a_bank_made_with_the_removed_fft_backend_still_loads_and_scores(sample_folder, tmp_path, monkeypatch):
+    # Earlier releases had a PyTorch FFT t-SNE backend; their banks record tsne_backend "fft".
+    # Make one (the backend's name let through; the t-SNE then runs as scikit-learn's).
+    import importlib
+    import json
+
+    with monkeypatch.context() as earlier_release:
+        for name in ("datasetequity.pipeline", "datasetequity.projection", "datasetequity.projection.tsne"):
+            module = importlib.import_module(name)
+            earlier_release.setattr(module, "check_backend", lambda backend: backend)
+        analyze(sample_folder, tmp_path / "run", progress=False, tsne_backend="fft")
+    assert json.loads((tmp_path / "run" / "bank.json").read_text())["parameters"]["tsne_backend"] == "fft"
+    table = score(tmp_path / "run", sample_folder, tmp_path / "scores.parquet", progress=False)
+    bank = LikelihoodBank.load(tmp_path / "run").to_pandas().set_index("sample_id")
+    assert len(table) == 45 and not table["novel"].any()
+    np.testing.assert_allclose(table.set_index("sample_id")["likelihood"], bank.loc[table["sample_id"], "likelihood"])
+    with pytest.raises(ValueError, match="fft t-SNE backend was removed"):
+        analyze(sample_folder, tmp_path / "new", progress=False, tsne_backend="fft")
+    assert not (tmp_path / "new").exists()

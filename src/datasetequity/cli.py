@@ -66,8 +66,7 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
                         "magnitudes, as the paper did and as raw-pixel features need (docs/method.md#defaults) (default: on)")
     g.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity, capped at (n-1)/3 (default: %(default)s)")
     g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne",
-                   help="opentsne: Barnes-Hut; fft: our PyTorch FFT-interpolation gradient (uses a GPU when present); "
-                        "sklearn: reference (default: %(default)s)")
+                   help="opentsne: Barnes-Hut; sklearn: reference (default: %(default)s)")
     g.add_argument("--tsne-max-samples", type=_max_samples, default="auto",
                    help="above this many samples t-SNE embeds a seeded random subset of this size, the subset is "
                         "clustered, and every other sample takes the majority label of its 5 nearest subset members "
@@ -76,11 +75,11 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
                         "picture and fills the cluster column) (default: %(default)s)")
     g.add_argument("--tsne-dof", type=_dof, default="auto",
                    help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
-                        "(1 with --tsne-backend fft) (default: %(default)s)")
+                        "(default: %(default)s)")
     g.add_argument("--tsne-theta", type=_theta, default="auto",
                    help="Barnes-Hut opening angle in (0, 1] (opentsne, sklearn): larger is faster and coarser; auto: 0.5 "
-                        "when --likelihood is cluster or combined, else 0.8 (t-SNE then only draws the picture); the fft "
-                        "backend takes auto only (default: %(default)s)")
+                        "when --likelihood is cluster or combined, else 0.8 (t-SNE then only draws the picture) "
+                        "(default: %(default)s)")
     g.add_argument("--cluster", choices=CLUSTER_METHODS, default="auto",
                    help="clustering method; auto: HDBSCAN from 400 clustered points, DBSCAN below (the paper: dbscan) "
                         "(default: %(default)s)")

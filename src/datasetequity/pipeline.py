@@ -25,8 +25,8 @@ from .config import DEPRECATED_NAMES, EmbedConfig
 from .likelihood import (ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, LOWER_OF, NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples,
                          reads_clusters)
 from .neighbors import KNN_BACKENDS
-from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, PCAFit,
-                         check_max_samples, check_theta, project, resolve_dof, unit_rows)
+from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_DIMS, PCAFit,
+                         check_backend, check_max_samples, check_theta, project, resolve_dof, unit_rows)
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
@@ -61,7 +61,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         0.87 (benchmarks/results/likelihoods.md); on raw pixels, where brightness is the rare
         style, it hides it: ``normalize_embeddings=False`` (the paper's preset) keeps magnitudes.
     perplexity : float, default=30.0
-    tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
+    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
     tsne_max_samples : int or "auto", default="auto"
         Above this many samples, t-SNE embeds a seeded random subset of this size and
         places the others at the median of their 5 nearest subset members; the subset is
@@ -71,13 +71,12 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         ``cluster`` column, at a fraction of the cost).
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
-        ``max(1, dims - 1)``, 2 in 3-D (1 for the fft backend).
+        ``max(1, dims - 1)``, 2 in 3-D.
     tsne_theta : float or "auto", default="auto"
         Barnes-Hut opening angle in (0, 1] of the opentsne and sklearn backends (larger:
         faster, coarser). ``"auto"``: 0.5, both libraries' default, when the chosen likelihood
         uses the clusters; 0.8 when t-SNE only draws the picture (the same planted clusters
-        found in about two thirds of the time: docs/performance.md). The fft backend has no
-        such angle and takes "auto" only.
+        found in about two thirds of the time: docs/performance.md).
     cluster : {"auto", "dbscan", "hdbscan"}, default="auto"
         ``"auto"``: HDBSCAN from 400 clustered points, DBSCAN below (docs/method.md#defaults);
         the paper used DBSCAN.
@@ -224,7 +223,6 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         """
         choices = {
             "projection": (self.projection, PROJECTIONS),
-            "tsne_backend": (self.tsne_backend, TSNE_BACKENDS),
             "cluster": (self.cluster, CLUSTER_METHODS),
             "eps_method": (self.eps_method, EPS_METHODS),
             "hdbscan_backend": (self.hdbscan_backend, HDBSCAN_BACKENDS),
@@ -232,6 +230,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
             "likelihood": (self.likelihood, LIKELIHOOD_ESTIMATORS),
             "knn_backend": (self.knn_backend, KNN_BACKENDS),
         }
+        check_backend(self.tsne_backend)
         for name, (value, allowed) in choices.items():
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
@@ -248,7 +247,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         if self.tsne_max_samples != "auto":
             check_max_samples(self.tsne_max_samples)
         resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
-        check_theta(None if self.tsne_theta == "auto" else self.tsne_theta, self.tsne_backend)
+        check_theta(None if self.tsne_theta == "auto" else self.tsne_theta)
         if not (_is_real(self.perplexity) and np.isfinite(self.perplexity) and self.perplexity > 0):
             raise ValueError(f"perplexity must be a finite number > 0, got {self.perplexity!r}")
         if self.eps is not None and not (_is_real(self.eps) and np.isfinite(self.eps) and self.eps > 0):
@@ -353,7 +352,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         """The Barnes-Hut angle to pass; None leaves the library's default (check_theta)."""
         if self.tsne_theta != "auto":
             return self.tsne_theta
-        return None if reads_clusters(self.likelihood) or self.tsne_backend == "fft" else PICTURE_THETA
+        return None if reads_clusters(self.likelihood) else PICTURE_THETA
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "likelihood_"):

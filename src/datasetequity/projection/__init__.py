@@ -9,11 +9,11 @@ import numpy as np
 from .._validation import check_embeddings, check_positive_int
 from .landmarks import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, LandmarkLayout, check_max_samples, landmark_tsne, nearest_landmarks
 from .pca import PCAFit, fit_pca, pca, unit_rows
-from .tsne import DEFAULT_THETA, PICTURE_THETA, TSNE_BACKENDS, check_theta, default_perplexity, resolve_dof, tsne
+from .tsne import DEFAULT_THETA, PICTURE_THETA, TSNE_BACKENDS, check_backend, check_theta, default_perplexity, resolve_dof, tsne
 
 __all__ = [
     "DEFAULT_MAX_SAMPLES", "DEFAULT_THETA", "PICTURE_MAX_SAMPLES", "PICTURE_THETA", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
-    "check_max_samples", "check_theta", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
+    "check_backend", "check_max_samples", "check_theta", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
     "resolve_dof", "tsne", "unit_rows",
 ]
 
@@ -92,10 +92,8 @@ def project(
     seed : int, default=0
     n_jobs : int, optional
         Threads for t-SNE; all cores by default.
-    tsne_backend : {"opentsne", "fft", "sklearn"}, default="opentsne"
-        openTSNE Barnes-Hut; our PyTorch FFT-interpolation gradient (CPU/GPU; its grid
-        grows with the cube of the embedding's extent, see docs/performance.md);
-        scikit-learn (reference).
+    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+        openTSNE Barnes-Hut; scikit-learn (reference).
     tsne_max_samples : int or None, default=5000
         Above this many samples t-SNE embeds a seeded random subset and places the rest
         at the median of their 5 nearest subset members' coordinates
@@ -104,11 +102,10 @@ def project(
         clusters these points.
     tsne_dof : float or "auto", default="auto"
         Degrees of freedom of t-SNE's output kernel; "auto" is scikit-learn's choice,
-        ``max(1, dims - 1)`` (2 in 3-D), and 1 for the fft backend.
+        ``max(1, dims - 1)`` (2 in 3-D).
     tsne_theta : float, optional
         Barnes-Hut opening angle in (0, 1] (openTSNE's ``theta``, scikit-learn's ``angle``):
-        larger is faster and coarser; None: 0.5, both libraries' default. The fft backend
-        takes None only.
+        larger is faster and coarser; None: 0.5, both libraries' default.
     normalize : bool, default=True
         Divide each embedding by its Euclidean norm first (cosine geometry): every later
         step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only. The
@@ -130,7 +127,8 @@ def project(
     embeddings = check_embeddings(embeddings)
     pca_components = check_positive_int(pca_components, "pca_components")
     max_samples = check_max_samples(tsne_max_samples)
-    check_theta(tsne_theta, tsne_backend)
+    check_backend(tsne_backend)
+    check_theta(tsne_theta)
     if not isinstance(normalize, (bool, np.bool_)):
         raise TypeError(f"normalize must be True or False, got {normalize!r}")
     params: dict = {"projection": method, "normalize_embeddings": bool(normalize)}

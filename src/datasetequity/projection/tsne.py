@@ -2,8 +2,9 @@
 
 openTSNE's Barnes-Hut gradient is the default: it supports 3-D (its FFT method does not,
 and its ``"auto"`` choice switches to FFT at 10k points and then fails in 3-D, so we
-pass ``"bh"`` explicitly for 3-D). ``"fft"`` is our PyTorch FFT-interpolation gradient
-(:mod:`.tsne_fft`, CPU or GPU); scikit-learn's TSNE is kept as a reference method.
+pass ``"bh"`` explicitly for 3-D); scikit-learn's TSNE is kept as a reference method. (A PyTorch
+FFT-interpolation backend was removed: slower than Barnes-Hut on a CPU in 3-D in every
+measurement, docs/performance.md.)
 
 t-SNE on a subset of landmarks, for large inputs, is :mod:`.landmarks`.
 
@@ -17,9 +18,9 @@ import os
 
 import numpy as np
 
-__all__ = ["DEFAULT_THETA", "PICTURE_THETA", "TSNE_BACKENDS", "check_theta", "default_perplexity", "resolve_dof", "tsne"]
+__all__ = ["DEFAULT_THETA", "PICTURE_THETA", "TSNE_BACKENDS", "check_backend", "check_theta", "default_perplexity", "resolve_dof", "tsne"]
 
-TSNE_BACKENDS = ("opentsne", "fft", "sklearn")
+TSNE_BACKENDS = ("opentsne", "sklearn")
 # Barnes-Hut's opening angle: openTSNE's and scikit-learn's default, kept wherever the
 # t-SNE's clusters make the likelihood. When t-SNE only draws the picture the pipeline
 # passes PICTURE_THETA: at 5,000 points (1,000 landmarks, 3 seeds) the default fit took 7.1 s
@@ -52,19 +53,26 @@ def tsne(
     Barnes-Hut opening angle (openTSNE's ``theta``, scikit-learn's ``angle``), see
     :func:`check_theta`; None: 0.5, both libraries' default.
     """
-    if backend not in TSNE_BACKENDS:
-        raise ValueError(f"t-SNE backend must be one of {TSNE_BACKENDS}, got {backend!r}")
-    theta = check_theta(theta, backend)
+    check_backend(backend)
+    theta = check_theta(theta)
     return _tsne_every_point(points, n_components, perplexity, seed, n_jobs or os.cpu_count() or 1, backend, n_iter, dof, theta)
 
 
-def check_theta(theta, backend: str) -> float | None:
-    """The Barnes-Hut opening angle to use: a number in (0, 1] (None: 0.5, openTSNE's and
-    scikit-learn's default). The fft backend has no such angle: it takes None only."""
-    if theta is None:
-        return None if backend == "fft" else DEFAULT_THETA
+def check_backend(backend: str) -> str:
+    """``backend`` if it is one of :data:`TSNE_BACKENDS`, else a ValueError that names it."""
     if backend == "fft":
-        raise ValueError(f"the fft backend has no Barnes-Hut angle: tsne_theta must be 'auto' with it, got {theta!r}")
+        raise ValueError("the fft t-SNE backend was removed: it was slower than Barnes-Hut on a CPU in 3-D in every "
+                         f"measurement (docs/performance.md); use one of {TSNE_BACKENDS}")
+    if backend not in TSNE_BACKENDS:
+        raise ValueError(f"t-SNE backend must be one of {TSNE_BACKENDS}, got {backend!r}")
+    return backend
+
+
+def check_theta(theta) -> float:
+    """The Barnes-Hut opening angle to use: a number in (0, 1] (None: 0.5, openTSNE's and
+    scikit-learn's default)."""
+    if theta is None:
+        return DEFAULT_THETA
     if isinstance(theta, bool) or not isinstance(theta, (int, float, np.integer, np.floating)) or not 0 < theta <= 1:
         raise ValueError(f"tsne_theta must be 'auto' or a number in (0, 1], got {theta!r}")
     return float(theta)
@@ -108,12 +116,6 @@ def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n
             verbose=False,
         ).fit(np.ascontiguousarray(points, dtype=np.float64))
         return np.asarray(result, dtype=np.float32), used
-    if backend == "fft":
-        from .tsne_fft import fft_tsne
-
-        coords, info = fft_tsne(points, n_components, perplexity=used["perplexity"], seed=seed, n_jobs=n_jobs, n_iter=n_iter)
-        used.update({"kl_divergence": info["kl_divergence"], "device": info["device"], "max_grid_side": info["max_grid_side"]})
-        return coords, used
     from sklearn.manifold import TSNE
 
     used["tsne_theta"] = theta
@@ -134,20 +136,17 @@ def resolve_dof(dof: float | str, n_components: int, backend: str) -> float:
     """The Student-t kernel's degrees of freedom.
 
     ``"auto"``: ``max(1, n_components - 1)``, what scikit-learn's TSNE (the paper's
-    implementation) always uses, so 2 in 3-D; 1 (the Cauchy kernel) for our FFT gradient,
-    which interpolates that kernel only.
+    implementation) always uses, so 2 in 3-D.
     """
     sklearn_dof = float(max(1, n_components - 1))
     if dof == "auto":
-        return 1.0 if backend == "fft" else sklearn_dof
+        return sklearn_dof
     try:
         value = float(dof)
     except (TypeError, ValueError):
         raise ValueError(f"dof must be 'auto' or a positive number, got {dof!r}") from None
     if not (np.isfinite(value) and value > 0):
         raise ValueError(f"dof must be 'auto' or a finite number > 0, got {dof!r}")
-    if backend == "fft" and value != 1:
-        raise ValueError(f"the fft backend supports dof 1 only (the Cauchy kernel), got {dof!r}")
     if backend == "sklearn" and value != sklearn_dof:
         raise ValueError(f"scikit-learn's TSNE fixes dof at max(1, n_components - 1) = {sklearn_dof:g}, got {dof!r}")
     return value
