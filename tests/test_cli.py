@@ -29,6 +29,34 @@ def test_analyze_end_to_end_on_real_photos(sample_folder, tmp_path, capsys):
     assert 'projection = "tsne3d"' in config and "seed = 0" in config
 
 
+def test_verbose_logs_stages_choices_and_skipped_inputs_and_the_api_stays_silent(sample_folder, tmp_path, capfd, caplog):
+    import logging
+    import shutil
+
+    from datasetequity import DatasetEquity
+
+    folder = tmp_path / "flowers"
+    shutil.copytree(sample_folder / "flower", folder)
+    (folder / "broken.jpg").write_bytes(b"not a jpeg")
+    assert main(["analyze", str(folder), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    assert "datasetequity: fit" not in capfd.readouterr().err  # silent without -v
+    assert main(["analyze", str(folder), "--out", str(tmp_path / "run"), "-v"]) == 0
+    logged = capfd.readouterr().err
+    for line in ("datasetequity: fit: 12 samples x 1280 features; likelihood multiscale_groups",
+                 "datasetequity: chosen: tsne_max_samples 1000, tsne_theta 0.8 (t-SNE only draws the picture)",
+                 "datasetequity: skipped broken.jpg (decode)", "datasetequity: embedded 0 image(s)", "datasetequity: projected (tsne3d)",
+                 "datasetequity: clustered with dbscan (eps ", "datasetequity: bank of 12 samples written to"):
+        assert line in logged, (line, logged)
+    # The API says nothing unless the caller asks for the log.
+    X = np.random.default_rng(0).normal(size=(60, 8))
+    capfd.readouterr()
+    DatasetEquity(projection="pca").fit(X)
+    assert "fit:" not in capfd.readouterr().err
+    with caplog.at_level(logging.INFO, logger="datasetequity"):
+        DatasetEquity(projection="pca").fit(X)
+    assert any(r.name == "datasetequity.pipeline" and r.getMessage().startswith("fit: 60 samples x 8 features") for r in caplog.records)
+
+
 def test_console_script_runs(sample_folder, tmp_path):
     """The installed entry point, in a subprocess, as a user would call it."""
     result = subprocess.run(

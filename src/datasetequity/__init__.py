@@ -14,6 +14,12 @@ it). ``--defaults paper`` / ``DatasetEquity.from_preset("paper")`` gives the pap
 
 __version__ = "0.1.0"
 
+import logging as _logging
+
+# The library logs its stages, the defaults it chose and the inputs it skipped (logger
+# "datasetequity"), silent unless the caller configures logging; the CLI's -v shows them.
+_logging.getLogger(__name__).addHandler(_logging.NullHandler())
+
 from .bank import LikelihoodBank
 from .config import EmbedConfig
 from .clustering import auto_eps, cluster_points

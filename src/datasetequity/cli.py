@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -331,6 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
     p.add_argument("dest", metavar="DIR", type=Path, help="folder to write the photos into")
     p.add_argument("--seed", type=int, default=0, help="seed of the random crops (default: %(default)s)")
+    for command in sub.choices.values():
+        command.add_argument("-v", "--verbose", action="count", default=0,
+                             help="log each stage, the defaults chosen and every skipped input to stderr (-vv: debug)")
+
     return parser
 
 
@@ -788,15 +793,41 @@ def _run_sample(args) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _shown_logs(verbose: int, quiet: bool):
+    """The library's log on stderr while a command runs: warnings and errors by default, errors
+    only with --quiet, stages, chosen defaults and skipped inputs with -v, everything with -vv.
+    Taken off again after, so that a caller's later API calls stay silent."""
+    import logging
+
+    logger = logging.getLogger("datasetequity")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("datasetequity: %(message)s"))
+    previous = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.ERROR if quiet else logging.WARNING if not verbose else logging.INFO if verbose == 1 else logging.DEBUG)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(previous)
+
+
 def main(argv=None) -> int:
-    from ._lock import RunLockedError
     from ._threads import prefer_passive_omp_wait
-    from .locations import StorageError
 
     prefer_passive_omp_wait()  # before torch loads: a busy machine must not lose its cores to spinning threads
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    with _shown_logs(args.verbose, getattr(args, "quiet", False)):
+        return _run_command(parser, args, argv)
+
+
+def _run_command(parser, args, argv) -> int:
+    from ._lock import RunLockedError
+    from .locations import StorageError
+
     config = _load_config(args.config, _subparser(parser, args.command)) if getattr(args, "config", None) else {}
     preset = args.defaults if getattr(args, "defaults", None) is not None else config.get("defaults")
     if config or preset is not None:

@@ -6,6 +6,7 @@ import csv
 import datetime as _dt
 import hashlib
 import json
+import logging
 import platform
 import time
 import warnings
@@ -28,6 +29,8 @@ from .neighbors import KNN_BACKENDS
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_DIMS, PCAFit,
                          check_backend, check_max_samples, check_theta, project, resolve_dof, unit_rows)
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
+
+log = logging.getLogger(__name__)
 
 __all__ = ["AnalysisResult", "DatasetEquity", "analyze", "embed_source", "fit_bank", "package_versions"]
 
@@ -282,6 +285,10 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         if ids is not None:
             ids = check_sample_ids(ids, X.shape[0])
         self.timings_ = {}
+        log.info("fit: %d samples x %d features; likelihood %s", X.shape[0], X.shape[1], self.likelihood)
+        if self.tsne_max_samples == "auto" or self.tsne_theta == "auto":
+            log.info("chosen: tsne_max_samples %s, tsne_theta %s (%s)", self._max_samples(), self._theta() or "library default 0.5",
+                     "the clusters make the likelihood" if reads_clusters(self.likelihood) else "t-SNE only draws the picture")
         start = time.perf_counter()
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
@@ -290,6 +297,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
             normalize=bool(self.normalize_embeddings),
         )
         self.timings_["project"] = time.perf_counter() - start
+        log.info("projected (%s) in %.1f s", self.projection, self.timings_["project"])
         start = time.perf_counter()
         layout = projected.layout
         distinct = projected.points if projected.unique_index is None else projected.points[projected.unique_index]
@@ -311,9 +319,13 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
                 params={**clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
         result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
         self.timings_["cluster"] = time.perf_counter() - start
+        log.info("clustered with %s%s: %d clusters, %.1f%% noise, in %.1f s", clustering.params.get("cluster_used", self.cluster),
+                 f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "", clustering.n_clusters,
+                 100 * clustering.noise_fraction, self.timings_["cluster"])
         start = time.perf_counter()
         neighbourhood = neighbourhood_likelihoods(projected.space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend)
         self.timings_["density"] = time.perf_counter() - start
+        log.info("neighbourhood likelihoods in %.1f s", self.timings_["density"])
         self.likelihoods_ = _every_likelihood(result.likelihood, neighbourhood)
         self.sample_ids_ = ids
         self.coordinates_ = projected.points
@@ -690,6 +702,10 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
     samples = source.samples()
     _check_metadata(samples)
     result.errors.extend(getattr(source, "skipped", []))
+    log.info("%s: %d samples listed%s", getattr(source, "root", source), len(samples),
+             f", {len(result.errors)} input(s) skipped" if result.errors else "")
+    for _, where, stage, reason in result.errors:
+        log.info("skipped %s (%s): %s", where, stage, reason)
     if not samples:
         looked = f" (looked for {', '.join(source.extensions)})" if getattr(source, "extensions", None) else ""
         unlisted = f"; {len(result.errors)} folder(s) could not be listed, see {out / errors_file}" if result.errors else ""
@@ -733,6 +749,7 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
             image_fps[sample.sample_id] = fps
         except _ReadError as error:
             result.errors.append((sample.sample_id, sample.relpath, "read", str(error)))
+            log.info("skipped %s (read): %s", sample.relpath, error)
     cache.save()
     result.timings["ingest"] = time.perf_counter() - start
 
@@ -746,6 +763,8 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
     bad = dict(report.errors)
     result.embedded, result.interrupted = report.embedded, report.interrupted
     result.timings["embed"] = time.perf_counter() - start
+    log.info("embedded %d image(s) with %s in %.1f s%s", report.embedded, model_id, result.timings["embed"],
+             "; interrupted" if report.interrupted else "")
 
     kept = []
     for sample in samples:
@@ -755,6 +774,7 @@ def _embed_source(source, out, config: EmbedConfig, *, dataset_options=None, pro
         reasons = [bad[fp] for fp in fps if fp in bad]
         if reasons:
             result.errors.append((sample.sample_id, sample.relpath, "decode", "; ".join(reasons)))
+            log.info("skipped %s (decode): %s", sample.relpath, "; ".join(reasons))
         elif all(fp in store for fp in fps):
             kept.append(sample)
     result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
@@ -909,4 +929,5 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
         _write_errors(Path(out) / "errors.csv", errors)
         companions["errors.csv"] = Path(out) / "errors.csv"
     bank.save(out, fitted=estimator.fitted_arrays(), companions=companions)
+    log.info("bank of %d samples written to %s", len(bank), out)
     return bank
