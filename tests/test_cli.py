@@ -54,7 +54,7 @@ def test_verbose_logs_stages_choices_and_skipped_inputs_and_the_api_stays_silent
     assert "fit:" not in capfd.readouterr().err
     with caplog.at_level(logging.INFO, logger="datasetequity"):
         DatasetEquity(projection="pca").fit(X)
-    assert any(r.name == "datasetequity.pipeline" and r.getMessage().startswith("fit: 60 samples x 8 features") for r in caplog.records)
+    assert any(r.name == "datasetequity.pipeline.estimator" and r.getMessage().startswith("fit: 60 samples x 8 features") for r in caplog.records)
 
 
 def test_console_script_runs(sample_folder, tmp_path):

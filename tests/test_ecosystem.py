@@ -5,7 +5,6 @@ compares our result with that library's own reader (the correctness issue, round
 
 import io
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np

@@ -199,7 +199,7 @@ def test_sigterm_to_the_whole_process_group_stops_cleanly(sample_folder, tmp_pat
 _SLOW_PROJECTION = """
 import signal, sys, time
 signal.signal(signal.SIGINT, signal.default_int_handler)
-import datasetequity.pipeline as pipeline
+import datasetequity.pipeline.estimator as pipeline
 real, marker = pipeline.project, sys.argv.pop(1)
 def slow_project(*args, **kwargs):
     open(marker, "w").close()

@@ -142,7 +142,7 @@ def test_a_bank_made_with_the_removed_fft_backend_still_loads_and_scores(sample_
     import json
 
     with monkeypatch.context() as earlier_release:
-        for name in ("datasetequity.pipeline", "datasetequity.projection", "datasetequity.projection.tsne"):
+        for name in ("datasetequity.pipeline.estimator", "datasetequity.projection", "datasetequity.projection.tsne"):
             module = importlib.import_module(name)
             earlier_release.setattr(module, "check_backend", lambda backend: backend)
         analyze(sample_folder, tmp_path / "run", progress=False, tsne_backend="fft")

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
+from PIL import Image
 
 from datasetequity import LikelihoodBank
 from datasetequity.cli import main
@@ -244,3 +245,24 @@ def test_remote_shard_members_come_one_request_per_run(shards, monkeypatch):
     assert [o[2] is None for o in outcomes] == [True, True, False, False]
     assert "expected" in outcomes[2][2] and "truncated" in outcomes[2][2]
     fs.rm(url)
+
+
+def test_analyze_of_a_shard_with_no_whole_sample_says_why_and_writes_errors_csv(photos, tmp_path, capsys):
+    # One sample, written by webdataset itself, its shard cut inside the image: nothing can be
+    # listed, and analyze must say so (it once failed on the errors file's name instead).
+    import io
+
+    import webdataset
+
+    buffer = io.BytesIO()
+    Image.fromarray(photos[0]).save(buffer, "JPEG")
+    with webdataset.TarWriter(str(tmp_path / "cut.tar")) as sink:
+        sink.write({"__key__": "only", "jpg": buffer.getvalue(), "cls": 1})
+    data = (tmp_path / "cut.tar").read_bytes()
+    (tmp_path / "cut.tar").write_bytes(data[: len(data) // 2])
+    code = main(["analyze", str(tmp_path / "cut.tar"), "--dataset", "webdataset", "--out", str(tmp_path / "run"), "--quiet"])
+    assert code == 2
+    assert f"no images found in {tmp_path / 'cut.tar'}; 2 input(s) could not be listed, see {tmp_path / 'run' / 'errors.csv'}" in capsys.readouterr().err
+    errors = pd.read_csv(tmp_path / "run" / "errors.csv")
+    assert errors["sample_id"].tolist() == ["only", "only"] and errors["stage"].tolist() == ["list", "list"]
+    assert errors["reason"].tolist() == ["truncated shard: member only.jpg ends past the end of the file", "no image member (has: .cls)"]

@@ -124,7 +124,7 @@ def test_imports_run_pipeline_to_engines_to_embedding_decode_store():
     for module in below_engines:
         assert not any(t.startswith("datasetequity.engines") for t in graph[module]), module
     for module in (m for m in graph if m.startswith("datasetequity.engines")):
-        assert "datasetequity.pipeline" not in graph[module], module
+        assert not any(t.startswith("datasetequity.pipeline") for t in graph[module]), module
 
 
 def test_private_helpers_are_not_imported_across_modules():
@@ -138,3 +138,25 @@ def test_private_helpers_are_not_imported_across_modules():
                         target = _resolve(name, path.name == "__init__.py", node)[0]
                         offenders.append(f"{name} imports {alias.name} from {target}")
     assert offenders == []
+
+
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
+# What is still over the limits (design round two): this list may only shrink. An entry that is
+# now within them fails the test too, so that it is struck off here.
+STILL_OVER = {"datasetequity.cli": 892, "datasetequity.cli.build_parser": 139, "datasetequity.clustering.cluster_points": 111,
+              "datasetequity.export.export_bank": 83, "datasetequity.projection.project": 99,
+              "datasetequity.report._data.report_data": 100, "datasetequity.report.figures.write_figures": 86}
+
+
+def test_no_module_over_500_lines_and_no_function_over_80_but_the_listed_ones():
+    over = {}
+    for name, path in _modules().items():
+        text = path.read_text(encoding="utf-8")
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            over[name] = len(text.splitlines())
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES:
+                over[f"{name}.{node.name}"] = node.end_lineno - node.lineno + 1
+    assert set(over) == set(STILL_OVER), {"newly over": sorted(set(over) - set(STILL_OVER)), "now within": sorted(set(STILL_OVER) - set(over))}
+    grown = {name: (STILL_OVER[name], lines) for name, lines in over.items() if lines > STILL_OVER[name]}
+    assert not grown, f"grew past the limits further (listed, now): {grown}"

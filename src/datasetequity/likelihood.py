@@ -470,3 +470,9 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
               "groups": {"k": int(group_k), "share": share, "min_group": int(min_group),
                          "groups_of_min_size": int(np.sum(group_sizes >= min_group))}}
     return NeighbourhoodLikelihoods(density, multiscale, groups, group_size, params)
+
+
+def every_likelihood(cluster: np.ndarray, neighbourhood) -> dict:
+    """Every estimator's likelihood, in LIKELIHOOD_ESTIMATORS order (docs/method.md)."""
+    parts = {"cluster": cluster, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale, "groups": neighbourhood.groups}
+    return {name: parts[name] if name in parts else np.minimum(*(parts[p] for p in LOWER_OF[name])) for name in LIKELIHOOD_ESTIMATORS}

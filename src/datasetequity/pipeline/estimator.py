@@ -1,0 +1,474 @@
+"""The estimator: ``DatasetEquity``, embeddings to a likelihood bank (scikit-learn API)."""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pandas as pd
+from sklearn.base import BaseEstimator, ClusterMixin
+
+from .._validation import check_embeddings, check_positive_int, check_sample_ids
+from ..bank import LikelihoodBank
+from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
+from ..likelihood import (ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, every_likelihood,
+                          neighbourhood_likelihoods, place_samples, reads_clusters)
+from ..neighbors import KNN_BACKENDS
+from ..projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_DIMS, check_backend,
+                          check_max_samples, check_theta, project, resolve_dof, unit_rows)
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
+from .fitted_state import fitted_arrays as state_arrays, load_estimator
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DatasetEquity"]
+
+# place(): a new sample this close to a fitted one, relative to the novelty threshold, is that one.
+SAME_SAMPLE_TOLERANCE = 1e-4
+
+
+class DatasetEquity(ClusterMixin, BaseEstimator):
+    """Embeddings -> projection -> clustering -> cluster-size likelihood.
+
+    A scikit-learn estimator: ``get_params``/``set_params``/``clone`` work, ``fit`` returns
+    ``self`` and ``fit_predict`` the cluster labels. It keeps what it fitted (the PCA, the
+    projected points) so that :meth:`place` puts new samples among the fitted ones without
+    refitting.
+
+    Parameters
+    ----------
+    projection : {"tsne3d", "tsne2d", "pca", "none"}, default="tsne3d"
+        PCA then t-SNE with PCA initialisation to 3-D is the paper's setting.
+    pca_components : int, default=50
+    normalize_embeddings : bool, default=True
+        Divide each embedding by its Euclidean norm before PCA (cosine geometry, as retrieval
+        with network embeddings uses). It found night photo crops at AUROC 0.98 instead of
+        0.87 (benchmarks/results/likelihoods.md); on raw pixels, where brightness is the rare
+        style, it hides it: ``normalize_embeddings=False`` (the paper's preset) keeps magnitudes.
+    perplexity : float, default=30.0
+    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+    tsne_max_samples : int or "auto", default="auto"
+        Above this many samples, t-SNE embeds a seeded random subset of this size and
+        places the others at the median of their 5 nearest subset members; the subset is
+        clustered and each other sample takes the majority label of those 5; 0: never.
+        ``"auto"``: 5,000 when the chosen likelihood uses the clusters (``cluster``,
+        ``combined``), else 1,000 (t-SNE then only draws the picture and fills the
+        ``cluster`` column, at a fraction of the cost).
+    tsne_dof : float or "auto", default="auto"
+        Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
+        ``max(1, dims - 1)``, 2 in 3-D.
+    tsne_theta : float or "auto", default="auto"
+        Barnes-Hut opening angle in (0, 1] of the opentsne and sklearn backends (larger:
+        faster, coarser). ``"auto"``: 0.5, both libraries' default, when the chosen likelihood
+        uses the clusters; 0.8 when t-SNE only draws the picture (the same planted clusters
+        found in about two thirds of the time: docs/performance.md).
+    cluster : {"auto", "dbscan", "hdbscan"}, default="auto"
+        ``"auto"``: HDBSCAN from 400 clustered points, DBSCAN below (docs/method.md#defaults);
+        the paper used DBSCAN.
+    eps : float, optional
+        DBSCAN radius in projected units. When omitted it is chosen from the
+        k-distance curve (``eps_method``); the chosen value is in ``eps_``.
+    eps_method : {"quantile", "knee"}, default="quantile"
+    eps_quantile : float, default=0.9
+    min_samples : int, default=5
+    min_cluster_size : int, optional
+        HDBSCAN only.
+    hdbscan_backend : {"auto", "fast_hdbscan", "sklearn"}, default="auto"
+        HDBSCAN only: fast_hdbscan when installed (the ``hdbscan`` extra), else scikit-learn.
+    noise_policy : {"singleton", "group", "nearest"}, default="singleton"
+        What a noise sample's cluster is; see :func:`cluster_likelihood`.
+    likelihood : {"cluster", "density", "multiscale", "groups", "multiscale_groups", "combined"}, default="multiscale_groups"
+        Which estimator ``likelihood_`` (and the bank's ``likelihood`` column) holds (the paper's
+        is ``cluster``: ``DatasetEquity.from_preset("paper")``). Every
+        one is computed, each in ``likelihoods_`` and a bank column of its own:
+        ``cluster`` the paper's |C_i| / max |C|; ``density`` the k-NN distance in the PCA
+        space; ``multiscale`` the k-NN distance at several data-chosen scales; ``groups`` the
+        size of the sample's mutual-nearest-neighbour group; ``multiscale_groups`` the lower of
+        ``multiscale`` and ``groups``; ``combined`` the lower of ``cluster`` and ``multiscale``
+        (docs/method.md has the formulas and benchmarks/results/likelihoods.md where each wins
+        and loses).
+    density_k : int, default=10
+        ``k`` of the density likelihood.
+    knn_backend : {"auto", "faiss", "faiss-hnsw", "sklearn"}, default="auto"
+        Nearest-neighbour search for ``density``, ``multiscale`` and ``groups`` (:mod:`datasetequity.neighbors`).
+    seed : int, default=0
+        Seeds every random step: the same inputs and seed give the same result.
+    n_jobs : int, optional
+        Threads for t-SNE (all cores by default).
+    max_dbscan_bytes : int, optional
+        Refuse a DBSCAN whose neighbourhoods are estimated to need more memory (default 8 GiB).
+
+    Attributes
+    ----------
+    sample_ids_ : list of str or None
+        The ids given to :meth:`fit`.
+    coordinates_ : ndarray (n_samples, n_dims)
+        Projected points.
+    labels_ : ndarray of int (n_samples,)
+        Raw cluster labels, -1 for noise.
+    cluster_id_ : ndarray of int (n_samples,)
+        Labels after the noise policy.
+    cluster_size_ : ndarray of int (n_samples,)
+    largest_cluster_size_ : int
+    likelihood_ : ndarray of float (n_samples,)
+        The chosen estimator's likelihood, in (0, 1]; 1 = most common appearance. With
+        ``likelihood="cluster"`` it is |C_i| / max_j |C_j| (eq. 3).
+    likelihoods_ : dict of str -> ndarray
+        Every estimator's likelihood.
+    probability_ : ndarray of float (n_samples,)
+        |C_i| / N (eq. 1).
+    eps_ : float or None
+        The DBSCAN eps used.
+    pca_ : PCAFit or None
+        The fitted PCA (None for ``projection="none"``).
+    space_ : ndarray (n_samples, k)
+        The fitted samples where :meth:`place` looks for neighbours (PCA space).
+    params_ : dict
+        Every parameter used, for the bank's record.
+
+    Examples
+    --------
+    >>> from sklearn.datasets import make_blobs
+    >>> X, _ = make_blobs([60, 20, 5], n_features=8, cluster_std=0.5, random_state=0)
+    >>> model = DatasetEquity(projection="none", eps=3.0, min_samples=3, likelihood="cluster",
+    ...                       normalize_embeddings=False).fit(X)  # eps in X's own units
+    >>> sorted(set(model.likelihood_.round(3).tolist()))
+    [0.083, 0.333, 1.0]
+    >>> placed = model.place(X[:3] + 0.01)  # new samples next to fitted ones
+    >>> bool((placed["likelihood"].to_numpy() == model.likelihood_[:3]).all())
+    True
+    """
+
+    def __init__(
+        self,
+        *,
+        projection: str = "tsne3d",
+        pca_components: int = 50,
+        normalize_embeddings: bool = True,
+        perplexity: float = 30.0,
+        tsne_backend: str = "opentsne",
+        tsne_max_samples: int | str = "auto",
+        tsne_dof: float | str = "auto",
+        tsne_theta: float | str = "auto",
+        cluster: str = "auto",
+        eps: float | None = None,
+        eps_method: str = "quantile",
+        eps_quantile: float = 0.9,
+        min_samples: int = 5,
+        min_cluster_size: int | None = None,
+        hdbscan_backend: str = "auto",
+        noise_policy: str = "singleton",
+        likelihood: str = "multiscale_groups",
+        density_k: int = 10,
+        knn_backend: str = "auto",
+        seed: int = 0,
+        n_jobs: int | None = None,
+        max_dbscan_bytes: int | None = None,
+    ):
+        self.projection = projection
+        self.pca_components = pca_components
+        self.normalize_embeddings = normalize_embeddings
+        self.perplexity = perplexity
+        self.tsne_backend = tsne_backend
+        self.tsne_max_samples = tsne_max_samples
+        self.tsne_dof = tsne_dof
+        self.tsne_theta = tsne_theta
+        self.cluster = cluster
+        self.eps = eps
+        self.eps_method = eps_method
+        self.eps_quantile = eps_quantile
+        self.min_samples = min_samples
+        self.min_cluster_size = min_cluster_size
+        self.hdbscan_backend = hdbscan_backend
+        self.noise_policy = noise_policy
+        self.likelihood = likelihood
+        self.density_k = density_k
+        self.knn_backend = knn_backend
+        self.seed = seed
+        self.n_jobs = n_jobs
+        self.max_dbscan_bytes = max_dbscan_bytes
+
+    @classmethod
+    def from_preset(cls, name: str, **params) -> "DatasetEquity":
+        """An estimator with preset ``name``'s settings (:data:`datasetequity.presets.PRESETS`);
+        ``params`` override them. ``from_preset("paper")`` is the paper's pipeline.
+
+        >>> DatasetEquity.from_preset("paper").get_params()["likelihood"]
+        'cluster'
+        """
+        from ..presets import preset_options
+
+        settings = {k: v for k, v in preset_options(name).items() if k in cls._get_param_names()}
+        return cls(**{**settings, **params})
+
+    def validate(self) -> "DatasetEquity":
+        """Check every parameter (ValueError/TypeError naming it); returns ``self``.
+
+        ``fit`` calls it first, and ``analyze`` calls it before any image is read.
+        """
+        choices = {
+            "projection": (self.projection, PROJECTIONS),
+            "cluster": (self.cluster, CLUSTER_METHODS),
+            "eps_method": (self.eps_method, EPS_METHODS),
+            "hdbscan_backend": (self.hdbscan_backend, HDBSCAN_BACKENDS),
+            "noise_policy": (self.noise_policy, NOISE_POLICIES),
+            "likelihood": (self.likelihood, LIKELIHOOD_ESTIMATORS),
+            "knn_backend": (self.knn_backend, KNN_BACKENDS),
+        }
+        check_backend(self.tsne_backend)
+        for name, (value, allowed) in choices.items():
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        check_positive_int(self.min_samples, "min_samples")
+        check_positive_int(self.pca_components, "pca_components")
+        dims = TSNE_DIMS.get(self.projection)
+        if dims is not None and self.pca_components < dims:
+            raise ValueError(f"pca_components (--pca-components) must be at least {dims} for projection {self.projection!r}: "
+                             f"t-SNE starts from the first {dims} of those components (PCA initialisation); got {self.pca_components}")
+        check_positive_int(self.density_k, "density_k")
+        check_positive_int(self.seed, "seed", minimum=0)
+        if not isinstance(self.normalize_embeddings, (bool, np.bool_)):
+            raise TypeError(f"normalize_embeddings must be True or False, got {self.normalize_embeddings!r}")
+        if self.tsne_max_samples != "auto":
+            check_max_samples(self.tsne_max_samples)
+        resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
+        check_theta(None if self.tsne_theta == "auto" else self.tsne_theta)
+        if not (_is_real(self.perplexity) and np.isfinite(self.perplexity) and self.perplexity > 0):
+            raise ValueError(f"perplexity must be a finite number > 0, got {self.perplexity!r}")
+        if self.eps is not None and not (_is_real(self.eps) and np.isfinite(self.eps) and self.eps > 0):
+            raise ValueError(f"eps must be a finite number > 0, got {self.eps!r}")
+        if not (_is_real(self.eps_quantile) and 0 < self.eps_quantile <= 1):
+            raise ValueError(f"eps_quantile must be a number in (0, 1], got {self.eps_quantile!r}")
+        if self.min_cluster_size is not None:
+            check_positive_int(self.min_cluster_size, "min_cluster_size", minimum=2)
+        if self.n_jobs is not None:
+            check_positive_int(self.n_jobs, "n_jobs")
+        if self.max_dbscan_bytes is not None:
+            check_positive_int(self.max_dbscan_bytes, "max_dbscan_bytes")
+        return self
+
+    def fit(self, X, y=None, *, sample_ids=None) -> "DatasetEquity":
+        """Fit on ``X`` (n_samples, n_features); returns ``self``.
+
+        ``y`` is ignored, as scikit-learn's unsupervised estimators do; the rows' ids go in
+        ``sample_ids`` and are kept for :meth:`to_bank`.
+        """
+        self.validate()
+        ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        # scikit-learn's own input checks (sparse, complex, object and empty input refused in its
+        # words; n_features_in_ set), then ours (non-finite rows named by their sample id).
+        X = _validate_data(self, X)
+        X = check_embeddings(X, ids=ids)
+        zero = ~np.any(X != 0, axis=1)
+        if zero.any() and self.normalize_embeddings:
+            first = ids[int(np.flatnonzero(zero)[0])] if ids is not None else int(np.flatnonzero(zero)[0])
+            warnings.warn(f"{int(zero.sum())} embedding(s) are all zeros (the first: {first!r}): they have no direction, so "
+                          "normalisation leaves them at the origin, all alike; was the model's output empty?", UserWarning, stacklevel=2)
+        if ids is not None:
+            ids = check_sample_ids(ids, X.shape[0])
+        self.timings_ = {}
+        log.info("fit: %d samples x %d features; likelihood %s", X.shape[0], X.shape[1], self.likelihood)
+        if self.tsne_max_samples == "auto" or self.tsne_theta == "auto":
+            log.info("chosen: tsne_max_samples %s, tsne_theta %s (%s)", self._max_samples(), self._theta() or "library default 0.5",
+                     "the clusters make the likelihood" if reads_clusters(self.likelihood) else "t-SNE only draws the picture")
+        start = time.perf_counter()
+        projected = project(
+            X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
+            n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self._max_samples(), tsne_dof=self.tsne_dof,
+            tsne_theta=self._theta(),
+            normalize=bool(self.normalize_embeddings),
+        )
+        self.timings_["project"] = time.perf_counter() - start
+        log.info("projected (%s) in %.1f s", self.projection, self.timings_["project"])
+        start = time.perf_counter()
+        clustering = self._cluster(projected)
+        result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
+        self.timings_["cluster"] = time.perf_counter() - start
+        log.info("clustered with %s%s: %d clusters, %.1f%% noise, in %.1f s", clustering.params.get("cluster_used", self.cluster),
+                 f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "", clustering.n_clusters,
+                 100 * clustering.noise_fraction, self.timings_["cluster"])
+        start = time.perf_counter()
+        neighbourhood = neighbourhood_likelihoods(projected.space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend)
+        self.timings_["density"] = time.perf_counter() - start
+        log.info("neighbourhood likelihoods in %.1f s", self.timings_["density"])
+        self.likelihoods_ = every_likelihood(result.likelihood, neighbourhood)
+        self.sample_ids_ = ids
+        self.coordinates_ = projected.points
+        self.pca_ = projected.pca
+        self.space_ = projected.space
+        self.labels_ = clustering.labels
+        self.cluster_id_ = result.cluster_id
+        self.is_noise_ = result.is_noise
+        self.cluster_size_ = result.cluster_size
+        self.largest_cluster_size_ = result.largest_cluster_size
+        self.likelihood_ = self.likelihoods_[self.likelihood]
+        self.probability_ = result.probability
+        self.eps_ = clustering.params.get("eps")
+        self.n_clusters_ = clustering.n_clusters
+        self.noise_fraction_ = clustering.noise_fraction
+        self.params_ = {
+            **projected.params,
+            "cluster": self.cluster,
+            **clustering.params,
+            "noise_policy": self.noise_policy,
+            "likelihood": self.likelihood,
+            "likelihood_estimators": {"density": {"k": neighbourhood.params.get("density_k")}, **{
+                k: v for k, v in neighbourhood.params.items() if k != "density_k"}},
+            "density_k": self.density_k,
+            "knn_backend": self.knn_backend,
+            "seed": self.seed,
+        }
+        return self
+
+    def _cluster(self, projected):
+        """Cluster the projected points; with landmarks, the embedded points only, and the others vote:
+        placed points sit at medians of landmark coordinates, denser than any embedded point, and
+        shifted DBSCAN's eps (docs/method.md)."""
+        layout = projected.layout
+        distinct = projected.points if projected.unique_index is None else projected.points[projected.unique_index]
+        clustering = cluster_points(
+            projected.points if layout is None else distinct[layout.landmarks],
+            method=self.cluster, eps=self.eps, min_samples=self.min_samples, eps_method=self.eps_method,
+            eps_quantile=self.eps_quantile, min_cluster_size=self.min_cluster_size, hdbscan_backend=self.hdbscan_backend,
+            **({"max_dbscan_bytes": self.max_dbscan_bytes} if self.max_dbscan_bytes else {}),
+        )
+        if layout is None:
+            return clustering
+        labels = layout.spread_labels(clustering.labels)
+        if projected.inverse is not None:
+            labels = labels[projected.inverse]
+        return replace(clustering, labels=labels, params={
+            **clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
+
+    def _max_samples(self) -> int:
+        if self.tsne_max_samples != "auto":
+            return self.tsne_max_samples
+        return DEFAULT_MAX_SAMPLES if reads_clusters(self.likelihood) else PICTURE_MAX_SAMPLES
+
+    def _theta(self) -> float | None:
+        """The Barnes-Hut angle to pass; None leaves the library's default (check_theta)."""
+        if self.tsne_theta != "auto":
+            return self.tsne_theta
+        return None if reads_clusters(self.likelihood) else PICTURE_THETA
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "likelihood_"):
+            raise ValueError("this DatasetEquity is not fitted yet: call fit() first (or DatasetEquity.load(folder))")
+
+    def place(self, X_new, *, k: int = 5, novelty_quantile: float = 0.99, sample_ids=None) -> pd.DataFrame:
+        """Place new samples among the fitted ones, without refitting.
+
+        New embeddings go through the fitted PCA; each takes the cluster of a
+        distance-weighted vote of its ``k`` nearest fitted samples there, and that cluster's
+        likelihood (:func:`~datasetequity.likelihood.place_samples`). Its coordinates are the
+        fitted PCA's for ``projection="pca"``/``"none"`` and, for t-SNE, the median of its
+        neighbours' coordinates (the rule landmark t-SNE places samples by). ``novel``: the
+        nearest fitted sample is farther than ``novelty_quantile`` of the fitted samples' own
+        nearest-neighbour distances.
+
+        The density and multi-scale likelihoods of a new sample are measured against the fitted
+        samples (the same reference samples and radii as in fitting), without refitting.
+
+        Returns one row per new sample: ``sample_id, nearest_id, nn_distance, novel,
+        cluster_id, likelihood`` (the chosen estimator's), ``likelihood_<estimator>`` for
+        each estimator, ``x, y, z``; the threshold is in ``attrs["novelty_threshold"]``.
+        """
+        self._check_fitted()
+        ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        if ids is not None and len(ids) != np.shape(X_new)[0]:
+            raise ValueError(f"place() got {len(ids)} sample ids for {np.shape(X_new)[0]} new embeddings: one id per row")
+        X_new = check_embeddings(X_new, "new embeddings", ids=ids)
+        n_features = self.pca_.mean.shape[0] if self.pca_ is not None else self.space_.shape[1]
+        if X_new.shape[1] != n_features:
+            raise ValueError(f"new embeddings have {X_new.shape[1]} features, the fitted ones {n_features}: not the same model")
+        if self.pca_ is not None:
+            space = self.pca_.transform(X_new)
+        else:
+            space = unit_rows(X_new) if self.params_.get("normalize_embeddings", False) else X_new.astype(np.float32)
+        placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"], space, k=k, novelty_quantile=novelty_quantile)
+        neighbourhood = neighbourhood_likelihoods(self.space_, density_k=self.density_k, seed=self.seed, backend=self.knn_backend,
+                                                  queries=space)
+        likelihoods = every_likelihood(placed.likelihood, neighbourhood)
+        # A fitted image scored again (its nearest fitted sample within float round-off of PCA's
+        # transform) is that sample: it keeps its fitted likelihoods. Measured as new, it would
+        # find itself among its own neighbours, which fitting left out.
+        same = placed.distances[:, 0] <= SAME_SAMPLE_TOLERANCE * placed.threshold
+        for name in likelihoods:
+            likelihoods[name] = np.where(same, self.likelihoods_[name][placed.nearest[:, 0]], likelihoods[name])
+        if self.projection in ("pca", "none"):
+            coords = space
+        else:
+            coords = np.median(self.coordinates_[placed.nearest], axis=1)
+        fitted_ids = np.asarray(self.sample_ids_ if self.sample_ids_ is not None else [str(i) for i in range(len(self.likelihood_))], dtype=object)
+        table = pd.DataFrame({
+            "sample_id": ids if ids is not None else [str(i) for i in range(X_new.shape[0])],
+            "nearest_id": fitted_ids[placed.nearest[:, 0]],
+            "nn_distance": placed.distances[:, 0],
+            "novel": placed.novel,
+            "cluster_id": placed.cluster_id,
+            "likelihood": likelihoods[self.likelihood],
+            **{f"likelihood_{name}": values for name, values in likelihoods.items()},
+        })
+        for axis, name in enumerate("xyz"):
+            table[name] = coords[:, axis].astype(np.float64) if coords.shape[1] > axis and self.coordinates_.shape[1] > axis else np.nan
+        table.attrs["novelty_threshold"] = placed.threshold
+        return table
+
+    def weights(self, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
+        """Generalized Focal Loss weight (eq. 4) of every fitted sample."""
+        self._check_fitted()
+        return generalized_focal_weight(self.likelihood_, eta=eta, gamma=gamma)
+
+    def to_bank(self, sample_ids=None, *, paths=None, metadata: pd.DataFrame | None = None, meta: dict | None = None) -> LikelihoodBank:
+        """The fitted result as a :class:`LikelihoodBank`, keyed by the ids given to
+        :meth:`fit` (or ``sample_ids`` here). Without ids it refuses: row numbers are no
+        stable id."""
+        self._check_fitted()
+        ids = sample_ids if sample_ids is not None else self.sample_ids_
+        if ids is None:
+            raise ValueError("no sample ids: pass sample_ids= to fit() or to_bank() "
+                             "(row numbers would not be stable ids; pass [str(i) for i in range(n)] to use them anyway)")
+        record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_},
+                  # What the bank's likelihood column means, in words (ESTIMATOR_MEANINGS).
+                  "likelihood_meaning": {"estimator": self.likelihood, "meaning": ESTIMATOR_MEANINGS[self.likelihood]}}
+        record.update(meta or {})
+        estimators = pd.DataFrame({f"likelihood_{name}": values for name, values in self.likelihoods_.items()})
+        if metadata is not None:
+            estimators = pd.concat([estimators, metadata.reset_index(drop=True)], axis=1)
+        return LikelihoodBank.from_columns(
+            ids, cluster_id=self.cluster_id_, cluster_size=self.cluster_size_, largest_cluster_size=self.largest_cluster_size_,
+            likelihood=self.likelihood_, probability=self.probability_, is_noise=self.is_noise_, coordinates=self.coordinates_,
+            paths=paths, metadata=estimators, meta=record,
+        )
+
+    # -- what place() needs, kept beside the bank (pipeline/fitted_state.py) ---------------------
+    def fitted_arrays(self) -> dict:
+        """The fitted state :meth:`load` needs beyond the bank's own columns (plain arrays)."""
+        self._check_fitted()
+        return state_arrays(self)
+
+    @classmethod
+    def load(cls, folder) -> "DatasetEquity":
+        """The fitted estimator behind a saved bank (its folder or ``bank.parquet``).
+
+        Reads ``fitted.npz`` (plain arrays, no pickle) and the bank; the result can
+        :meth:`place` new samples and :meth:`to_bank`, not refit.
+        """
+        return load_estimator(cls, folder)
+
+
+def _validate_data(estimator, X):
+    try:
+        from sklearn.utils.validation import validate_data
+    except ImportError:  # scikit-learn < 1.6
+        return estimator._validate_data(X, reset=True, dtype=[np.float64, np.float32], force_all_finite=False)
+    return validate_data(estimator, X, reset=True, dtype=[np.float64, np.float32], ensure_all_finite=False)
+
+
+def _is_real(value) -> bool:
+    from numbers import Real
+
+    return isinstance(value, Real) and not isinstance(value, bool)

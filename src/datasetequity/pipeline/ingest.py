@@ -1,0 +1,229 @@
+"""Ingestion: list a source's samples, fingerprint their images, embed what the store lacks, and
+record every skipped input (``AnalysisResult.errors``)."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import logging
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .._io import atomic_path
+from ..bank import LikelihoodBank
+from ..config import EmbedConfig
+
+log = logging.getLogger(__name__)
+
+__all__ = ["AnalysisResult", "embed_samples", "write_errors"]
+
+
+@dataclass
+class AnalysisResult:
+    """What ``analyze`` returns: the bank plus what happened on the way.
+
+    ``model`` is what ``bank.json`` records of the embedding model
+    (:meth:`EmbedConfig.record`); ``image_fingerprints`` maps each sample id to the
+    fingerprints of its images.
+    """
+
+    bank: LikelihoodBank | None
+    out: Path
+    embedded: int = 0
+    reused: int = 0
+    errors: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    interrupted: bool = False
+    config: EmbedConfig | None = None
+    model: dict = field(default_factory=dict)
+    source: dict = field(default_factory=dict)
+    image_fingerprints: dict = field(default_factory=dict)
+
+    @property
+    def model_id(self) -> str | None:
+        return self.model.get("id")
+
+
+def write_errors(path: Path, errors) -> None:
+    from ..sources.base import printable_name
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["sample_id", "path", "stage", "reason"])
+            writer.writerows([printable_name(str(field)) for field in row] for row in errors)
+
+
+def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file: str | None = "errors.csv",
+                  expected_model_id: str | None = None):
+    from ..decode import DEFAULT_MAX_PIXELS
+    from ..engines import embed_items
+    from ..sources import resolve_source
+    from ..store import EmbeddingStore
+
+    out = Path(out)
+    source = resolve_source(source, **(dataset_options or {}))
+    # The backend (and its checkpoint's digest) before any image is read: a wrong model,
+    # checkpoint or option stops here.
+    backend = config.create_backend()
+    model_id = backend.model_id
+    if expected_model_id is not None and model_id != expected_model_id:
+        raise ValueError(f"these settings build the model id {model_id!r}, but the bank's model is {expected_model_id!r}; "
+                         "was its checkpoint changed or moved?")
+    out.mkdir(parents=True, exist_ok=True)
+    result = AnalysisResult(bank=None, out=out, config=config)
+
+    start = time.perf_counter()
+    samples = source.samples()
+    _check_metadata(samples)
+    result.errors.extend(getattr(source, "skipped", []))
+    log.info("%s: %d samples listed%s", getattr(source, "root", source), len(samples),
+             f", {len(result.errors)} input(s) skipped" if result.errors else "")
+    for _, where, stage, reason in result.errors:
+        log.info("skipped %s (%s): %s", where, stage, reason)
+    if not samples:
+        looked = f" (looked for {', '.join(source.extensions)})" if getattr(source, "extensions", None) else ""
+        errors_path = out / (errors_file or "errors.csv")
+        unlisted = f"; {len(result.errors)} input(s) could not be listed, see {errors_path}" if result.errors else ""
+        if result.errors:
+            write_errors(errors_path, result.errors)
+        raise ValueError(f"no images found in {source.root}{looked}{unlisted}")
+    image_fps, locator = _fingerprint_images(samples, out, result.errors)
+    result.timings["ingest"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    store = EmbeddingStore(out / "store", model_id, backend.resolve_dim(), config=backend.config(), dtype=config.store_dtype,
+                           shard_size=config.shard_size)
+    todo = [(_printable_locator(path, member), (path, member), fp) for fp, (path, member) in locator.items() if fp not in store]
+    # File and row-group (tar offset) order keeps Parquet and tar reads sequential (see engines.decoding._ParquetBytes).
+    todo.sort(key=lambda item: (str(item[1][0]), *(item[1][1].order() if item[1][1] else (0, 0))))
+    report = embed_items(todo, backend, store, config, max_pixels=config.max_pixels or DEFAULT_MAX_PIXELS, progress=progress)
+    bad = dict(report.errors)
+    result.embedded, result.interrupted = report.embedded, report.interrupted
+    result.timings["embed"] = time.perf_counter() - start
+    log.info("embedded %d image(s) with %s in %.1f s%s", report.embedded, model_id, result.timings["embed"],
+             "; interrupted" if report.interrupted else "")
+
+    kept = []
+    for sample in samples:
+        fps = image_fps.get(sample.sample_id)
+        if fps is None:
+            continue
+        reasons = [bad[fp] for fp in fps if fp in bad]
+        if reasons:
+            result.errors.append((sample.sample_id, sample.relpath, "decode", "; ".join(reasons)))
+            log.info("skipped %s (decode): %s", sample.relpath, "; ".join(reasons))
+        elif all(fp in store for fp in fps):
+            kept.append(sample)
+    result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
+    # An interrupted pass replaces nothing: the errors it saw are only part of the run's (the
+    # store keeps what it embedded, and the same command resumes). analyze writes its errors
+    # itself, with the bank (errors_file None).
+    if errors_file is not None and not report.interrupted:
+        write_errors(out / errors_file, result.errors)
+    start = time.perf_counter()
+    embeddings = store.combined([image_fps[s.sample_id] for s in kept], config.view_combine)
+    result.timings["load"] = time.perf_counter() - start
+    result.model = config.record(backend)
+    result.source = source.describe()
+    result.image_fingerprints = {s.sample_id: image_fps[s.sample_id] for s in kept}
+    return kept, embeddings, result
+
+
+def _fingerprint_images(samples, out: Path, errors: list) -> tuple[dict, dict]:
+    """Each sample's image fingerprints (sample id -> one per image) and where each distinct
+    image is (fingerprint -> (path, member)); a sample whose file cannot be read is recorded
+    in ``errors`` and left out. Raises StorageError when the storage is out of reach."""
+    from ..store import FingerprintCache
+
+    cache = FingerprintCache(out / "store" / "fingerprints.parquet")
+    file_fps: dict[str, str | None] = {}
+
+    from ..locations import StorageError, is_url, remote_fingerprint
+
+    def fingerprint(path, member) -> str:
+        key = str(path)
+        if key not in file_fps:
+            try:
+                file_fps[key] = remote_fingerprint(key) if is_url(key) else cache.fingerprint(path)
+            except StorageError:
+                raise  # the storage is out of reach: stop here; the same command resumes
+            except OSError as error:
+                missing = "object not found" if is_url(key) else "file not found (broken symbolic link?)"
+                reason = missing if isinstance(error, FileNotFoundError) else (error.strerror or str(error))
+                file_fps[key] = None
+                raise _ReadError(f"{path}: {reason}") from None
+        if file_fps[key] is None:
+            raise _ReadError(f"{path}: unreadable (see its first error)")
+        if member is None:
+            return file_fps[key]
+        # An image inside a file: the file's content plus the position names it exactly.
+        position = f"{file_fps[key]}:{member.position()}"
+        return hashlib.blake2b(position.encode(), digest_size=16).hexdigest()
+
+    image_fps: dict[str, list[str]] = {}  # sample id -> fingerprint of each of its images
+    locator: dict[str, tuple] = {}
+    for sample in samples:
+        try:
+            fps = []
+            for path, member in sample.images():
+                fp = fingerprint(path, member)
+                locator.setdefault(fp, (path, member))
+                fps.append(fp)
+            image_fps[sample.sample_id] = fps
+        except _ReadError as error:
+            errors.append((sample.sample_id, sample.relpath, "read", str(error)))
+            log.info("skipped %s (read): %s", sample.relpath, error)
+    cache.save()
+    return image_fps, locator
+
+
+def _check_metadata(samples) -> None:
+    """Metadata the bank can hold, settled before any image is embedded.
+
+    A source column named like one of the bank's own (``cluster_id``, ``x``,
+    ``likelihood_cluster``...) would be dropped or would replace it: it is renamed
+    ``source_<name>``, with a warning naming it. A column whose values mix kinds (text for
+    some samples, numbers for others) cannot be written to Parquet: it is kept as text, with
+    a warning, instead of failing at the end of the run.
+    """
+    from ..bank import CORE_COLUMNS
+
+    names = {key for sample in samples for key in sample.metadata}
+    reserved = set(CORE_COLUMNS) | {"fingerprint"}
+    for name in sorted(names & reserved):
+        new = f"source_{name}"
+        while new in names:
+            new = f"source_{new}"
+        warnings.warn(f"the source's metadata column {name!r} is one of the bank's own columns: kept as {new!r}", UserWarning,
+                      stacklevel=3)
+        for sample in samples:
+            if name in sample.metadata:
+                sample.metadata[new] = sample.metadata.pop(name)
+        names.add(new)
+    kinds: dict = {}
+    for sample in samples:
+        for key, value in sample.metadata.items():
+            if value is not None:
+                kinds.setdefault(key, set()).add("bool" if isinstance(value, bool) else "number" if isinstance(value, (int, float))
+                                                 else "text" if isinstance(value, str) else type(value).__name__)
+    for key in sorted(k for k, found in kinds.items() if len(found) > 1):
+        warnings.warn(f"metadata column {key!r} holds {' and '.join(sorted(kinds[key]))} values: kept as text", UserWarning, stacklevel=3)
+        for sample in samples:
+            if sample.metadata.get(key) is not None:
+                sample.metadata[key] = str(sample.metadata[key])
+
+
+class _ReadError(OSError):
+    pass
+
+
+def _printable_locator(path, member) -> str:
+    from ..sources.base import printable_name
+
+    text = printable_name(str(path))
+    return text if member is None else f"{text} [{member.describe()}]"
+
+
