@@ -169,10 +169,10 @@ def test_errors_are_one_clear_line(tmp_path, capsys):
 
 def test_help_documents_every_flag():
     parser = build_parser()
-    from datasetequity.cli import _subparser
+    from datasetequity.cli.config import subparser
 
     for command in ("analyze", "embed", "cluster", "weights", "sample"):
-        sub = _subparser(parser, command)
+        sub = subparser(parser, command)
         for action in sub._actions:
             if action.option_strings and action.dest != "help":
                 assert action.help, f"{command} {action.option_strings} has no help"

@@ -1,0 +1,360 @@
+"""What each command does once its flags are parsed (``COMMANDS``: name -> runner)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..weights import TAIL_BELOW
+
+from .config import save_config
+from .parser import SOURCE_FLAGS
+from .summary import print_summary
+
+
+def _report_options(args) -> dict:
+    from ..report import ReportLimits
+
+    return {"eta": args.eta, "gamma": args.gamma,
+            "limits": ReportLimits(max_points=args.max_points, max_hover_thumbnails=args.thumbnails)}
+
+
+def _fit_options(args) -> dict:
+    from ..pipeline import DatasetEquity
+
+    return {k: getattr(args, k) for k in DatasetEquity().get_params()}
+
+
+def _embed_config(args):
+    """The run's EmbedConfig from the flags (and --config); checked here, before any work."""
+    from ..config import EmbedConfig
+
+    if getattr(args, "weights", None) is not None:
+        print("datasetequity: warning: --weights is now --checkpoint (the loss weights keep the word); "
+              "--weights will be removed in the next release", file=sys.stderr)
+        if args.checkpoint is None:
+            args.checkpoint = args.weights
+    return EmbedConfig.from_namespace(args)
+
+
+def _dataset_options(args, *, needs_dataset: bool = True) -> dict:
+    """The source options the flags give; without ``--dataset`` they are refused (``needs_dataset``;
+    score takes its dataset from the bank instead)."""
+    from ..sources import resolve_source  # noqa: F401 - registers the sources
+
+    options = {}
+    if args.dataset:
+        options["dataset"] = args.dataset
+    for flag, key in SOURCE_FLAGS:
+        value = getattr(args, flag, None)
+        if value is not None:
+            options[key] = value
+    given = [f"--{flag.replace('_', '-').replace('dataset-', '')}" for flag, key in SOURCE_FLAGS
+             if getattr(args, flag, None) is not None and key != "allow_outside_root"]
+    if given and not args.dataset and needs_dataset:
+        raise ValueError(f"{', '.join(given)} needs --dataset")
+    return options
+
+
+def _run_analyze(args) -> int:
+    from ..pipeline import analyze
+
+    config = _embed_config(args)
+    result = analyze(args.source, args.out, embed=config, dataset_options=_dataset_options(args), progress=not args.quiet,
+                     **_fit_options(args))
+    if result.interrupted:  # nothing of the run's outputs is replaced: only the store holds the new work
+        print(f"interrupted: {result.embedded} images embedded and kept under {args.out}; run the same command to resume", file=sys.stderr)
+        return 130
+    save_config(args.out, args, config)
+    if args.report:
+        from ..report import write_report
+
+        start = time.perf_counter()
+        write_report(result.bank, args.out / "report.html", folder=args.out, **_report_options(args))
+        result.timings["report"] = time.perf_counter() - start
+    if not args.quiet:
+        print_summary(result.bank, result.timings, errors=len(result.errors), embedded=result.embedded, reused=result.reused, out=args.out)
+    return 0
+
+
+def _run_embed(args) -> int:
+    from ..pipeline import embed_source
+
+    config = _embed_config(args)
+    samples, embeddings, result = embed_source(args.source, args.out, embed=config, dataset_options=_dataset_options(args),
+                                               progress=not args.quiet)
+    if result.interrupted:  # a sample list of the images done so far would be taken for the whole source
+        print(f"interrupted: {result.embedded} images embedded and kept in {args.out / 'store'}; no sample list or export "
+              "written. Run the same command to resume", file=sys.stderr)
+        return 130
+    _write_sample_list(args.out, samples, result)
+    save_config(args.out, args, config)
+    if args.export:
+        _export_embeddings(args.export, samples, embeddings)
+    if not args.quiet:
+        print(f"embedded {result.embedded} new, {result.reused} reused, {len(result.errors)} skipped (errors.csv) "
+              f"into {args.out / 'store' / result.model_id}")
+    return 0
+
+
+def _write_sample_list(out: Path, samples, result) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .._io import atomic_path, write_json_atomic
+
+    table = pa.table({
+        "sample_id": [s.sample_id for s in samples],
+        "path": [s.relpath for s in samples],
+        "fingerprint": pa.array([list(result.image_fingerprints[s.sample_id]) for s in samples], pa.list_(pa.string())),
+    })
+    with atomic_path(out / "samples.parquet") as tmp:
+        pq.write_table(table, tmp)
+    write_json_atomic(out / "embedding.json", {"model_id": result.model_id, "model": result.model, "source": result.source})
+
+
+def _export_embeddings(path: Path, samples, embeddings) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .._io import atomic_path
+
+    values = pa.array(np.ascontiguousarray(embeddings, dtype=np.float32).ravel())
+    table = pa.table({
+        "sample_id": [s.sample_id for s in samples],
+        "path": [s.relpath for s in samples],
+        "embedding": pa.FixedSizeListArray.from_arrays(values, embeddings.shape[1]),
+    })
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+
+
+def _embeddings_from_run(folder: Path):
+    import json
+
+    import pyarrow.parquet as pq
+
+    from ..store import EmbeddingStore
+
+    info_path, list_path = folder / "embedding.json", folder / "samples.parquet"
+    if not (info_path.is_file() and list_path.is_file()):
+        raise SystemExit(f"datasetequity: error: {folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
+    info = json.loads(info_path.read_text(encoding="utf-8"))
+    table = pq.read_table(list_path).to_pydict()
+    model = {"id": info["model_id"], **info["model"]}
+    store = EmbeddingStore(folder / "store", model["id"], model["dim"])
+    # The fingerprints of each sample's images, as embed stored them (several for multi-camera samples;
+    # folders written before the list column joined them with spaces).
+    fingerprints = [f.split() if isinstance(f, str) else list(f) for f in table["fingerprint"]]
+    embeddings = store.combined(fingerprints, model.get("view_combine", "mean"))
+    return table["sample_id"], embeddings, table["path"], {"model": model, "source": info["source"]}, fingerprints
+
+
+def _run_cluster(args) -> int:
+    from ..embedding.precomputed import load_precomputed
+    from ..pipeline import fit_bank
+
+    from ..pipeline import DatasetEquity
+
+    estimator = DatasetEquity(**_fit_options(args)).validate()  # checked before any embedding is read
+    start = time.perf_counter()
+    metadata = None
+    if args.embeddings.is_dir():
+        ids, embeddings, paths, meta, fingerprints = _embeddings_from_run(args.embeddings)
+        import pandas as pd
+
+        metadata = pd.DataFrame({"fingerprint": fingerprints})
+    else:
+        if args.ids is not None and args.embeddings.suffix.lower() != ".npy":
+            raise ValueError(f"--ids applies to .npy matrices only; {args.embeddings} carries its ids in its sample_id column")
+        ids, embeddings = load_precomputed(args.embeddings, args.ids)
+        if ids is None:
+            ids = [str(i) for i in range(len(embeddings))]  # the documented default: row numbers
+        paths, meta = None, {"embeddings": {"file": str(args.embeddings)}}
+    timings = {"load": time.perf_counter() - start}
+    from .._lock import RunLock
+
+    with RunLock(args.out):
+        bank = fit_bank(ids, embeddings, args.out, paths=paths, metadata=metadata, meta=meta, timings=timings, estimator=estimator)
+    save_config(args.out, args)
+    if not args.quiet:
+        print_summary(bank, timings, out=args.out)
+    return 0
+
+
+def _run_weights(args) -> int:
+
+    from ..bank import LikelihoodBank
+
+    bank = LikelihoodBank.load(args.bank)
+    table = bank.to_pandas()[["sample_id", "likelihood"]]
+    chosen = ""
+    if args.tail_share is not None:
+        args.eta = bank.eta_for_tail_share(args.tail_share, gamma=args.gamma, eta_max=args.eta)
+        chosen = f" (chosen for a {args.tail_share:g} tail share; pass --eta {args.eta:.6g} to score and export for the same curve)"
+    table["weight"] = bank.weights(table["sample_id"], eta=args.eta, gamma=args.gamma)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    from .._io import atomic_path
+
+    with atomic_path(args.out) as tmp:
+        if args.out.suffix.lower() == ".parquet":
+            table.to_parquet(tmp, index=False)
+        else:
+            table.to_csv(tmp, index=False)
+    spread = f"; range {table['weight'].min():.4f}-{table['weight'].max():.4f}" if len(table) else "; the bank is empty"
+    tail = bank.tail_share(eta=args.eta, gamma=args.gamma)
+    below = int((table["likelihood"] < TAIL_BELOW).sum())
+    print(f"wrote {len(table)} weights (eta={args.eta:.6g}{chosen}, gamma={args.gamma}{spread}) to {args.out}\n"
+          f"{below} samples have L < {TAIL_BELOW:g}; they hold {tail:.1%} of the total weight")
+    return 0
+
+
+def _run_export(args) -> int:
+    from ..bank import LikelihoodBank, resolve_bank_folder
+    from ..export import export_bank
+
+    bank = LikelihoodBank.load(args.bank)
+    split_ids = None
+    if args.fmt == "dd3d":
+        split_ids = _split_ids(args.split_file, resolve_bank_folder(args.bank), bank)
+    elif args.split_file is not None:
+        raise ValueError("--split-file applies to --format dd3d only")
+    elif args.fill_missing != "refuse" and args.fmt != "coco":
+        raise ValueError("--fill-missing applies to --format dd3d and coco only")
+    if args.annotations is not None and args.fmt != "coco":
+        raise ValueError("--annotations applies to --format coco only")
+    summary = export_bank(bank, args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle, split_ids=split_ids,
+                          fill_missing=args.fill_missing, annotations=args.annotations, eta=args.eta, gamma=args.gamma)
+    details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))
+    print(f"wrote {args.fmt} export to {args.out} ({details})")
+    return 0
+
+
+def _split_ids(split_file, folder: Path, bank) -> list[str]:
+    """The ids a dd3d export must cover: the split file's, else the bank's and those it skipped."""
+    import csv
+
+    from ..sources.base import read_split_file
+
+    if split_file is not None:
+        return read_split_file(split_file)
+    from ..bank import file_digest
+
+    ids = list(bank.sample_ids)
+    errors = folder / "errors.csv"
+    recorded = (bank.meta.get("files") or {}).get("errors.csv")
+    if recorded is not None and (not errors.is_file() or file_digest(errors) != recorded):
+        raise ValueError(f"{errors} is not the errors.csv the run that made this bank wrote (missing, or replaced by another "
+                         "run): the ids it skipped cannot be known. Run analyze again, or pass --split-file")
+    if errors.is_file():
+        with open(errors, newline="", encoding="utf-8") as handle:
+            ids += [row["sample_id"] for row in csv.DictReader(handle)]
+    return ids
+
+
+def _run_import(args) -> int:
+    from ..export import import_authors_pickle
+
+    from .._lock import RunLock
+
+    bank = import_authors_pickle(args.pickle, trust_pickle=args.trust_pickle)
+    with RunLock(args.out):  # the folder may be a run's, in use by an analyze
+        bank.save(args.out)
+    counts = bank.counts()
+    print(f"imported {counts['samples']} samples in {counts['clusters']} clusters into {args.out / 'bank.parquet'}")
+    return 0
+
+
+def _run_explain(args) -> int:
+    import pandas as pd
+
+    from ..bank import LikelihoodBank
+    from ..explain import explain
+
+    try:
+        edges = [float(e) for e in args.bands.split(",") if e.strip()]
+    except ValueError:
+        raise ValueError(f"--bands must be comma-separated numbers, got {args.bands!r}") from None
+    table = explain(LikelihoodBank.load(args.bank), args.by, edges)
+    with pd.option_context("display.max_columns", 50, "display.width", 160, "display.float_format", "{:.3f}".format):
+        print(table.to_string())
+    if args.out:
+        from .._io import atomic_path
+
+        with atomic_path(args.out) as tmp:
+            table.to_csv(tmp)
+    return 0
+
+
+def _run_score(args) -> int:
+    from ..score import score
+
+    options = _dataset_options(args, needs_dataset=False)
+    table = score(args.bank, args.source, args.out, k=args.k, novelty_quantile=args.novelty_quantile, eta=args.eta, gamma=args.gamma,
+                  batch_size=args.batch_size, workers=args.workers, device=args.device, progress=not args.quiet,
+                  dataset_options=options, model=args.model)
+    if not args.quiet:
+        q = np.quantile(table["likelihood"], [0.0, 0.5, 1.0])
+        print(f"scored {len(table)} images: {int(table['novel'].sum())} novel (nearest training distance > "
+              f"{table.attrs['novelty_threshold']:.4g}); likelihood min {q[0]:.3f} median {q[1]:.3f} max {q[2]:.3f}; wrote {args.out}")
+    return 0
+
+
+def _run_quality(args) -> int:
+    from ..bank import LikelihoodBank
+    from ..score import bank_embeddings, knn_agreement
+
+    bank = LikelihoodBank.load(args.bank)
+    table = bank.to_pandas()
+    if args.by not in table:
+        raise KeyError(f"the bank has no column {args.by!r}")
+    if table[args.by].map(lambda v: isinstance(v, (list, np.ndarray))).any():
+        raise ValueError(f"column {args.by!r} holds lists, not one value per sample")
+    result = knn_agreement(bank_embeddings(bank, args.bank), table[args.by], k=args.k)
+    print(f"{bank.meta.get('model', {}).get('id')}: {args.by} agreement of {result['k']} nearest neighbours "
+          f"{result['agreement']:.3f} vs chance {result['chance']:.3f} (lift {result['lift']:.2f}x)")
+    return 0
+
+
+def _run_report(args) -> int:
+    from ..bank import LikelihoodBank
+    from ..report import write_report
+
+    from ..bank import resolve_bank_folder
+
+    bank = LikelihoodBank.load(args.bank)
+    folder = resolve_bank_folder(args.bank)
+    out = write_report(bank, args.out or folder / "report.html", folder=folder, **_report_options(args))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+def _run_figures(args) -> int:
+    from ..bank import LikelihoodBank
+    from ..report import write_figures
+
+    from ..bank import resolve_bank_folder
+
+    folder = resolve_bank_folder(args.bank)
+    files = write_figures(LikelihoodBank.load(args.bank), args.out, folder=folder, eta=args.eta, gamma=args.gamma)
+    print(f"wrote {len(files)} figures to {args.out}")
+    return 0
+
+
+def _run_sample(args) -> int:
+    from ..sample import make_sample_folder
+
+    dest = make_sample_folder(args.dest, seed=args.seed)
+    count = sum(1 for _ in dest.rglob("*.jpg"))
+    print(f"wrote {count} photos to {dest} (day/, flower/, and the rare night/)")
+    return 0
+
+
+COMMANDS = {
+    "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,
+    "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "report": _run_report,
+    "score": _run_score, "quality": _run_quality, "figures": _run_figures, "sample": _run_sample,
+}

@@ -1,0 +1,102 @@
+"""TOML for the command line: ``--config`` files read and checked against a command's flags, and
+the ``config.toml`` each run writes of its resolved settings."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+from .. import __version__
+
+from .text import printable
+
+
+def load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    if not path.is_file():
+        raise SystemExit(f"datasetequity: error: config file {str(path)!r} does not exist")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as error:
+        raise SystemExit(f"datasetequity: error: {path} is not valid TOML: {error}")
+    except UnicodeDecodeError as error:
+        raise SystemExit(f"datasetequity: error: {path} is not UTF-8 text (TOML files are): {error}")
+    if "datasetequity" in data:
+        outside = sorted(k for k in data if k != "datasetequity")
+        if outside:
+            raise SystemExit(f"datasetequity: error: {path}: settings both at the top level ({', '.join(outside)}) and in a "
+                             "[datasetequity] table; put them all in one place")
+        data = data["datasetequity"]
+    if not isinstance(data, dict):
+        raise SystemExit(f"datasetequity: error: {path}: [datasetequity] must be a table of settings")
+    actions = {a.dest: a for a in parser._actions if a.dest not in ("help", "config", "out")}
+    config = {}
+    spelled: dict = {}
+    for key, value in data.items():
+        dest = key.replace("-", "_")
+        if dest in spelled:
+            raise SystemExit(f"datasetequity: error: {path}: {spelled[dest]!r} and {key!r} are the same setting; give it once")
+        spelled[dest] = key
+        if dest not in actions:
+            raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(actions)}")
+        action = actions[dest]
+        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)) and not isinstance(value, bool):
+            raise SystemExit(f"datasetequity: error: {path}: {key} must be true or false, got {value!r}")
+        if action.choices is not None and value not in action.choices:
+            raise SystemExit(f"datasetequity: error: {path}: {key} must be one of {list(action.choices)}, got {value!r}")
+        if isinstance(value, (dict, list)):
+            raise SystemExit(f"datasetequity: error: {path}: {key} must be a single value, got {value!r}")
+        convert = action.type if callable(action.type) and action.type is not str else None
+        if convert is not None and isinstance(value, str):
+            # argparse would convert a text default itself, and blame the flag: name the file and key.
+            try:
+                value = convert(value)
+            except (ValueError, TypeError, argparse.ArgumentTypeError) as error:
+                expected = {int: "an integer", float: "a number"}.get(convert)
+                what = f"is not {expected}" if expected else f"is refused: {error}"
+                raise SystemExit(f"datasetequity: error: {path}: {key} = {value!r} {what}") from None
+        config[dest] = value
+    return config
+
+
+def subparser(parser, name):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices[name]
+    raise KeyError(name)
+
+
+# Settings that name files: config.toml records them absolute.
+_PATH_KEYS = frozenset({"source", "embeddings", "ids", "annotations", "images", "split_file", "checkpoint"})
+
+
+def save_config(out: Path, args: argparse.Namespace, config=None) -> None:
+    """config.toml: every flag of the run as resolved, the embedding options from ``config``."""
+    from dataclasses import asdict
+
+    from .._io import write_text_atomic
+
+    values = dict(vars(args))
+    values.pop("weights", None)
+    if config is not None:
+        values.update(asdict(config))
+    from ..locations import is_url
+
+    lines = [f"# resolved configuration of this run (datasetequity {__version__})"]
+    for key, value in sorted(values.items()):
+        if key in ("command", "config", "out", "quiet", "verbose", "export", "report", "eta", "gamma", "max_points", "thumbnails") or value is None:
+            continue
+        if key in _PATH_KEYS and not is_url(str(value)):
+            value = str(Path(value).resolve())  # the file reused from another folder is still the same file
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, (int, float)):
+            text = repr(value)
+        else:
+            text = '"' + printable(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
+        lines.append(f"{key} = {text}")
+    write_text_atomic(out / "config.toml", "\n".join(lines) + "\n")

@@ -1,0 +1,332 @@
+"""The command line's parser: every command, its flags and their help (``build_parser``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA
+
+__all__ = ["SOURCE_FLAGS", "build_parser"]
+
+
+# Dataset flags -> the source option each sets (``--version`` is the nuScenes table version).
+SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras"),
+                ("allow_outside_root", "allow_outside_root"), ("annotations", "annotations"), ("images", "images"),
+                ("image_column", "image_column"), ("id_column", "id_column"), ("image_key", "image_key"))
+
+
+def _auto_or(convert, expected: str):
+    """An argparse type: "auto" or ``convert(text)`` (its range is checked with the other options)."""
+
+    def parse(text: str):
+        if text == "auto":
+            return text
+        try:
+            return convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected 'auto' or {expected}, got {text!r}") from None
+
+    return parse
+
+
+_max_samples = _auto_or(int, "an integer >= 0")  # --tsne-max-samples
+
+
+_theta = _auto_or(float, "a number in (0, 1]")  # --tsne-theta
+
+
+def _dof(text: str):
+    """--tsne-dof: "auto" or a number > 0."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number > 0, got {text!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number > 0, got {text!r}")
+    return value
+
+
+def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
+    from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
+    from ..likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES
+    from ..neighbors import KNN_BACKENDS
+    from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
+
+    g = parser.add_argument_group("projection and clustering")
+    g.add_argument("--projection", choices=PROJECTIONS, default="tsne3d",
+                   help="tsne3d: PCA then 3-D t-SNE with PCA init (the paper); tsne2d; pca: 3 principal components; none: raw embeddings (default: %(default)s)")
+    g.add_argument("--pca-components", type=int, default=50, help="PCA components before t-SNE, capped by n and dims (default: %(default)s)")
+    g.add_argument("--normalize-embeddings", action=argparse.BooleanOptionalAction, default=True,
+                   help="divide each embedding by its norm before PCA (cosine geometry); --no-normalize-embeddings keeps "
+                        "magnitudes, as the paper did and as raw-pixel features need (docs/method.md#defaults) (default: on)")
+    g.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity, capped at (n-1)/3 (default: %(default)s)")
+    g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne",
+                   help="opentsne: Barnes-Hut; sklearn: reference (default: %(default)s)")
+    g.add_argument("--tsne-max-samples", type=_max_samples, default="auto",
+                   help="above this many samples t-SNE embeds a seeded random subset of this size, the subset is "
+                        "clustered, and every other sample takes the majority label of its 5 nearest subset members "
+                        f"(and the median of their coordinates); 0: embed all; auto: {DEFAULT_MAX_SAMPLES} when "
+                        f"--likelihood is cluster or combined, else {PICTURE_MAX_SAMPLES} (t-SNE then only draws the "
+                        "picture and fills the cluster column) (default: %(default)s)")
+    g.add_argument("--tsne-dof", type=_dof, default="auto",
+                   help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
+                        "(default: %(default)s)")
+    g.add_argument("--tsne-theta", type=_theta, default="auto",
+                   help="Barnes-Hut opening angle in (0, 1] (opentsne, sklearn): larger is faster and coarser; auto: 0.5 "
+                        "when --likelihood is cluster or combined, else 0.8 (t-SNE then only draws the picture) "
+                        "(default: %(default)s)")
+    g.add_argument("--cluster", choices=CLUSTER_METHODS, default="auto",
+                   help="clustering method; auto: HDBSCAN from 400 clustered points, DBSCAN below (the paper: dbscan) "
+                        "(default: %(default)s)")
+    g.add_argument("--eps", type=float, default=None,
+                   help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")
+    g.add_argument("--eps-method", choices=EPS_METHODS, default="quantile",
+                   help="how to choose eps when --eps is omitted: a quantile of the k-distances, or their knee (default: %(default)s)")
+    g.add_argument("--eps-quantile", type=float, default=0.9, help="k-distance quantile for --eps-method quantile (default: %(default)s)")
+    g.add_argument("--min-samples", type=int, default=5, help="DBSCAN/HDBSCAN min_samples, the point itself included (default: %(default)s)")
+    g.add_argument("--min-cluster-size", type=int, default=None, help="HDBSCAN min_cluster_size (default: max(2, min-samples))")
+    g.add_argument("--hdbscan-backend", choices=HDBSCAN_BACKENDS, default="auto",
+                   help="auto: fast_hdbscan when installed (pip install 'datasetequity[hdbscan]'), else scikit-learn (default: %(default)s)")
+    g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
+                   help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
+                        "nearest: noise joins its nearest cluster (default: %(default)s)")
+    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="multiscale_groups",
+                   help="the estimator in the bank's likelihood column (every one gets a column of its own): cluster, the "
+                        "paper's |C_i|/max|C|; density, k-NN distance in the PCA space; multiscale, k-NN distance at "
+                        "several data-chosen scales; groups, the size of the sample's mutual-nearest-neighbour group; "
+                        "multiscale_groups, the lower of multiscale and groups; combined, the lower of cluster and "
+                        "multiscale (docs/method.md) (default: %(default)s)")
+    g.add_argument("--density-k", type=int, default=10, help="k of the density likelihood (default: %(default)s)")
+    g.add_argument("--knn-backend", choices=KNN_BACKENDS, default="auto",
+                   help="nearest neighbours for density, multiscale and groups: auto is faiss when installed (pip install "
+                        "'datasetequity[density]'), else scikit-learn (default: %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="seed for every random step (default: %(default)s)")
+    g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
+    g.add_argument("--max-dbscan-gb", dest="max_dbscan_bytes", type=lambda v: int(float(v) * 1e9), default=None,
+                   help="refuse a DBSCAN whose neighbourhoods are estimated above this many GB (default: 8.6, i.e. 8 GiB)")
+
+
+def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
+    from ..presets import PRESETS
+
+    # Not --preset: that flag is resnet101's preprocessing preset (EmbedConfig).
+    parser.add_argument("--defaults", choices=tuple(PRESETS), default=None,
+                        help="a named set of defaults (datasetequity.presets): paper is the paper's --likelihood cluster "
+                             "--noise-policy group --no-normalize-embeddings --eta 1 --gamma 5; flags and config keys given explicitly win "
+                             "(default: tuned, --likelihood multiscale_groups --normalize-embeddings --eta 0.1 --gamma 2, chosen by the benchmarks: "
+                             "docs/method.md#defaults)")
+
+
+def _add_source_flags(parser: argparse.ArgumentParser) -> None:
+    """How SOURCE is read: the same flags for analyze, embed and score (score defaults them to the bank's)."""
+    from ..sources import available_sources
+
+    g = parser.add_argument_group("input")
+    g.add_argument("--dataset", choices=available_sources(), default=None,
+                   help="how to read SOURCE (default: folder for a directory, manifest for a .csv/.jsonl file)")
+    g.add_argument("--allow-outside-root", action="store_true", default=None,
+                   help="manifest, hf: let image paths point outside the manifest's (dataset's) folder")
+    g.add_argument("--split", default=None,
+                   help="dataset split: kitti train|val|trainval|test; nuscenes train|val|test|mini_train|mini_val|all; "
+                        "waymo training|validation|testing; bdd100k train|val|test; hf train|validation|test (and the "
+                        "names datasets reads as them: training, valid, val, dev, testing, eval) (default: the training split)")
+    g.add_argument("--split-file", default=None, help="kitti: a file of frame ids; nuscenes: a file of scene names (one per line)")
+    g.add_argument("--version", dest="dataset_version", default=None, help="nuscenes table version, e.g. v1.0-trainval, v1.0-mini (default: v1.0-trainval)")
+    g.add_argument("--cameras", default=None,
+                   help="comma-separated cameras: nuscenes CAM_FRONT,CAM_BACK,... (default CAM_FRONT); waymo FRONT,SIDE_LEFT,... (default FRONT)")
+    g.add_argument("--annotations", default=None, help="coco: the annotation file (instances_train2017.json)")
+    g.add_argument("--images", default=None, help="coco: the folder its file_name entries are relative to (default: SOURCE)")
+    g.add_argument("--image-column", default=None, help="hf: the column holding the images (default: image)")
+    g.add_argument("--id-column", default=None,
+                   help="hf: the column holding the sample ids (default: id when there is one, else the row index, with a warning)")
+    g.add_argument("--image-key", default=None,
+                   help="webdataset: the member suffix that is each sample's image when samples hold several (left.jpg, "
+                        "rgb.png; 'jpg;png' takes the first present) (default: the sample's one image member)")
+
+
+def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
+    from ..config import EmbedConfig
+
+    _add_source_flags(parser)
+    # One flag per EmbedConfig field, with the field's own help text.
+    EmbedConfig.add_arguments(parser.add_argument_group("embedding"))
+    parser.add_argument("--weights", dest="weights", default=None, help=argparse.SUPPRESS)  # deprecated: --checkpoint
+
+
+def _add_report_flags(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("report")
+    _add_weight_flags(g, "the highlighted weight curve")
+    g.add_argument("--max-points", type=int, default=20_000, help="most points drawn in the scatter; the rarest are always kept (default: %(default)s)")
+    g.add_argument("--thumbnails", type=int, default=400, help="most scatter points with a hover thumbnail (default: %(default)s)")
+
+
+def _local_out(text: str) -> Path:
+    """--out: a local folder. Banks and stores are written to local disk only."""
+    import re
+
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*://", text):
+        raise argparse.ArgumentTypeError(f"{text!r}: --out must be a local folder; the bank and the embedding store are "
+                                         "written locally (copy the folder to object storage afterwards)")
+    return Path(text)
+
+
+def _add_common(parser: argparse.ArgumentParser, out_help: str) -> None:
+    parser.add_argument("--out", required=True, type=_local_out, help=out_help)
+    parser.add_argument("--config", type=Path, default=None,
+                        help="TOML file setting any of these flags (keys as the flag names, '-' or '_'); flags given on the command line win")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+
+
+def _add_weight_flags(parser, what: str) -> None:
+    """--eta and --gamma of the GFL weight (paper eq. 4), declared once for every command that makes weights."""
+    parser.add_argument("--eta", type=float, default=DEFAULT_ETA,
+                        help=f"GFL η of {what}: the floor, W >= η/(η+1); 0 gives the focal form (default: %(default)s)")
+    parser.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
+                        help=f"GFL γ of {what}: larger weighs common samples down harder (default: %(default)s)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="datasetequity",
+        description="Find appearance imbalance in an image dataset and turn it into per-sample loss weights (DatasetEquity).",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("analyze", help="embed, project, cluster and write the likelihood bank",
+                       description="Run every stage on SOURCE and write bank.parquet, bank.json, errors.csv and config.toml under --out. "
+                                   "Images already embedded under --out are not embedded again.")
+    p.add_argument("source", metavar="SOURCE", help="folder of images (searched recursively) or a CSV/JSONL manifest with id,path")
+    _add_common(p, "output folder (bank, embedding store, errors, report.html)")
+    _add_embed_flags(p)
+    _add_fit_flags(p)
+    _add_preset_flag(p)
+    p.add_argument("--no-report", dest="report", action="store_false", default=True, help="do not write report.html")
+    _add_report_flags(p)
+
+    p = sub.add_parser("embed", help="only embed SOURCE into the store under --out",
+                       description="Embed every image of SOURCE into the sharded store under --out; a rerun embeds only new or changed images.")
+    p.add_argument("source", metavar="SOURCE", help="folder of images or a CSV/JSONL manifest")
+    _add_common(p, "output folder holding the embedding store")
+    _add_embed_flags(p)
+    p.add_argument("--export", type=Path, default=None, help="also write the embeddings as Parquet (sample_id, path, embedding)")
+
+    p = sub.add_parser("cluster", help="project and cluster stored or precomputed embeddings",
+                       description="Build a likelihood bank from EMBEDDINGS: a Parquet file with sample_id and embedding columns, "
+                                   "an .npy matrix (with --ids), or a folder written by 'embed'.")
+    p.add_argument("embeddings", metavar="EMBEDDINGS", type=Path)
+    p.add_argument("--ids", type=Path, default=None, help="for .npy: text file with one sample id per line (default: row numbers)")
+    _add_common(p, "output folder for the bank")
+    _add_fit_flags(p)
+    _add_preset_flag(p)
+
+    p = sub.add_parser("weights", help="per-sample Generalized Focal Loss weights from a bank",
+                       description="Write sample_id, likelihood, weight with W = (eta + (1 - L)^gamma) / (eta + 1) (paper eq. 4).")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    _add_weight_flags(p, "the weights")
+    p.add_argument("--tail-share", type=float, default=None, metavar="S",
+                   help="lower η (from --eta, never below 0.01) until the samples with L < 0.5 hold this share of the total weight; "
+                        "stronger rare weights at a cost in common accuracy (benchmarks/results/weight_strength.md); prints the η "
+                        "to pass to score and export")
+    p.add_argument("--out", type=Path, required=True, help="CSV (or .parquet) file to write")
+    _add_preset_flag(p)
+
+    from ..export import EXPORT_FORMATS
+
+    p = sub.add_parser("export", help="write a bank in the form training code reads (dd3d, bevformer, coco, csv, json, parquet)",
+                       description="dd3d: the {id: {cluster_id, cluster_size, largest_cluster_size}} pickle DD3D reads "
+                                   "(kitti_training_cluster_info.pkl); bevformer: a copy of an mmdetection3d/BEVFormer info pkl "
+                                   "whose infos carry cluster_info; coco: a copy of a COCO annotation file whose images carry the likelihood and weight; csv, json, parquet: the bank table.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--format", dest="fmt", choices=EXPORT_FORMATS, required=True, help="output format")
+    p.add_argument("--out", type=Path, required=True, help="file to write")
+    p.add_argument("--infos", type=Path, default=None, help="bevformer: the info pkl to annotate (a pickle: needs --trust-pickle)")
+    p.add_argument("--trust-pickle", action="store_true", help="allow reading a pickle (pickles can run code when loaded)")
+    p.add_argument("--split-file", type=Path, default=None,
+                   help="dd3d: the training split's ids (e.g. mv3d_kitti_splits/train.txt), every one of which must be "
+                        "in the export (default: the bank's ids and the ids it skipped, from errors.csv beside it)")
+    p.add_argument("--fill-missing", choices=("refuse", "common"), default="refuse",
+                   help="dd3d, coco: ids of the split (or images of the annotation file) that are not in the bank (skipped "
+                        "images): refuse and name them, or give them likelihood 1, the lowest weight, as the authors' code "
+                        "does for unknown samples (default: %(default)s)")
+    p.add_argument("--annotations", type=Path, default=None,
+                   help="coco: the annotation file to copy, each image gaining datasetequity.likelihood and .weight")
+    _add_weight_flags(p, "coco: the weight")
+    _add_preset_flag(p)
+
+    p = sub.add_parser("import-pkl", help="turn the authors' cluster-info pickle into a bank, for comparison",
+                       description="Read {id: {cluster_id, cluster_size, largest_cluster_size}} (the DatasetEquity authors' format) "
+                                   "into bank.parquet/bank.json. Needs --trust-pickle: pickles can run code when loaded.")
+    p.add_argument("pickle", metavar="PKL", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="folder for the bank")
+    p.add_argument("--trust-pickle", action="store_true", help="allow reading the pickle")
+
+    p = sub.add_parser("explain", help="attribute shares per likelihood band: what is in the rare clusters?",
+                       description="A table of the share of each value of a metadata column (timeofday, weather, location, ...) "
+                                   "per likelihood band, rarest first; for numeric columns, the mean per band.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--by", required=True, help="metadata column of the bank")
+    p.add_argument("--bands", default="0.1,0.25,0.5", help="band edges in (0, 1), comma-separated (default: %(default)s)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table as CSV")
+
+    p = sub.add_parser("score", help="score new images against a bank without refitting",
+                       description="Embed SOURCE with the bank's own model and preprocessing, and place each image by its "
+                                   "nearest training embeddings in the fitted PCA space: cluster, every likelihood and the "
+                                   "weight from a distance-weighted vote of the k nearest, coordinates at the median of their "
+                                   "coordinates, and a novel flag for images farther from the training data than the training "
+                                   "samples' own nearest neighbours. SOURCE is read as the bank's source was (its --dataset and "
+                                   "source flags are the defaults); a flag given here wins, and one that would put the images "
+                                   "in another space than the bank's (other cameras) is refused.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze (it holds the embedding store), or its bank.parquet")
+    p.add_argument("source", metavar="SOURCE", help="folder of images, a manifest, or a dataset root (read as the bank's source was)")
+    p.add_argument("--out", type=Path, required=True, help="Parquet file for the scores")
+    p.add_argument("--k", type=int, default=5, help="training neighbours that vote on the cluster (default: %(default)s)")
+    p.add_argument("--novelty-quantile", type=float, default=0.99,
+                   help="novel = nearest training distance above this quantile of the training samples' own (default: %(default)s)")
+    _add_weight_flags(p, "the weight column")
+    _add_preset_flag(p)
+    p.add_argument("--model", default=None, help="refuse to run unless this is the bank's model")
+    p.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, 64 on CUDA)")
+    p.add_argument("--workers", type=int, default=None, help="DataLoader decode workers")
+    p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    _add_source_flags(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+
+    p = sub.add_parser("quality", help="how well embedding neighbourhoods agree with a metadata column",
+                       description="kNN agreement: the mean share of each sample's k nearest neighbours (in embedding space) that "
+                                   "share its value of --by, against the share expected by chance. Compare backends with it.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze, or its bank.parquet")
+    p.add_argument("--by", required=True, help="metadata column (timeofday, weather, location, ...)")
+    p.add_argument("--k", type=int, default=10, help="neighbours per sample (default: %(default)s)")
+
+    p = sub.add_parser("report", help="write the self-contained HTML report of a bank",
+                       description="One HTML file that opens offline: summary, interactive 2-D/3-D scatter, likelihood histogram, "
+                                   "cluster sizes, GFL weight curves, galleries of the rarest and largest clusters, attribute "
+                                   "breakdowns, skipped inputs. Size bounded by --max-points and --thumbnails.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--out", type=Path, default=None, help="HTML file to write (default: report.html beside the bank)")
+    _add_report_flags(p)
+    _add_preset_flag(p)
+
+    p = sub.add_parser("figures", help="write static PNG/PDF figures of a bank (matplotlib)",
+                       description="projection, likelihood_histogram, cluster_sizes, weight_curves and gallery, as PNG and PDF.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
+    p.add_argument("--out", type=Path, required=True, help="folder for the figures")
+    _add_weight_flags(p, "the highlighted weight curve")
+    _add_preset_flag(p)
+
+    p = sub.add_parser("sample", help="write the bundled demo sample of real photos",
+                       description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
+    p.add_argument("dest", metavar="DIR", type=Path, help="folder to write the photos into")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random crops (default: %(default)s)")
+    for command in sub.choices.values():
+        command.add_argument("-v", "--verbose", action="count", default=0,
+                             help="log each stage, the defaults chosen and every skipped input to stderr (-vv: debug)")
+
+    return parser
