@@ -143,7 +143,7 @@ def test_private_helpers_are_not_imported_across_modules():
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
 # What is still over the limits (design round two): this list may only shrink. An entry that is
 # now within them fails the test too, so that it is struck off here.
-STILL_OVER = {"datasetequity.cli.parser.build_parser": 139, "datasetequity.clustering.cluster_points": 111,
+STILL_OVER = {"datasetequity.clustering.cluster_points": 111,
               "datasetequity.export.export_bank": 83, "datasetequity.projection.project": 99,
               "datasetequity.report._data.report_data": 100, "datasetequity.report.figures.write_figures": 86}
 

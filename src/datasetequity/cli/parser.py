@@ -199,6 +199,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    _add_bank_commands(sub)
+    _add_export_commands(sub)
+    _add_scoring_commands(sub)
+    _add_view_commands(sub)
+    for command in sub.choices.values():
+        command.add_argument("-v", "--verbose", action="count", default=0,
+                             help="log each stage, the defaults chosen and every skipped input to stderr (-vv: debug)")
+
+    return parser
+
+
+def _add_bank_commands(sub) -> None:
+    """analyze, embed, cluster and weights: the commands that make a bank or its weights."""
     p = sub.add_parser("analyze", help="embed, project, cluster and write the likelihood bank",
                        description="Run every stage on SOURCE and write bank.parquet, bank.json, errors.csv and config.toml under --out. "
                                    "Images already embedded under --out are not embedded again.")
@@ -237,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="CSV (or .parquet) file to write")
     _add_preset_flag(p)
 
+
+def _add_export_commands(sub) -> None:
+    """export, import-pkl and explain: a bank in the forms training code reads, and what it holds."""
     from ..export import EXPORT_FORMATS
 
     p = sub.add_parser("export", help="write a bank in the form training code reads (dd3d, bevformer, coco, csv, json, parquet)",
@@ -275,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bands", default="0.1,0.25,0.5", help="band edges in (0, 1), comma-separated (default: %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="also write the table as CSV")
 
+
+def _add_scoring_commands(sub) -> None:
+    """score and quality: new images against a bank, and how well its neighbourhoods follow metadata."""
     p = sub.add_parser("score", help="score new images against a bank without refitting",
                        description="Embed SOURCE with the bank's own model and preprocessing, and place each image by its "
                                    "nearest training embeddings in the fitted PCA space: cluster, every likelihood and the "
@@ -305,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--by", required=True, help="metadata column (timeofday, weather, location, ...)")
     p.add_argument("--k", type=int, default=10, help="neighbours per sample (default: %(default)s)")
 
+
+def _add_view_commands(sub) -> None:
+    """report, figures and sample: what a user looks at, and the demo photos."""
     p = sub.add_parser("report", help="write the self-contained HTML report of a bank",
                        description="One HTML file that opens offline: summary, interactive 2-D/3-D scatter, likelihood histogram, "
                                    "cluster sizes, GFL weight curves, galleries of the rarest and largest clusters, attribute "
@@ -325,8 +347,3 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write a small folder of real photos (scikit-learn's bundled images) with a planted rare 'night' appearance.")
     p.add_argument("dest", metavar="DIR", type=Path, help="folder to write the photos into")
     p.add_argument("--seed", type=int, default=0, help="seed of the random crops (default: %(default)s)")
-    for command in sub.choices.values():
-        command.add_argument("-v", "--verbose", action="count", default=0,
-                             help="log each stage, the defaults chosen and every skipped input to stderr (-vv: debug)")
-
-    return parser
