@@ -207,43 +207,54 @@ def cluster_points(
         params["cluster_used"] = method
 
     if method == "dbscan":
-        from sklearn.cluster import DBSCAN
-
-        if eps is None:
-            eps = auto_eps(points, min_samples, method=eps_method, quantile=eps_quantile)
-            params.update(eps=eps, eps_source=f"auto:{eps_method}")
-            if eps_method == "quantile":
-                params["eps_quantile"] = eps_quantile
-        else:
-            if not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
-                raise ValueError(f"eps must be a finite number > 0, got {eps!r}")
-            params.update(eps=float(eps), eps_source="given")
-        if n > 20_000:
-            mean, needed = dbscan_memory_estimate(points, float(eps))
-            params["dbscan_memory_estimate_bytes"] = int(needed)
-            if needed > max_dbscan_bytes:
-                raise MemoryError(
-                    f"DBSCAN at eps={eps:.4g} would hold about {needed / 1e9:.1f} GB of neighbourhoods "
-                    f"({mean:.0f} neighbours per point for {n:,} points), above the limit of {max_dbscan_bytes / 1e9:.1f} GB. "
-                    "Use a smaller --eps, --cluster hdbscan, or raise the limit (--max-dbscan-gb)."
-                )
-        labels = DBSCAN(eps=float(eps), min_samples=min_samples).fit_predict(points)
+        labels = _dbscan_labels(points, eps, min_samples, eps_method, eps_quantile, max_dbscan_bytes, params)
     else:
-        min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
-        min_cluster_size = min(min_cluster_size, n)
-        # fast_hdbscan needs more points than min_samples; scikit-learn handles the tiny case.
-        implementation = _hdbscan_implementation(hdbscan_backend, points.shape[1]) if n > min_samples else "sklearn"
-        params.update(min_cluster_size=min_cluster_size, hdbscan_implementation=implementation)
-        if implementation == "fast_hdbscan":
-            import fast_hdbscan
-
-            labels = fast_hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, min_samples=max(1, min_samples - 1)).fit_predict(
-                np.ascontiguousarray(points, dtype=np.float64))
-        else:
-            from sklearn.cluster import HDBSCAN
-
-            labels = HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
+        labels = _hdbscan_labels(points, min_samples, min_cluster_size, hdbscan_backend, params)
     return ClusteringResult(np.asarray(labels, dtype=np.int64), params)
+
+
+def _dbscan_labels(points, eps, min_samples, eps_method, eps_quantile, max_dbscan_bytes, params: dict) -> np.ndarray:
+    """DBSCAN's labels, eps chosen by :func:`auto_eps` when None; what was used goes into ``params``."""
+    from sklearn.cluster import DBSCAN
+
+    n = points.shape[0]
+    if eps is None:
+        eps = auto_eps(points, min_samples, method=eps_method, quantile=eps_quantile)
+        params.update(eps=eps, eps_source=f"auto:{eps_method}")
+        if eps_method == "quantile":
+            params["eps_quantile"] = eps_quantile
+    else:
+        if not (isinstance(eps, (int, float)) and np.isfinite(eps) and eps > 0):
+            raise ValueError(f"eps must be a finite number > 0, got {eps!r}")
+        params.update(eps=float(eps), eps_source="given")
+    if n > 20_000:
+        mean, needed = dbscan_memory_estimate(points, float(eps))
+        params["dbscan_memory_estimate_bytes"] = int(needed)
+        if needed > max_dbscan_bytes:
+            raise MemoryError(
+                f"DBSCAN at eps={eps:.4g} would hold about {needed / 1e9:.1f} GB of neighbourhoods "
+                f"({mean:.0f} neighbours per point for {n:,} points), above the limit of {max_dbscan_bytes / 1e9:.1f} GB. "
+                "Use a smaller --eps, --cluster hdbscan, or raise the limit (--max-dbscan-gb)."
+            )
+    return DBSCAN(eps=float(eps), min_samples=min_samples).fit_predict(points)
+
+
+def _hdbscan_labels(points, min_samples, min_cluster_size, hdbscan_backend, params: dict) -> np.ndarray:
+    """HDBSCAN's labels (fast_hdbscan or scikit-learn's); what was used goes into ``params``."""
+    n = points.shape[0]
+    min_cluster_size = max(2, min_samples) if min_cluster_size is None else check_positive_int(min_cluster_size, "min_cluster_size", 2)
+    min_cluster_size = min(min_cluster_size, n)
+    # fast_hdbscan needs more points than min_samples; scikit-learn handles the tiny case.
+    implementation = _hdbscan_implementation(hdbscan_backend, points.shape[1]) if n > min_samples else "sklearn"
+    params.update(min_cluster_size=min_cluster_size, hdbscan_implementation=implementation)
+    if implementation == "fast_hdbscan":
+        import fast_hdbscan
+
+        return fast_hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, min_samples=max(1, min_samples - 1)).fit_predict(
+            np.ascontiguousarray(points, dtype=np.float64))
+    from sklearn.cluster import HDBSCAN
+
+    return HDBSCAN(min_cluster_size=min_cluster_size, min_samples=min_samples, copy=True).fit_predict(points)
 
 
 def _hdbscan_implementation(backend: str, n_dims: int) -> str:
