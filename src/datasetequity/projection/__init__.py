@@ -136,16 +136,26 @@ def project(
         points = unit_rows(embeddings) if normalize else embeddings.astype(np.float32, copy=False)
         return Projection(points, params, None, points)
     if method == "pca":
-        fit, reduced = fit_pca(embeddings, 3, seed, normalize)
-        params["pca_components"] = reduced.shape[1]
-        unique_index, inverse = _duplicate_rows(embeddings)
-        if unique_index is not None:  # copies of one image in one place, to the last bit
-            reduced = reduced[unique_index][inverse]
-        return Projection(reduced, params, fit, reduced)
+        return _pca_projection(embeddings, seed, normalize, params)
+    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta}
+    return _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params)
+
+
+def _pca_projection(embeddings, seed, normalize, params) -> Projection:
+    """The first 3 principal components, copies of one image in one place to the last bit."""
+    fit, reduced = fit_pca(embeddings, 3, seed, normalize)
+    params["pca_components"] = reduced.shape[1]
+    unique_index, inverse = _duplicate_rows(embeddings)
+    if unique_index is not None:
+        reduced = reduced[unique_index][inverse]
+    return Projection(reduced, params, fit, reduced)
+
+
+def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params) -> Projection:
+    """PCA to ``pca_components``, then t-SNE of the distinct rows (of landmarks above ``max_samples``)."""
     fit, reduced = fit_pca(embeddings, pca_components, seed, normalize)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = max_samples
-    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta}
     # Exact duplicates (copies of one image) would be pulled apart by t-SNE's repulsion and
     # scattered into noise: embed each distinct row once and give every copy its place.
     unique_index, inverse = _duplicate_rows(embeddings)
