@@ -192,22 +192,7 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
     if fmt == "coco":
         return _export_coco(bank, out, annotations, fill_missing, eta, gamma)
     if fmt == "bevformer":
-        if infos is None:
-            raise ValueError("the bevformer export needs the info pickle to annotate (--infos FILE.pkl)")
-        data = _untrusted(Path(infos), trust_pickle)
-        entries = data["infos"] if isinstance(data, dict) and "infos" in data else data
-        if not isinstance(entries, list) or not all(isinstance(e, dict) and "token" in e for e in entries):
-            raise ValueError(f"{infos}: expected dict(infos=[...]) or a list of info dicts, each with a 'token'")
-        info = cluster_info(bank)
-        annotated = 0
-        for entry in entries:
-            if entry["token"] in info:
-                entry["cluster_info"] = dict(info[entry["token"]])
-                annotated += 1
-        payload = _dumps_for_numpy1(data)
-        with atomic_path(out) as tmp:
-            Path(tmp).write_bytes(payload)
-        return {"format": fmt, "infos": len(entries), "annotated": annotated, "not_in_bank": len(entries) - annotated, "out": str(out)}
+        return _export_bevformer(bank, out, infos, trust_pickle)
     if fmt == "csv":
         with atomic_path(out) as tmp:
             table.to_csv(tmp, index=False)
@@ -229,6 +214,26 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
             }
         write_json_atomic(out, records)
     return {"format": fmt, "samples": len(table), "out": str(out)}
+
+
+def _export_bevformer(bank: LikelihoodBank, out: Path, infos, trust_pickle: bool) -> dict:
+    """A copy of the info pickle ``infos`` whose infos in the bank carry ``cluster_info``."""
+    if infos is None:
+        raise ValueError("the bevformer export needs the info pickle to annotate (--infos FILE.pkl)")
+    data = _untrusted(Path(infos), trust_pickle)
+    entries = data["infos"] if isinstance(data, dict) and "infos" in data else data
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and "token" in e for e in entries):
+        raise ValueError(f"{infos}: expected dict(infos=[...]) or a list of info dicts, each with a 'token'")
+    info = cluster_info(bank)
+    annotated = 0
+    for entry in entries:
+        if entry["token"] in info:
+            entry["cluster_info"] = dict(info[entry["token"]])
+            annotated += 1
+    payload = _dumps_for_numpy1(data)
+    with atomic_path(out) as tmp:
+        Path(tmp).write_bytes(payload)
+    return {"format": "bevformer", "infos": len(entries), "annotated": annotated, "not_in_bank": len(entries) - annotated, "out": str(out)}
 
 
 def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str, eta: float, gamma: float) -> dict:
