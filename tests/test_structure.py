@@ -143,7 +143,7 @@ def test_private_helpers_are_not_imported_across_modules():
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
 # What is still over the limits (design round two): this list may only shrink. An entry that is
 # now within them fails the test too, so that it is struck off here.
-STILL_OVER = {"datasetequity.report._data.report_data": 100, "datasetequity.report.figures.write_figures": 86}
+STILL_OVER = {"datasetequity.report.figures.write_figures": 86}
 
 
 def test_no_module_over_500_lines_and_no_function_over_80_but_the_listed_ones():

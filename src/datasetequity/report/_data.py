@@ -154,17 +154,10 @@ def _attribute_tables(bank: LikelihoodBank) -> list[dict]:
     return out
 
 
-def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: ReportLimits | None = None,
-                eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, seed: int = 0, thumbnails: bool = True) -> dict:
-    """Everything a report shows, as JSON-ready Python data."""
-    limits = limits or ReportLimits()
-    table = bank.to_pandas()
+def _scatter(table, root, limits: ReportLimits, seed: int, thumbnails: bool) -> dict:
+    """The scatter's points: the rarest always, then a seeded random share of the rest; hover
+    thumbnails for the rarest and a seeded share."""
     n = len(table)
-    root = _image_root(bank)
-    counts = bank.counts()
-    params = bank.meta.get("parameters", {})
-
-    # Scatter: keep the rarest points always, then a seeded random share of the rest.
     order = np.argsort(table["likelihood"].to_numpy(), kind="stable")
     if n > limits.max_points:
         rare = order[: limits.max_points // 2]
@@ -190,8 +183,11 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
                 thumbs.append(uri)
         points.append([round(float(xyz[i, 0]), 3), round(float(xyz[i, 1]), 3), round(float(xyz[i, 2]), 3) if has_z else None,
                        int(table["cluster_id"].iloc[i]), round(float(table["likelihood"].iloc[i]), 5), str(table["sample_id"].iloc[i]), thumb])
+    return {"points": points, "thumbnails": thumbs, "shown": int(keep.size), "total": n, "three_d": bool(has_z)}
 
-    # Galleries: rarest and largest clusters, and the noise samples.
+
+def _galleries(bank: LikelihoodBank, table, root, limits: ReportLimits, thumbnails: bool) -> dict:
+    """The galleries: the rarest samples by the bank's likelihood, the rarest and largest clusters, the noise."""
     clusters = bank.cluster_table()
     noise = table[table["is_noise"].astype(bool)] if "is_noise" in table else table.iloc[:0]
 
@@ -216,6 +212,21 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
                                    for i in (table.index.get_loc(k) for k in rarest.index)]
     if len(noise):
         galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
+    return galleries
+
+
+def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: ReportLimits | None = None,
+                eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, seed: int = 0, thumbnails: bool = True) -> dict:
+    """Everything a report shows, as JSON-ready Python data."""
+    limits = limits or ReportLimits()
+    table = bank.to_pandas()
+    n = len(table)
+    root = _image_root(bank)
+    counts = bank.counts()
+    params = bank.meta.get("parameters", {})
+
+    scatter = _scatter(table, root, limits, seed, thumbnails)
+    galleries = _galleries(bank, table, root, limits, thumbnails)
 
     estimators = _disagreements(table, root, limits.gallery_images if thumbnails else 0)
     estimators["chosen"] = params.get("likelihood", "cluster")
@@ -225,6 +236,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
 
     edges = np.linspace(0, 1, 21)
     hist, _ = np.histogram(table["likelihood"], bins=edges)
+    clusters = bank.cluster_table()
     sizes = clusters["size"].to_numpy() if len(clusters) else np.array([], dtype=int)
     size_edges = np.unique(np.geomspace(1, max(int(sizes.max()) if sizes.size else 1, 2) + 1, 16).astype(int))
     size_hist, _ = np.histogram(sizes, bins=size_edges)
@@ -244,7 +256,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
             "created": bank.meta.get("created"), "model": (bank.meta.get("model") or {}).get("id"),
             "source": bank.meta.get("source"), "parameters": params, "warnings": bank.meta.get("warnings", []),
         },
-        "scatter": {"points": points, "thumbnails": thumbs, "shown": int(keep.size), "total": n, "three_d": bool(has_z)},
+        "scatter": scatter,
         "likelihood_histogram": {"edges": edges.round(3).tolist(), "counts": hist.tolist()},
         "cluster_sizes": {"edges": size_edges.tolist(), "counts": size_hist.tolist(), "sizes": sizes.tolist()[:2000]},
         "weights": {"chosen": [eta, gamma], "tail": tail, "curves": [{"eta": e, "gamma": g, "p": p.round(3).tolist(),
