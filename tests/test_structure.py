@@ -141,12 +141,9 @@ def test_private_helpers_are_not_imported_across_modules():
 
 
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
-# What is still over the limits (design round two): this list may only shrink. An entry that is
-# now within them fails the test too, so that it is struck off here.
-STILL_OVER = {"datasetequity.report.figures.write_figures": 86}
 
 
-def test_no_module_over_500_lines_and_no_function_over_80_but_the_listed_ones():
+def test_no_module_over_500_lines_and_no_function_over_80():
     over = {}
     for name, path in _modules().items():
         text = path.read_text(encoding="utf-8")
@@ -155,6 +152,4 @@ def test_no_module_over_500_lines_and_no_function_over_80_but_the_listed_ones():
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES:
                 over[f"{name}.{node.name}"] = node.end_lineno - node.lineno + 1
-    assert set(over) == set(STILL_OVER), {"newly over": sorted(set(over) - set(STILL_OVER)), "now within": sorted(set(STILL_OVER) - set(over))}
-    grown = {name: (STILL_OVER[name], lines) for name, lines in over.items() if lines > STILL_OVER[name]}
-    assert not grown, f"grew past the limits further (listed, now): {grown}"
+    assert over == {}, f"over {MAX_MODULE_LINES} lines a module or {MAX_FUNCTION_LINES} a function (name: lines): {over}"

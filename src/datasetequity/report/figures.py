@@ -22,6 +22,44 @@ def _colours(clusters: np.ndarray):
     return [(0.55, 0.55, 0.55, 0.7) if c < 0 else cmap(int(c) % 20) for c in clusters]
 
 
+def _projection_figure(plt, data: dict):
+    """The projected points coloured by cluster (3-D where the bank has z)."""
+    points = data["scatter"]["points"]
+    xyz = np.array([[p[0], p[1], p[2] if p[2] is not None else 0.0] for p in points])
+    clusters = np.array([p[3] for p in points])
+    if data["scatter"]["three_d"]:
+        fig = plt.figure(figsize=(6.4, 5.2))
+        ax = fig.add_subplot(projection="3d")
+        ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=_colours(clusters), s=6, depthshade=False)
+    else:
+        fig, ax = plt.subplots(figsize=(6.4, 5.2))
+        ax.scatter(xyz[:, 0], xyz[:, 1], c=_colours(clusters), s=6)
+    ax.set_title(f"Projection coloured by cluster ({data['scatter']['shown']} of {data['scatter']['total']} samples; grey: noise)", fontsize=9)
+    return fig
+
+
+def _gallery_figure(plt, data: dict):
+    """Rows of the rarest and largest clusters' thumbnails, each with its likelihood."""
+    import base64
+
+    from PIL import Image
+
+    rows = [(g, "rarest") for g in data["galleries"]["rarest"]] + [(g, "largest") for g in data["galleries"]["largest"]]
+    columns = max([len(g["images"]) for g, _ in rows] + [1])
+    fig, axes = plt.subplots(max(len(rows), 1), columns, figsize=(1.5 * columns, 1.35 * max(len(rows), 1)), squeeze=False)
+    for r, (group, kind) in enumerate(rows):
+        for c in range(columns):
+            ax = axes[r][c]
+            ax.axis("off")
+            if c < len(group["images"]) and group["images"][c]["src"]:
+                raw = base64.b64decode(group["images"][c]["src"].split(",", 1)[1])
+                ax.imshow(Image.open(io.BytesIO(raw)))
+                ax.set_title(f"L={group['images'][c]['likelihood']:.3f}", fontsize=6)
+        axes[r][0].text(-0.1, 0.5, f"{kind}\ncluster {group['cluster']}\nn={group['size']}", fontsize=6, ha="right", va="center",
+                        transform=axes[r][0].transAxes)
+    return fig
+
+
 def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA,
                   formats=("png", "pdf"), limits: ReportLimits | None = None) -> list[Path]:
     """Write ``projection``, ``likelihood_histogram``, ``cluster_sizes``, ``weight_curves`` and
@@ -36,7 +74,6 @@ def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAUL
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from PIL import Image
 
     data = report_data(bank, folder=Path(folder) if folder else None, limits=limits, eta=eta, gamma=gamma)
     out = Path(out)
@@ -50,18 +87,7 @@ def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAUL
             written.append(path)
         plt.close(fig)
 
-    points = data["scatter"]["points"]
-    xyz = np.array([[p[0], p[1], p[2] if p[2] is not None else 0.0] for p in points])
-    clusters = np.array([p[3] for p in points])
-    if data["scatter"]["three_d"]:
-        fig = plt.figure(figsize=(6.4, 5.2))
-        ax = fig.add_subplot(projection="3d")
-        ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=_colours(clusters), s=6, depthshade=False)
-    else:
-        fig, ax = plt.subplots(figsize=(6.4, 5.2))
-        ax.scatter(xyz[:, 0], xyz[:, 1], c=_colours(clusters), s=6)
-    ax.set_title(f"Projection coloured by cluster ({data['scatter']['shown']} of {data['scatter']['total']} samples; grey: noise)", fontsize=9)
-    save(fig, "projection")
+    save(_projection_figure(plt, data), "projection")
 
     hist = data["likelihood_histogram"]
     fig, ax = plt.subplots(figsize=(5.4, 3.2))
@@ -93,18 +119,5 @@ def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAUL
     ax.set_title("Generalized Focal Loss weight", fontsize=10)
     save(fig, "weight_curves")
 
-    rows = [(g, "rarest") for g in data["galleries"]["rarest"]] + [(g, "largest") for g in data["galleries"]["largest"]]
-    columns = max([len(g["images"]) for g, _ in rows] + [1])
-    fig, axes = plt.subplots(max(len(rows), 1), columns, figsize=(1.5 * columns, 1.35 * max(len(rows), 1)), squeeze=False)
-    for r, (group, kind) in enumerate(rows):
-        for c in range(columns):
-            ax = axes[r][c]
-            ax.axis("off")
-            if c < len(group["images"]) and group["images"][c]["src"]:
-                raw = __import__("base64").b64decode(group["images"][c]["src"].split(",", 1)[1])
-                ax.imshow(Image.open(io.BytesIO(raw)))
-                ax.set_title(f"L={group['images'][c]['likelihood']:.3f}", fontsize=6)
-        axes[r][0].text(-0.1, 0.5, f"{kind}\ncluster {group['cluster']}\nn={group['size']}", fontsize=6, ha="right", va="center",
-                        transform=axes[r][0].transAxes)
-    save(fig, "gallery")
+    save(_gallery_figure(plt, data), "gallery")
     return written
