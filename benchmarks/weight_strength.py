@@ -158,7 +158,53 @@ def render(summary: list[dict], command: str, seconds: float, epochs: int, info:
     lines += ["", "Per task: the share of the oracle's gain each method wins, its common accuracy change in points in brackets; "
                   "✗ where it misses half the gain or loses more than a point.", ""]
     lines.append(markdown_table(["task", "oracle gain (points)", "oracle common Δ", *[f"{m} ({f})" for f, m in methods]], table))
+    lines += _misses(summary)
     return "\n".join(lines) + "\n"
+
+
+def _miss_reason(r: dict, diagnosis: dict, others: list[dict]) -> str:
+    """Why the shipped weights miss on one task, from what the run measured (and peers_why's diagnosis of the ranking)."""
+    data_share = r["share"]
+    if r["auroc"] < 0.5:
+        why = (f"the ranking is inverted (AUROC {r['auroc']:.3f}): the rare images rank more common than the common ones, so "
+               f"they hold {r['rare_weight_share']:.1%} of the weight, about their {data_share:.1%} share of the data")
+    elif r["auroc"] < 0.9:
+        why = (f"the ranking is weak (AUROC {r['auroc']:.3f}): the rare images hold {r['rare_weight_share']:.1%} of the weight "
+               "(the oracle: 50%)")
+    elif r["common_delta"] < -COMMON_LOSS:
+        why = (f"the ranking is right (AUROC {r['auroc']:.3f}) and the gain won, but common accuracy falls "
+               f"{-r['common_delta'] * 100:.1f} points (the bar: {COMMON_LOSS * 100:g})")
+    else:
+        why = (f"the ranking is right (AUROC {r['auroc']:.3f}) but the weight too weak: the rare images hold "
+               f"{r['rare_weight_share']:.1%} of it (the oracle: 50%)")
+    if others:  # what a stronger weight did on the same task and features
+        why += "; with a data-chosen η: " + ", ".join(f"{o['gain_share']:.2f} of the gain at {o['common_delta'] * 100:+.1f} points "
+                                                       f"(η {o['eta']:.3f}, {o['method'].split('η for a ')[-1]})" for o in others)
+    ranking = diagnosis.get((r["kind"], r["share"], "embeddings" if r["features"] == "embeddings" else "raw"))
+    return why + (f". The ranking, in peers_why.md: {ranking}" if ranking and r["auroc"] < 0.9 else "")
+
+
+def _misses(summary: list[dict]) -> list[str]:
+    """The tasks where the shipped weights miss the bar: by how much, and why."""
+    import json
+
+    diagnosis = {}
+    if (RESULTS / "peers_why.json").exists():
+        from peers_why import cells
+
+        found = cells(json.loads((RESULTS / "peers_why.json").read_text())["rows"])
+        diagnosis = {(c["kind"], c["share"], c["features"]): c["why"] for c in found.to_dict("records") if c["normalize"]}
+    shipped = [r for r in summary if r["method"].endswith("(shipped)") and r["oracle_gain"] >= GAIN_THRESHOLD]
+    missed = [r for r in shipped if not (r["gain_share"] >= 0.5 and r["common_delta"] >= -COMMON_LOSS)]
+    lines = ["", "## Where the shipped weights miss, and why", ""]
+    if not missed:
+        return lines + ["They win at least half of the oracle's gain on every task where it gains, at no more than a point of common accuracy.", ""]
+    for r in missed:
+        others = [o for o in summary if (o["kind"], o["share"], o["features"]) == (r["kind"], r["share"], r["features"])
+                  and o["method"] != r["method"]]
+        lines.append(f"- {r['kind']} {r['share']:.1%}, {r['features']}: {r['gain_share']:.2f} of the oracle's gain (the bar: 0.50), "
+                     f"common {r['common_delta'] * 100:+.1f} points. Why: {_miss_reason(r, diagnosis, others)}.")
+    return lines + [""]
 
 
 def main() -> None:

@@ -48,3 +48,43 @@ def test_bank_speed_targets_say_met_or_missed_by_how_much():
     assert auroc[:2] == ["0.950 against 0.990", "missed by 0.040"] and auroc[2]  # a miss says why
     assert rows["ARI no worse than every-point t-SNE at 5,000 (planted)"][1:] == ["met", ""]
     assert not any(key.endswith("(photos)") for key in rows)  # no photo runs: no photo targets
+
+
+def _benchmark_module(name):
+    import importlib
+
+    for folder in (ROOT / "benchmarks", ROOT / "benchmarks" / "equity"):
+        if str(folder) not in sys.path:
+            sys.path.insert(0, str(folder))
+    return importlib.import_module(name)
+
+
+def test_peers_why_names_the_reason_each_measurement_shows():
+    reason = _benchmark_module("peers_why").reason
+    cell = {"default": 0.6, "gap": -0.2, "ceiling": 1.0, "n_rare": 98, "largest_scale": 65, "largest_common_class": 102,
+            "rare_neighbours_10": 1.0, "rare_neighbours_largest": 1.0, "distance_ratio_10": 0.8, "distance_ratio_largest": 0.95,
+            "lof_ratio": 1.02, "group_size": 97, "group_rare_share": 1.0}
+    assert reason({**cell, "default": 0.95, "gap": -0.005}) == ""  # meets both bars
+    assert reason({**cell, "default": 0.95, "gap": -0.02}) != ""  # trails a peer: a reason even above 0.9
+    assert reason({**cell, "ceiling": 0.92}).startswith("beyond the features: a classifier told the kind reaches 0.920")
+    assert reason(cell).startswith("one group larger than the largest scale: 98 rare images (100% of their 65 nearest")
+    small = {**cell, "n_rare": 21}
+    assert reason({**small, "rare_neighbours_10": 0.1, "distance_ratio_10": 1.1}).startswith("mixed into common images, at their distances")
+    assert reason({**small, "rare_neighbours_10": 0.1, "distance_ratio_10": 1.6}).startswith("scattered among common images, farther out")
+    assert reason(small).startswith("a group denser than common data, joined to it")
+    assert reason({**small, "distance_ratio_largest": 1.1}).startswith("a group of its own beside common images")
+
+
+def test_weight_strength_says_where_the_shipped_weights_miss_and_why():
+    misses = _benchmark_module("weight_strength")._misses
+    row = {"kind": "invert", "share": 0.1, "features": "raw pixels", "method": "GFL η=0.1 γ=2 (shipped)", "oracle_gain": 0.11,
+           "gain_share": -0.5, "common_delta": 0.002, "auroc": 0.27, "rare_weight_share": 0.078, "eta": 0.1}
+    other = {**row, "method": "GFL, η for a 25% tail share", "gain_share": -3.6, "common_delta": -0.026, "eta": 0.032}
+    passed = {**row, "kind": "rotate", "gain_share": 0.9, "auroc": 0.99}
+    text = "\n".join(misses([row, other, passed]))
+    assert "- invert 10.0%, raw pixels: -0.50 of the oracle's gain (the bar: 0.50)" in text
+    assert "the ranking is inverted (AUROC 0.270)" in text and "-3.60 of the gain at -2.6 points (η 0.032, 25% tail share)" in text
+    assert "rotate" not in text  # a task it passes is not listed
+    costly = {**row, "gain_share": 0.8, "auroc": 0.99, "common_delta": -0.016}
+    assert "common accuracy falls 1.6 points" in "\n".join(misses([costly]))
+    assert "They win at least half" in "\n".join(misses([passed]))
