@@ -11,13 +11,16 @@ pixels, and compares these weights:
 - plain cross-entropy, and the oracle (inverse kind frequency: the rare kind holds half the weight);
 - the shipped GFL weights (eta 0.1, gamma 2) on the likelihood;
 - GFL with a data-chosen eta (``eta_for_tail_share``): eta lowered from 0.1 (never below 0.01)
-  until the samples with likelihood < 0.5 hold a target share (25% or 50%) of the total weight.
+  until the samples with likelihood < 0.5 hold a target share (25% or 50%) of the total weight;
+- with ``--candidate lof``: the shipped weights on a candidate likelihood, the default's lower with
+  min(1, 1/LOF_20)^2 (benchmarks/results/peers_why.md's lead), written to weight_strength_lof.md
+  (``--no-tail-share`` leaves the data-chosen eta out).
 
 Per task: the oracle's gain in rare accuracy over plain training, each method's share of that gain,
 its common accuracy against plain's, and the rare images' share of the total weight beside the
 oracle's. Means over seeds.
 
-    python benchmarks/weight_strength.py [--seeds 5] [--kinds invert rotate ...] [--quick]
+    python benchmarks/weight_strength.py [--seeds 5] [--kinds invert rotate ...] [--quick] [--candidate lof]
 
 Writes benchmarks/results/weight_strength.md and .json (a stopped run keeps the tasks it finished).
 """
@@ -63,7 +66,18 @@ def candidate_weights(likelihood: np.ndarray) -> list[tuple[str, np.ndarray, flo
     return out
 
 
-def run_task(kind: str, share: float, seed: int, epochs: int) -> list[dict]:
+CANDIDATE_METHOD = f"GFL η={DEFAULT_ETA:g} γ={DEFAULT_GAMMA:g} on default ∧ LOF (candidate)"
+
+
+def lof_candidate(space: np.ndarray, likelihood: np.ndarray) -> np.ndarray:
+    """The default's likelihood lowered where LOF (k=20) sees a sparser neighbourhood than the neighbours'."""
+    from sklearn.neighbors import LocalOutlierFactor
+
+    lof = -LocalOutlierFactor(n_neighbors=20).fit(space).negative_outlier_factor_
+    return np.minimum(likelihood, np.minimum(1.0, 1.0 / lof) ** 2)
+
+
+def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | None = None, tail_share: bool = True) -> list[dict]:
     from sklearn.metrics import roc_auc_score
 
     task = digits_task(kind, seed, share, with_embeddings=True)
@@ -78,10 +92,15 @@ def run_task(kind: str, share: float, seed: int, epochs: int) -> list[dict]:
         _, space = fit_pca(X, 50, seed, True)
         likelihood = neighbourhood_likelihoods(space, seed=seed).multiscale_groups
         auroc = float(roc_auc_score(rare, 1 - likelihood))
-        for method, weights, eta in candidate_weights(likelihood):
+        methods = [(m, w, e, likelihood, auroc) for m, w, e in candidate_weights(likelihood)[: None if tail_share else 1]]
+        if candidate == "lof":
+            lowered = lof_candidate(space, likelihood)
+            methods.append((CANDIDATE_METHOD, generalized_focal_weight(lowered, DEFAULT_ETA, DEFAULT_GAMMA), DEFAULT_ETA, lowered,
+                            float(roc_auc_score(rare, 1 - lowered))))
+        for method, weights, eta, used, used_auroc in methods:
             result = train_and_test(task, method, weights, seed, epochs)
-            rows.append({**base, "features": features, "auroc": auroc, "eta": eta, "rare_weight_share": _rare_share(rare, weights),
-                         "tail_size": int((likelihood < 0.5).sum()), **result, "method": method})
+            rows.append({**base, "features": features, "auroc": used_auroc, "eta": eta, "rare_weight_share": _rare_share(rare, weights),
+                         "tail_size": int((used < 0.5).sum()), **result, "method": method})
     return rows
 
 
@@ -114,7 +133,9 @@ def summarise(rows: list[dict]) -> list[dict]:
 def render(summary: list[dict], command: str, seconds: float, epochs: int, info: dict | None = None) -> str:
     info = info or machine()
     fmt = lambda v, spec: "-" if v != v else format(v, spec)  # noqa: E731  (nan -> '-')
-    lines = ["# Weight strength: the shipped GFL weights against a data-chosen η, by training", "",
+    title = ("# Weight strength: the shipped GFL weights on the default likelihood and on a candidate (default ∧ LOF), by training"
+             if any(r["method"] == CANDIDATE_METHOD for r in summary) else "# Weight strength: the shipped GFL weights against a data-chosen η, by training")
+    lines = [title, "",
              f"Command: `{command}` on {info['date']}, {info['cpu_count']} cores; datasetequity {info['versions']['datasetequity']}, "
              f"torch {info['versions'].get('torch', '-')}. "
              f"Time: {seconds:.0f} s.", "",
@@ -214,14 +235,18 @@ def main() -> None:
     parser.add_argument("--kinds", nargs="+", default=list(KINDS))
     parser.add_argument("--shares", nargs="+", type=float, default=list(SHARES))
     parser.add_argument("--quick", action="store_true", help="one kind, one share, 2 seeds, 5 epochs")
+    parser.add_argument("--candidate", choices=("lof",), default=None,
+                        help="also train the shipped weights on a candidate likelihood (written to weight_strength_lof)")
+    parser.add_argument("--no-tail-share", dest="tail_share", action="store_false", help="leave the data-chosen eta out")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/weight_strength.json")
     args = parser.parse_args()
+    name = "weight_strength" + (f"_{args.candidate}" if args.candidate else "") + ("-quick" if args.quick else "")
     if args.rewrite:
         import json
 
-        stored = json.loads((RESULTS / "weight_strength.json").read_text())
+        stored = json.loads((RESULTS / f"{name}.json").read_text())
         epochs = int(stored.get("epochs", 20))
-        write_results("weight_strength", stored, render(summarise(stored["runs"]), stored["command"].strip(), stored["seconds"], epochs,
+        write_results(name, stored, render(summarise(stored["runs"]), stored["command"].strip(), stored["seconds"], epochs,
                                                         stored["machine"]))
         return
     torch.set_num_threads(2)
@@ -230,13 +255,12 @@ def main() -> None:
     command = "python benchmarks/weight_strength.py " + " ".join(sys.argv[1:])
     rows: list[dict] = []
     started = time.perf_counter()
-    name = "weight_strength-quick" if args.quick else "weight_strength"
     for kind in args.kinds:
         for share in args.shares:
             for seed in range(args.seeds):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    rows += run_task(kind, share, seed, args.epochs)
+                    rows += run_task(kind, share, seed, args.epochs, args.candidate, args.tail_share)
             summary = summarise(rows)
             seconds = time.perf_counter() - started
             write_results(name, {"command": command, "machine": machine(), "seconds": seconds, "epochs": args.epochs, "runs": rows, "summary": summary},
