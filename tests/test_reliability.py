@@ -274,6 +274,21 @@ def test_a_source_folder_with_a_non_utf8_name(sample_folder, tmp_path, capsys):
     assert (tmp_path / "run" / "report.html").is_file()
 
 
+def test_config_toml_reads_back_whatever_the_folder_is_called(sample_folder, tmp_path):
+    # A newline, a quote and a backslash in a folder's name: config.toml was written by hand and
+    # did not parse again; it is a TOML library's now, and the same run can be made from it.
+    import shutil
+    import tomllib
+
+    folder = tmp_path / 'night\nshots "2" \\ raw'
+    shutil.copytree(sample_folder / "night", folder)
+    assert main(["analyze", str(folder), "--out", str(tmp_path / "run"), "--quiet", "--projection", "pca"]) == 0
+    settings = tomllib.loads((tmp_path / "run" / "config.toml").read_text(encoding="utf-8"))
+    assert settings["source"] == str(folder) and settings["projection"] == "pca" and settings["seed"] == 0
+    assert main(["analyze", str(folder), "--out", str(tmp_path / "again"), "--config", str(tmp_path / "run" / "config.toml"), "--quiet"]) == 0
+    assert LikelihoodBank.load(tmp_path / "again").meta["parameters"]["projection"] == "pca"
+
+
 def test_outputs_that_cannot_be_written_get_one_line(sample_folder, tmp_path, capsys, monkeypatch):
     (tmp_path / "file").write_text("x")
     night = str(sample_folder / "night")

@@ -86,17 +86,16 @@ def save_config(out: Path, args: argparse.Namespace, config=None) -> None:
         values.update(asdict(config))
     from ..locations import is_url
 
-    lines = [f"# resolved configuration of this run (datasetequity {__version__})"]
+    import tomli_w
+
+    settings = {}
     for key, value in sorted(values.items()):
         if key in ("command", "config", "out", "quiet", "verbose", "export", "report", "eta", "gamma", "max_points", "thumbnails") or value is None:
             continue
         if key in _PATH_KEYS and not is_url(str(value)):
             value = str(Path(value).resolve())  # the file reused from another folder is still the same file
-        if isinstance(value, bool):
-            text = "true" if value else "false"
-        elif isinstance(value, (int, float)):
-            text = repr(value)
-        else:
-            text = '"' + printable(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
-        lines.append(f"{key} = {text}")
-    write_text_atomic(out / "config.toml", "\n".join(lines) + "\n")
+        # TOML is UTF-8: a file name's undecodable bytes are kept as \xNN escapes; tomli-w escapes the rest
+        # (quotes, backslashes, a newline in a folder's name), so the file always reads back.
+        settings[key] = value if isinstance(value, (bool, int, float)) else printable(value)
+    header = f"# resolved configuration of this run (datasetequity {__version__})\n"
+    write_text_atomic(out / "config.toml", header + tomli_w.dumps(settings))
