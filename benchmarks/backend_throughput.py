@@ -68,7 +68,7 @@ def child(model: str, options: dict, images: int) -> None:
     from skimage import data
     from sklearn.datasets import load_sample_image
 
-    from datasetequity.config import EmbedConfig
+    from datasetequity.embed_config import EmbedConfig
 
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as tmp:

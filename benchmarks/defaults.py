@@ -63,7 +63,7 @@ def real_photos(seeds) -> list[dict]:
     import tempfile
 
     from datasetequity import embed_source
-    from datasetequity.sample import make_sample_folder
+    from datasetequity.demo import make_sample_folder
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = make_sample_folder(Path(tmp) / "sample")

@@ -83,7 +83,7 @@ def batch_inference(backend, batch_size: int) -> float:
 
 def decode_seconds(paths, backend) -> float:
     """One thread: median seconds to decode and preprocess one image the way our workers do."""
-    from datasetequity.decode import decode_image
+    from datasetequity.image_decode import decode_image
 
     times = []
     for path in paths:
@@ -126,8 +126,8 @@ def authors_loop(paths, backend) -> float:
 
 
 def ours(paths, backend, workers: int, batch_size: int) -> float:
-    from datasetequity.config import EmbedConfig
-    from datasetequity.decode import DEFAULT_MAX_PIXELS
+    from datasetequity.embed_config import EmbedConfig
+    from datasetequity.image_decode import DEFAULT_MAX_PIXELS
     from datasetequity.engines import embed_items
     from datasetequity.store import EmbeddingStore
 

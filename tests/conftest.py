@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 from sklearn.datasets import load_sample_image
 
-from datasetequity.sample import make_sample_folder
+from datasetequity.demo import make_sample_folder
 
 
 @pytest.fixture(scope="session")

@@ -198,7 +198,7 @@ def test_cluster_with_landmarks_and_hdbscan_backend_flags(tmp_path):
 def test_embedding_flags_come_from_embed_config():
     from dataclasses import fields
 
-    from datasetequity.config import EmbedConfig
+    from datasetequity.embed_config import EmbedConfig
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices["analyze"]

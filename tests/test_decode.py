@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from datasetequity.decode import DecodeError, decode_image
+from datasetequity.image_decode import DecodeError, decode_image
 
 
 def encode(image: Image.Image, fmt: str, **kwargs) -> bytes:

@@ -225,7 +225,7 @@ def path_dataset(tmp_path_factory, crops):
 def test_images_stored_by_path_are_read_from_their_files(path_dataset, tmp_path):
     import datasets
 
-    from datasetequity.decode import decode_image
+    from datasetequity.image_decode import decode_image
 
     theirs = datasets.load_dataset("parquet", data_files=str(path_dataset / "paths.parquet"), split="train")
     ours = create_source("hf", path_dataset / "paths.parquet", id_column="uid").samples()

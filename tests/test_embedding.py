@@ -5,7 +5,7 @@ from PIL import Image
 from sklearn.datasets import load_sample_image
 
 from datasetequity.embedding import EfficientNetLite0, Preprocess, available_embeddings, create_embedding
-from datasetequity.decode import decode_image
+from datasetequity.image_decode import decode_image
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from sklearn.neighbors import NearestNeighbors
 from datasetequity import DatasetEquity, LikelihoodBank
 from datasetequity.likelihood import (LIKELIHOOD_ESTIMATORS, density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups,
                                       neighbourhood_likelihoods)
-from datasetequity.neighbors import knn
+from datasetequity.knn import knn
 from datasetequity.projection import pca
 
 

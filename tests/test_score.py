@@ -7,7 +7,8 @@ from PIL import Image
 
 from datasetequity import LikelihoodBank, analyze
 from datasetequity.cli import main
-from datasetequity.score import bank_embeddings, knn_agreement, score
+from datasetequity.quality import knn_agreement
+from datasetequity.score import bank_embeddings, score
 
 
 @pytest.fixture(scope="module")

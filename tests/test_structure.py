@@ -120,7 +120,7 @@ def test_the_cycle_finder_finds_a_cycle():
 
 def test_imports_run_pipeline_to_engines_to_embedding_decode_store():
     graph = module_graph()
-    below_engines = [m for m in graph if m.startswith(("datasetequity.embedding", "datasetequity.decode", "datasetequity.store"))]
+    below_engines = [m for m in graph if m.startswith(("datasetequity.embedding", "datasetequity.image_decode", "datasetequity.store"))]
     for module in below_engines:
         assert not any(t.startswith("datasetequity.engines") for t in graph[module]), module
     for module in (m for m in graph if m.startswith("datasetequity.engines")):

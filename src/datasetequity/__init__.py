@@ -21,7 +21,7 @@ import logging as _logging
 _logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
 from .bank import LikelihoodBank
-from .config import EmbedConfig
+from .embed_config import EmbedConfig
 from .clustering import auto_eps, cluster_points
 from .likelihood import NOISE_POLICIES, cluster_likelihood
 from .pipeline import AnalysisResult, DatasetEquity, analyze, embed_source, fit_bank

@@ -417,7 +417,7 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
     reference samples alone, so a new sample gets what it would have got as one of the
     fitted ones: the groups of the references it would be mutual neighbours with.
     """
-    from .neighbors import drop_own, knn
+    from .knn import drop_own, knn
 
     space = np.ascontiguousarray(space, dtype=np.float32)
     n = space.shape[0]

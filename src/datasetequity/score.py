@@ -18,11 +18,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._validation import check_embeddings
 from .bank import LikelihoodBank, resolve_bank_folder
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
-__all__ = ["bank_embeddings", "knn_agreement", "score", "source_options_for_scoring"]
+__all__ = ["bank_embeddings", "check_k", "score", "source_options_for_scoring"]
 
 
 def bank_embeddings(bank: LikelihoodBank, folder) -> np.ndarray:
@@ -52,12 +51,12 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     a mismatch is refused. Returns the table also written to ``out`` (Parquet) when given,
     with ``path`` and ``weight`` added.
     """
-    from .config import EmbedConfig
+    from .embed_config import EmbedConfig
     from .pipeline import DatasetEquity, embed_source
     from .weights import check_gfl_parameters
 
     check_gfl_parameters(eta, gamma)
-    _check_k(k)
+    check_k(k)
     if not (isinstance(novelty_quantile, (int, float)) and 0 < novelty_quantile <= 1):
         raise ValueError(f"novelty_quantile must be in (0, 1], got {novelty_quantile!r}")
     folder = resolve_bank_folder(bank_folder)
@@ -168,31 +167,7 @@ def _work_folder(folder: Path, out) -> Path:
     return work
 
 
-def knn_agreement(embeddings, labels, k: int = 10) -> dict:
-    """How well embedding neighbourhoods agree with a metadata column.
-
-    Returns the mean share of each sample's k nearest neighbours that share its label,
-    the share expected by chance (sum of squared label shares), and their ratio ("lift").
-    A backend whose neighbourhoods follow time of day or weather finds those rare
-    appearances; compare backends on the same bank metadata.
-    """
-    from sklearn.neighbors import NearestNeighbors
-
-    X = check_embeddings(embeddings)
-    _check_k(k)
-    labels = pd.Series(labels).astype("string").fillna("<missing>").to_numpy()
-    if len(labels) != X.shape[0]:
-        raise ValueError(f"Expected {X.shape[0]} labels, got {len(labels)}")
-    if X.shape[0] < 2:
-        raise ValueError("neighbourhood agreement needs at least 2 samples")
-    k = min(int(k), X.shape[0] - 1)
-    _, neighbours = NearestNeighbors(n_neighbors=k + 1).fit(X).kneighbors(X)
-    agreement = float(np.mean(labels[neighbours[:, 1:]] == labels[:, None]))
-    _, counts = np.unique(labels, return_counts=True)
-    chance = float(np.sum((counts / counts.sum()) ** 2))
-    return {"k": k, "agreement": agreement, "chance": chance, "lift": agreement / chance if chance else float("nan")}
-
-
-def _check_k(k) -> None:
+def check_k(k) -> None:
+    """Refuse a neighbour count that is not an integer >= 1, naming --k."""
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k (--k) must be an integer >= 1, got {k!r}")

@@ -99,7 +99,7 @@ def test_optional_backend_analyze_and_score_end_to_end(model, make, sample_folde
     assert bank.meta["model"]["checkpoint"]["blake2b"]
     # The checkpoint's weights are the ones that ran: the backend's own features equal the
     # library's model loaded from the same file.
-    from datasetequity.config import EmbedConfig
+    from datasetequity.embed_config import EmbedConfig
 
     backend = EmbedConfig(model=model, checkpoint=str(checkpoint)).create_backend()
     image = Image.open(next((sample_folder / "night").glob("*.jpg"))).convert("RGB")

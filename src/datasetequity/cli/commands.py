@@ -30,7 +30,7 @@ def _fit_options(args) -> dict:
 
 def _embed_config(args):
     """The run's EmbedConfig from the flags (and --config); checked here, before any work."""
-    from ..config import EmbedConfig
+    from ..embed_config import EmbedConfig
 
     if getattr(args, "weights", None) is not None:
         print("datasetequity: warning: --weights is now --checkpoint (the loss weights keep the word); "
@@ -305,7 +305,8 @@ def _run_score(args) -> int:
 
 def _run_quality(args) -> int:
     from ..bank import LikelihoodBank
-    from ..score import bank_embeddings, knn_agreement
+    from ..quality import knn_agreement
+    from ..score import bank_embeddings
 
     bank = LikelihoodBank.load(args.bank)
     table = bank.to_pandas()
@@ -345,7 +346,7 @@ def _run_figures(args) -> int:
 
 
 def _run_sample(args) -> int:
-    from ..sample import make_sample_folder
+    from ..demo import make_sample_folder
 
     dest = make_sample_folder(args.dest, seed=args.seed)
     count = sum(1 for _ in dest.rglob("*.jpg"))

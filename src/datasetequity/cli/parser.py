@@ -55,7 +55,7 @@ def _dof(text: str):
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
     from ..likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES
-    from ..neighbors import KNN_BACKENDS
+    from ..knn import KNN_BACKENDS
     from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
 
     g = parser.add_argument_group("projection and clustering")
@@ -151,7 +151,7 @@ def _add_source_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_embed_flags(parser: argparse.ArgumentParser) -> None:
-    from ..config import EmbedConfig
+    from ..embed_config import EmbedConfig
 
     _add_source_flags(parser)
     # One flag per EmbedConfig field, with the field's own help text.

@@ -3,7 +3,7 @@ the backend's input array, or the reason it could not be used."""
 
 from __future__ import annotations
 
-from ..decode import DecodeError, decode_image
+from ..image_decode import DecodeError, decode_image
 from ..locations import StorageError, is_url, read_bytes, read_range
 from ..sources.base import TarMember
 

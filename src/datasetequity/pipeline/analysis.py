@@ -13,7 +13,7 @@ import pandas as pd
 
 from .. import __version__
 from ..bank import LikelihoodBank
-from ..config import DEPRECATED_NAMES, EmbedConfig
+from ..embed_config import DEPRECATED_NAMES, EmbedConfig
 from .estimator import DatasetEquity
 from .ingest import AnalysisResult, embed_samples, write_errors
 

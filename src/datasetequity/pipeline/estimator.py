@@ -16,7 +16,7 @@ from ..bank import LikelihoodBank
 from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
 from ..likelihood import (ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, every_likelihood,
                           neighbourhood_likelihoods, place_samples, reads_clusters)
-from ..neighbors import KNN_BACKENDS
+from ..knn import KNN_BACKENDS
 from ..projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_DIMS, check_backend,
                           check_max_samples, check_theta, project, resolve_dof, unit_rows)
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
@@ -93,7 +93,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     density_k : int, default=10
         ``k`` of the density likelihood.
     knn_backend : {"auto", "faiss", "faiss-hnsw", "sklearn"}, default="auto"
-        Nearest-neighbour search for ``density``, ``multiscale`` and ``groups`` (:mod:`datasetequity.neighbors`).
+        Nearest-neighbour search for ``density``, ``multiscale`` and ``groups`` (:mod:`datasetequity.knn`).
     seed : int, default=0
         Seeds every random step: the same inputs and seed give the same result.
     n_jobs : int, optional

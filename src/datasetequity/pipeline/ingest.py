@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .._io import atomic_path
 from ..bank import LikelihoodBank
-from ..config import EmbedConfig
+from ..embed_config import EmbedConfig
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ def write_errors(path: Path, errors) -> None:
 
 def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file: str | None = "errors.csv",
                   expected_model_id: str | None = None):
-    from ..decode import DEFAULT_MAX_PIXELS
+    from ..image_decode import DEFAULT_MAX_PIXELS
     from ..engines import embed_items
     from ..sources import resolve_source
     from ..store import EmbeddingStore

@@ -49,7 +49,7 @@ def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None =
     ``member`` is ``(row_group, row)`` for an image stored inside a Parquet file (Waymo);
     banks of format 1 wrote that as ``"file.parquet#row_group:row"``, still read here.
     """
-    from ..decode import DecodeError, decode_image
+    from ..image_decode import DecodeError, decode_image
 
     if relpath is None or (isinstance(relpath, float) and np.isnan(relpath)):
         return None
