@@ -5,9 +5,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.benchmark
+@pytest.mark.subprocess
 def test_equity_quick_writes_well_formed_results(tmp_path):
     result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "equity" / "run.py"), "--quick", "--out", str(tmp_path)],
                             capture_output=True, text=True, timeout=900)  # about 100 s alone; far more on a shared machine

@@ -57,6 +57,7 @@ def test_verbose_logs_stages_choices_and_skipped_inputs_and_the_api_stays_silent
     assert any(r.name == "datasetequity.pipeline.estimator" and r.getMessage().startswith("fit: 60 samples x 8 features") for r in caplog.records)
 
 
+@pytest.mark.subprocess
 def test_console_script_runs(sample_folder, tmp_path):
     """The installed entry point, in a subprocess, as a user would call it."""
     result = subprocess.run(

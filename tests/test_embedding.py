@@ -169,6 +169,7 @@ def test_model_id_does_not_change_when_the_network_reveals_its_size():
     assert backend.resolve_dim() == 7 and backend.model_id == before  # the store and the bank must agree on it
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("before, env, expected", [
     ("", {}, "PASSIVE"),                              # waiting OpenMP threads sleep: two runs at once do not collapse
     ("", {"OMP_WAIT_POLICY": "ACTIVE"}, "ACTIVE"),    # the user's choice is kept

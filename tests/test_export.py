@@ -123,6 +123,7 @@ def test_pickles_load_under_numpy_1(bank, tmp_path):
     assert loaded["infos"][0]["num_lidar_pts"] == 3 and loaded["infos"][0]["cluster_info"]["cluster_size"] == 3
 
 
+@pytest.mark.subprocess
 def test_pickles_load_in_a_real_numpy_1_environment(bank, tmp_path):
     # .ci/run makes a venv with numpy 1.24 (the last release for Python 3.8, the forks' Python)
     # and names its interpreter here; numpy 1.24 cannot load numpy 2's own pickles.

@@ -174,6 +174,7 @@ def test_missing_bucket_and_url_out_are_refused_by_name(s3, tmp_path, capsys):
     assert "--out must be a local folder" in capsys.readouterr().err
 
 
+@pytest.mark.subprocess
 def test_access_denied_is_reported(tmp_path, capsys, china):
     # A server that enforces authentication after the setup's requests: the test's keys are
     # then unknown to it, as a wrong or expired key is to S3 (403).
@@ -196,6 +197,7 @@ def test_access_denied_is_reported(tmp_path, capsys, china):
     assert "access denied" in done.stderr and "s3://locked/p" in done.stderr
 
 
+@pytest.mark.subprocess
 def test_network_cut_mid_run_stops_keeps_the_work_and_resumes_to_the_same_bank(s3, tmp_path):
     reference = tmp_path / "reference"
     assert main(["analyze", "s3://photos/photos", "--out", str(reference), *FAST]) == 0

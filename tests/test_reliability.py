@@ -109,6 +109,7 @@ def _peak_rss_mb(folder, out) -> float:
     return float(done.stdout.split("PEAK")[-1])
 
 
+@pytest.mark.subprocess
 def test_a_multi_gigabyte_non_image_file_costs_no_memory(sample_folder, tmp_path):
     import shutil
 
@@ -165,6 +166,7 @@ def test_a_table_left_beside_other_metadata_is_refused(tmp_path, capsys):
 
 
 # -- 6, 7. kills and signals ---------------------------------------------------------------------
+@pytest.mark.subprocess
 def test_an_immediate_restart_after_kill_9_is_not_refused(sample_folder, tmp_path):
     out = tmp_path / "run"
     args = ["analyze", sample_folder, "--out", out, "--workers", "2", "--batch-size", "2", "--shard-size", "4", "--quiet"]
@@ -178,6 +180,7 @@ def test_an_immediate_restart_after_kill_9_is_not_refused(sample_folder, tmp_pat
     assert len(LikelihoodBank.load(out)) == 45
 
 
+@pytest.mark.subprocess
 def test_sigterm_to_the_whole_process_group_stops_cleanly(sample_folder, tmp_path):
     out = tmp_path / "run"
     process = _cli("analyze", sample_folder, "--out", out, "--workers", "2", "--batch-size", "2", "--shard-size", "4",
@@ -211,6 +214,7 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+@pytest.mark.subprocess
 def test_ctrl_c_while_projecting_keeps_the_embeddings(sample_folder, tmp_path):
     out, marker = tmp_path / "run", tmp_path / "projecting"
     process = _cli("analyze", sample_folder, "--out", out, "--quiet", "--no-report", command=[sys.executable, "-c", _SLOW_PROJECTION, marker])
@@ -599,6 +603,7 @@ def _closed_port() -> int:
         return probe.getsockname()[1]  # closed again once the probe is: nothing listens there
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("source,dataset", [("s3://photos/folder", None), ("s3://photos/shards/train-{000..001}.tar", "webdataset"),
                                             ("s3://photos/shards", "webdataset")])
 def test_r3_12_an_unreachable_store_is_one_line_and_exit_3(tmp_path, source, dataset):

@@ -7,6 +7,7 @@ import sys
 import time
 
 import pandas as pd
+import pytest
 
 from datasetequity import LikelihoodBank, analyze
 
@@ -35,6 +36,7 @@ def _wait(condition, process, timeout=120.0):
     raise TimeoutError("the run never reached the kill point")
 
 
+@pytest.mark.subprocess
 def test_sigkill_at_many_points_then_resume_gives_the_same_bank(sample_folder, tmp_path):
     reference = analyze(sample_folder, tmp_path / "reference", progress=False, shard_size=4, batch_size=2, workers=0)
     out = tmp_path / "killed"
@@ -73,6 +75,7 @@ def test_sigkill_at_many_points_then_resume_gives_the_same_bank(sample_folder, t
     pd.testing.assert_frame_equal(resumed, expected)
 
 
+@pytest.mark.subprocess
 def test_sigterm_stops_after_the_current_batch_and_keeps_the_work(sample_folder, tmp_path):
     out = tmp_path / "run"
     process = _start(sample_folder, out)

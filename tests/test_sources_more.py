@@ -73,6 +73,7 @@ def test_coco_bad_files_are_refused_by_name(coco, tmp_path):
         create_source("coco", images, annotations=str(tmp_path / "nowhere.json"))
 
 
+@pytest.mark.subprocess
 def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path, capsys):
     images, annotations, data = coco
     run = tmp_path / "run"
@@ -136,6 +137,7 @@ def test_hf_every_layout_gives_the_same_rows(hf):
         assert [s.sample_id for s in create_source("hf", root / "parquet").samples()] == [str(k) for k in range(9)]
 
 
+@pytest.mark.subprocess
 def test_hf_analyze_reads_bytes_in_place_skips_the_bad_row_and_resumes(hf, tmp_path):
     root, columns = hf
     banks = {}
@@ -192,6 +194,7 @@ def test_webdataset_lists_members_in_place_and_records_what_it_skips(shards):
         create_source("webdataset", str(root / "train-{000006..000007}.tar"))
 
 
+@pytest.mark.subprocess
 def test_webdataset_analyze_skips_bad_members_and_resumes(shards, tmp_path):
     root, keys = shards
     pattern = str(root / "train-{000000..000002}.tar")

@@ -103,6 +103,7 @@ def _chromium(args, timeout=90):
     return result
 
 
+@pytest.mark.subprocess
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (CI installs Debian's chromium; apt-get install chromium)")
 def test_report_renders_in_headless_chromium(report_run):
     url = (report_run / "report.html").as_uri()
