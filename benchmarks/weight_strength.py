@@ -198,9 +198,11 @@ def _miss_reason(r: dict, diagnosis: dict, others: list[dict]) -> str:
     else:
         why = (f"the ranking is right (AUROC {r['auroc']:.3f}) but the weight too weak: the rare images hold "
                f"{r['rare_weight_share']:.1%} of it (the oracle: 50%)")
-    if others:  # what a stronger weight did on the same task and features
-        why += "; with a data-chosen η: " + ", ".join(f"{o['gain_share']:.2f} of the gain at {o['common_delta'] * 100:+.1f} points "
-                                                       f"(η {o['eta']:.3f}, {o['method'].split('η for a ')[-1]})" for o in others)
+    if others:  # what the other weights did on the same task and features
+        def label(o):
+            return f"η {o['eta']:.3f} for a {o['method'].split('η for a ')[-1]}" if "tail share" in o["method"] else o["method"]
+        why += "; on the same task " + ", ".join(f"{label(o)}: {o['gain_share']:.2f} of the gain at {o['common_delta'] * 100:+.1f} points"
+                                                 for o in others)
     ranking = diagnosis.get((r["kind"], r["share"], "embeddings" if r["features"] == "embeddings" else "raw"))
     return why + (f". The ranking, in peers_why.md: {ranking}" if ranking and r["auroc"] < 0.9 else "")
 

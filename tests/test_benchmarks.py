@@ -87,7 +87,7 @@ def test_weight_strength_says_where_the_shipped_weights_miss_and_why():
     passed = {**row, "kind": "rotate", "gain_share": 0.9, "auroc": 0.99}
     text = "\n".join(misses([row, other, passed]))
     assert "- invert 10.0%, raw pixels: -0.50 of the oracle's gain (the bar: 0.50)" in text
-    assert "the ranking is inverted (AUROC 0.270)" in text and "-3.60 of the gain at -2.6 points (η 0.032, 25% tail share)" in text
+    assert "the ranking is inverted (AUROC 0.270)" in text and "η 0.032 for a 25% tail share: -3.60 of the gain at -2.6 points" in text
     assert "rotate" not in text  # a task it passes is not listed
     costly = {**row, "gain_share": 0.8, "auroc": 0.99, "common_delta": -0.016}
     assert "common accuracy falls 1.6 points" in "\n".join(misses([costly]))
