@@ -11,8 +11,8 @@ from sklearn.metrics import roc_auc_score
 from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity, LikelihoodBank
-from datasetequity.likelihood import (LIKELIHOOD_ESTIMATORS, density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups,
-                                      neighbourhood_likelihoods)
+from datasetequity.estimators import LIKELIHOOD_ESTIMATORS
+from datasetequity.likelihood import density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups, neighbourhood_likelihoods
 from datasetequity.knn import knn
 from datasetequity.projection import pca
 
@@ -286,3 +286,28 @@ def test_a_bank_older_than_an_estimator_gets_it_computed_on_load(planted, tmp_pa
     assert loaded.normalize_embeddings is False and loaded.pca_.normalize is False
     for name in LIKELIHOOD_ESTIMATORS:
         np.testing.assert_allclose(loaded.likelihoods_[name], model.likelihoods_[name], rtol=1e-6, err_msg=name)
+
+
+def test_the_estimator_registry_is_the_one_list(planted, monkeypatch):
+    # Every name, column, meaning and lower-of comes from estimators.ESTIMATORS; an entry added
+    # there is computed by every_likelihood and gets its bank column name without another edit.
+    from datasetequity import estimators, likelihood
+    from datasetequity.bank import ESTIMATOR_COLUMNS
+
+    assert estimators.LIKELIHOOD_ESTIMATORS == tuple(estimators.ESTIMATORS)
+    assert ESTIMATOR_COLUMNS == tuple(f"likelihood_{name}" for name in estimators.ESTIMATORS)
+    for name, estimator in estimators.ESTIMATORS.items():
+        assert estimator.meaning and all(part in estimators.ESTIMATORS for part in estimator.lower_of), name
+    X, _ = planted
+    neighbourhood = likelihood.neighbourhood_likelihoods(X, seed=0)
+    cluster = np.linspace(0.05, 1.0, len(neighbourhood.density))
+    every = estimators.every_likelihood(cluster, neighbourhood)
+    np.testing.assert_array_equal(every["multiscale_groups"], np.minimum(neighbourhood.multiscale, neighbourhood.groups))
+    np.testing.assert_array_equal(every["combined"], np.minimum(cluster, neighbourhood.multiscale))
+    added = {**estimators.ESTIMATORS, "density_groups": estimators.Estimator("density_groups", "the lower of density and groups",
+                                                                              lower_of=("density", "groups"))}
+    monkeypatch.setattr(estimators, "ESTIMATORS", added)
+    every = estimators.every_likelihood(cluster, neighbourhood)
+    assert list(every) == list(added) and estimators.Estimator("x", "").column == "likelihood_x"
+    np.testing.assert_array_equal(every["density_groups"], np.minimum(neighbourhood.density, neighbourhood.groups))
+    assert not estimators.reads_clusters("density_groups") and estimators.reads_clusters("combined")

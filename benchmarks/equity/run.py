@@ -364,7 +364,7 @@ def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = Non
 def estimator_label(name: str) -> str:
     """An estimator's name in the tables: '(auto)' marks the columns made from the default fit's
     clusters (its t-SNE picture, --cluster auto), which the paper's DBSCAN rows are not."""
-    from datasetequity.likelihood import reads_clusters
+    from datasetequity.estimators import reads_clusters
 
     return f"{name} (auto)" if reads_clusters(name) else name
 

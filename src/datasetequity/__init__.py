@@ -8,7 +8,7 @@ W(p, eta, gamma) = (eta + (1 - p)^gamma) / (eta + 1).
 The default likelihood is not the paper's cluster size but ``multiscale_groups``, read from
 neighbourhoods in the PCA space (no t-SNE or clustering needed): the lower of a multi-scale
 k-NN density ratio and the size of the sample's group of mutual nearest neighbours
-(``likelihood.ESTIMATOR_MEANINGS`` says what each estimator's L means; the benchmarks chose
+(``estimators.ESTIMATOR_MEANINGS`` says what each estimator's L means; the benchmarks chose
 it). ``--defaults paper`` / ``DatasetEquity.from_preset("paper")`` gives the paper's pipeline.
 """
 

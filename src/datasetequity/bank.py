@@ -18,6 +18,7 @@ import pandas as pd
 
 from ._io import atomic_path, file_blake2b, write_json_atomic
 from ._validation import check_probability_array
+from .estimators import ESTIMATOR_COLUMNS
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, eta_for_tail_share, generalized_focal_weight, tail_share
 
 __all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "BankMeta", "LikelihoodBank", "resolve_bank_folder"]
@@ -41,8 +42,6 @@ BANK_COLUMNS = (
     "z",
 )
 # Columns every bank row has (BANK_COLUMNS) plus those analyze adds; anything else is metadata.
-ESTIMATOR_COLUMNS = ("likelihood_cluster", "likelihood_density", "likelihood_multiscale", "likelihood_groups", "likelihood_multiscale_groups",
-                     "likelihood_combined")
 CORE_COLUMNS = frozenset(BANK_COLUMNS) | {"is_noise", "fingerprint", "row_group", "row"} | set(ESTIMATOR_COLUMNS)
 _MISSING = object()
 

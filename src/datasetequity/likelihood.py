@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .estimators import LOWER_OF
+
 __all__ = ["NOISE_POLICIES", "ClusterLikelihood", "Placement", "cluster_likelihood", "place_samples"]
 
 NOISE_POLICIES = ("singleton", "group", "nearest")
@@ -206,40 +208,6 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
 
 
 # -- likelihoods from neighbourhoods (no clustering) ---------------------------------------------
-LIKELIHOOD_ESTIMATORS = ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined")
-# Estimators that are the lower of others (docs/method.md): the one place that says so.
-LOWER_OF = {"multiscale_groups": ("multiscale", "groups"), "combined": ("cluster", "multiscale")}
-
-
-# What each estimator's L says, in words: bank.json records the chosen one's, the report shows it.
-ESTIMATOR_MEANINGS = {
-    "cluster": "the size of the sample's cluster over the largest cluster's (the paper's |C_i| / max |C_j|): how many "
-               "samples share its appearance, against the most common appearance",
-    "density": "how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in the PCA "
-               "space; 1 at or above the median density): low where a sample has few close neighbours",
-    "multiscale": "the k-NN density against the median's at several data-chosen scales, the lowest of them: low for "
-                  "scattered images and for compact rare groups, which are dense at small scales but empty at a scale "
-                  "larger than the group",
-    "groups": "the size of the sample's group of mutual nearest neighbours against a fixed share of the data (1 for "
-              "groups larger than it, and for groups too small to judge)",
-    "multiscale_groups": "the lower of multiscale (the k-NN density against the median's, at several scales) and groups "
-                         "(the size of the sample's group of mutual nearest neighbours): says that a sample ranks rare, "
-                         "and how far; it is not a count of the samples that share its appearance",
-    "combined": "the lower of cluster (its cluster's size over the largest cluster's) and multiscale (the k-NN density "
-                "against the median's, at several scales)",
-}
-
-
-def reads_clusters(estimator: str) -> bool:
-    """Whether an estimator's likelihood is made from the clusters (the t-SNE's, so the projection
-    must serve the clustering rather than only the picture).
-
-    >>> [reads_clusters(name) for name in ("cluster", "combined", "multiscale_groups")]
-    [True, True, False]
-    """
-    return estimator == "cluster" or "cluster" in LOWER_OF.get(estimator, ())
-
-
 MULTISCALE_SHARES = (0.01, 0.03, 0.06)
 GROUP_K = 10
 MIN_GROUP = 5
@@ -470,9 +438,3 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
               "groups": {"k": int(group_k), "share": share, "min_group": int(min_group),
                          "groups_of_min_size": int(np.sum(group_sizes >= min_group))}}
     return NeighbourhoodLikelihoods(density, multiscale, groups, group_size, params)
-
-
-def every_likelihood(cluster: np.ndarray, neighbourhood) -> dict:
-    """Every estimator's likelihood, in LIKELIHOOD_ESTIMATORS order (docs/method.md)."""
-    parts = {"cluster": cluster, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale, "groups": neighbourhood.groups}
-    return {name: parts[name] if name in parts else np.minimum(*(parts[p] for p in LOWER_OF[name])) for name in LIKELIHOOD_ESTIMATORS}

@@ -54,7 +54,8 @@ def _dof(text: str):
 
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
     from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
-    from ..likelihood import LIKELIHOOD_ESTIMATORS, NOISE_POLICIES
+    from ..estimators import LIKELIHOOD_ESTIMATORS
+    from ..likelihood import NOISE_POLICIES
     from ..knn import KNN_BACKENDS
     from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
 

@@ -14,8 +14,8 @@ from sklearn.base import BaseEstimator, ClusterMixin
 from .._validation import check_embeddings, check_positive_int, check_sample_ids
 from ..bank import LikelihoodBank
 from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
-from ..likelihood import (ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, NOISE_POLICIES, cluster_likelihood, every_likelihood,
-                          neighbourhood_likelihoods, place_samples, reads_clusters)
+from ..estimators import ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
+from ..likelihood import NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
 from ..knn import KNN_BACKENDS
 from ..projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_DIMS, check_backend,
                           check_max_samples, check_theta, project, resolve_dof, unit_rows)

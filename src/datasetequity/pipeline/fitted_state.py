@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
-from ..likelihood import LIKELIHOOD_ESTIMATORS, every_likelihood, neighbourhood_likelihoods
+from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood
+from ..likelihood import neighbourhood_likelihoods
 from ..projection import PCAFit
 
 __all__ = ["fitted_arrays", "load_estimator"]

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
-from ..likelihood import ESTIMATOR_MEANINGS
+from ..estimators import ESTIMATOR_MEANINGS
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
@@ -86,7 +86,7 @@ def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float 
     """Where the computed estimators disagree: samples one calls rare (its lowest
     ``rare_share``) and another calls common (at or above its median), rarest first."""
     from ..bank import ESTIMATOR_COLUMNS
-    from ..likelihood import LOWER_OF
+    from ..estimators import LOWER_OF
 
     names = [c[len("likelihood_"):] for c in ESTIMATOR_COLUMNS if c in table]
     out = {"computed": names, "groups": []}
