@@ -80,9 +80,16 @@ def _cleanlab_scores(space: np.ndarray):
     return 1.0 - lab.get_issues("outlier")["outlier_score"].to_numpy()
 
 
+def local_outlier_factor(space: np.ndarray) -> np.ndarray:
+    """The LOF peer's score: scikit-learn's local outlier factor (k=20) of every row, about 1 for a
+    sample as dense as its neighbours, above 1 for one sparser than them."""
+    from sklearn.neighbors import LocalOutlierFactor
+
+    return -LocalOutlierFactor(n_neighbors=20).fit(space).negative_outlier_factor_
+
+
 def evaluate(task: dict, seed: int, share: float) -> list[dict]:
     from sklearn.ensemble import IsolationForest
-    from sklearn.neighbors import LocalOutlierFactor
 
     rare = task["rare_train"]
     rows = []
@@ -110,8 +117,7 @@ def evaluate(task: dict, seed: int, share: float) -> list[dict]:
         rows.append({**base, "choice": name, "auroc": _auroc(rare, 1 - cluster), "seconds": time.perf_counter() - start,
                      "weight_share": _share(rare, cluster, *SHIPPED_GFL[name])})
         start = time.perf_counter()
-        lof = LocalOutlierFactor(n_neighbors=20).fit(space)
-        rows.append({**base, "choice": PEERS[1], "auroc": _auroc(rare, -lof.negative_outlier_factor_),
+        rows.append({**base, "choice": PEERS[1], "auroc": _auroc(rare, local_outlier_factor(space)),
                      "seconds": time.perf_counter() - start})
         start = time.perf_counter()
         forest = IsolationForest(n_estimators=200, random_state=seed).fit(space)

@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import RESULTS, machine, write_results  # noqa: E402
-from peers import KINDS, PEERS, SHARES, SPACES, TITLES  # noqa: E402
+from peers import KINDS, PEERS, SHARES, SPACES, TITLES, local_outlier_factor  # noqa: E402
 from run import digits_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
@@ -55,8 +55,14 @@ def _auroc(rare, score) -> float:
     return float(roc_auc_score(rare, score))
 
 
+def lowered_by_lof(likelihood: np.ndarray, lof: np.ndarray) -> np.ndarray:
+    """The lead this file scores: a likelihood lowered to min(1, 1/LOF)^2 where LOF sees a sample
+    sparser than its neighbours."""
+    return np.minimum(likelihood, np.minimum(1.0, 1.0 / lof) ** 2)
+
+
 def measure(task: dict, seed: int, share: float, with_cluster: bool) -> list[dict]:
-    from sklearn.neighbors import LocalOutlierFactor, NearestNeighbors
+    from sklearn.neighbors import NearestNeighbors
 
     rare = task["rare_train"]
     labels = task["train"][1].numpy()
@@ -71,8 +77,7 @@ def measure(task: dict, seed: int, share: float, with_cluster: bool) -> list[dic
         distances, indices = distances[:, 1:], indices[:, 1:]
         groups = mutual_groups(indices, 10, distances)
         group_rare_share = np.bincount(groups, weights=rare) / np.bincount(groups)
-        lof = -LocalOutlierFactor(n_neighbors=20).fit(space).negative_outlier_factor_
-        lof_term = np.minimum(1.0, 1.0 / lof) ** 2
+        lof = local_outlier_factor(space)
         row = {"kind": task["name"].split("/")[1], "share": share, "features": features, "normalize": normalize, "seed": seed,
                "n": n, "n_rare": int(rare.sum()), "largest_scale": int(largest),
                "largest_common_class": int(np.bincount(labels[~rare]).max()),
@@ -84,7 +89,7 @@ def measure(task: dict, seed: int, share: float, with_cluster: bool) -> list[dic
                "lof_ratio": float(np.median(lof[rare]) / np.median(lof[~rare])),
                "group_size": float(np.median(np.bincount(groups)[groups[rare]])),
                "group_rare_share": float(np.median(group_rare_share[groups[rare]])),
-               "default ∧ LOF": _auroc(rare, 1 - np.minimum(default, lof_term))}
+               "default ∧ LOF": _auroc(rare, 1 - lowered_by_lof(default, lof))}
         if with_cluster:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

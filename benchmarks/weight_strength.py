@@ -39,6 +39,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import RESULTS, machine, markdown_table, write_results  # noqa: E402
+from peers import local_outlier_factor  # noqa: E402
+from peers_why import cells, lowered_by_lof  # noqa: E402
 from run import DRIVING_STYLES, digits_task, train_and_test  # noqa: E402
 
 from datasetequity.likelihood import neighbourhood_likelihoods  # noqa: E402
@@ -69,14 +71,6 @@ def candidate_weights(likelihood: np.ndarray) -> list[tuple[str, np.ndarray, flo
 CANDIDATE_METHOD = f"GFL η={DEFAULT_ETA:g} γ={DEFAULT_GAMMA:g} on default ∧ LOF (candidate)"
 
 
-def lof_candidate(space: np.ndarray, likelihood: np.ndarray) -> np.ndarray:
-    """The default's likelihood lowered where LOF (k=20) sees a sparser neighbourhood than the neighbours'."""
-    from sklearn.neighbors import LocalOutlierFactor
-
-    lof = -LocalOutlierFactor(n_neighbors=20).fit(space).negative_outlier_factor_
-    return np.minimum(likelihood, np.minimum(1.0, 1.0 / lof) ** 2)
-
-
 def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | None = None, tail_share: bool = True) -> list[dict]:
     from sklearn.metrics import roc_auc_score
 
@@ -94,7 +88,7 @@ def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | N
         auroc = float(roc_auc_score(rare, 1 - likelihood))
         methods = [(m, w, e, likelihood, auroc) for m, w, e in candidate_weights(likelihood)[: None if tail_share else 1]]
         if candidate == "lof":
-            lowered = lof_candidate(space, likelihood)
+            lowered = lowered_by_lof(likelihood, local_outlier_factor(space))
             methods.append((CANDIDATE_METHOD, generalized_focal_weight(lowered, DEFAULT_ETA, DEFAULT_GAMMA), DEFAULT_ETA, lowered,
                             float(roc_auc_score(rare, 1 - lowered))))
         for method, weights, eta, used, used_auroc in methods:
@@ -213,8 +207,6 @@ def _misses(summary: list[dict]) -> list[str]:
 
     diagnosis = {}
     if (RESULTS / "peers_why.json").exists():
-        from peers_why import cells
-
         found = cells(json.loads((RESULTS / "peers_why.json").read_text())["rows"])
         diagnosis = {(c["kind"], c["share"], c["features"]): c["why"] for c in found.to_dict("records") if c["normalize"]}
     shipped = [r for r in summary if r["method"].endswith("(shipped)") and r["oracle_gain"] >= GAIN_THRESHOLD]
