@@ -78,11 +78,9 @@ def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, pro
     start = time.perf_counter()
     samples = source.samples()
     _check_metadata(samples)
-    result.errors.extend(getattr(source, "skipped", []))
-    log.info("%s: %d samples listed%s", getattr(source, "root", source), len(samples),
-             f", {len(result.errors)} input(s) skipped" if result.errors else "")
-    for _, where, stage, reason in result.errors:
-        log.info("skipped %s (%s): %s", where, stage, reason)
+    log.info("%s: %d samples listed", getattr(source, "root", source), len(samples))
+    for row in getattr(source, "skipped", []):
+        _skip(result.errors, *row)
     if not samples:
         looked = f" (looked for {', '.join(source.extensions)})" if getattr(source, "extensions", None) else ""
         errors_path = out / (errors_file or "errors.csv")
@@ -113,8 +111,7 @@ def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, pro
             continue
         reasons = [bad[fp] for fp in fps if fp in bad]
         if reasons:
-            result.errors.append((sample.sample_id, sample.relpath, "decode", "; ".join(reasons)))
-            log.info("skipped %s (decode): %s", sample.relpath, "; ".join(reasons))
+            _skip(result.errors, sample.sample_id, sample.relpath, "decode", "; ".join(reasons))
         elif all(fp in store for fp in fps):
             kept.append(sample)
     result.reused = sum(len(image_fps[s.sample_id]) for s in kept) - report.embedded
@@ -130,6 +127,12 @@ def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, pro
     result.source = source.describe()
     result.image_fingerprints = {s.sample_id: image_fps[s.sample_id] for s in kept}
     return kept, embeddings, result
+
+
+def _skip(errors: list, sample_id: str, where: str, stage: str, reason: str) -> None:
+    """Record a skipped input (errors.csv's row) and log it."""
+    errors.append((sample_id, where, stage, reason))
+    log.info("skipped %s (%s): %s", where, stage, reason)
 
 
 def _fingerprint_images(samples, out: Path, errors: list) -> tuple[dict, dict]:
@@ -174,8 +177,7 @@ def _fingerprint_images(samples, out: Path, errors: list) -> tuple[dict, dict]:
                 fps.append(fp)
             image_fps[sample.sample_id] = fps
         except _ReadError as error:
-            errors.append((sample.sample_id, sample.relpath, "read", str(error)))
-            log.info("skipped %s (read): %s", sample.relpath, error)
+            _skip(errors, sample.sample_id, sample.relpath, "read", str(error))
     cache.save()
     return image_fps, locator
 
