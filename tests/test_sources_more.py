@@ -254,6 +254,7 @@ def test_analyze_of_a_shard_with_no_whole_sample_says_why_and_writes_errors_csv(
     # One sample, written by webdataset itself, its shard cut inside the image: nothing can be
     # listed, and analyze must say so (it once failed on the errors file's name instead).
     import io
+    import tarfile
 
     import webdataset
 
@@ -269,3 +270,9 @@ def test_analyze_of_a_shard_with_no_whole_sample_says_why_and_writes_errors_csv(
     errors = pd.read_csv(tmp_path / "run" / "errors.csv")
     assert errors["sample_id"].tolist() == ["only", "only"] and errors["stage"].tolist() == ["list", "list"]
     assert errors["reason"].tolist() == ["truncated shard: member only.jpg ends past the end of the file", "no image member (has: .cls)"]
+    # webdataset's own reader agrees: strictly it stops at the cut, and told to go on it yields
+    # the sample with its .cls only, no image.
+    with pytest.raises(tarfile.ReadError, match="unexpected end of data"):
+        list(webdataset.WebDataset(str(tmp_path / "cut.tar"), shardshuffle=False))
+    tolerant = webdataset.WebDataset(str(tmp_path / "cut.tar"), shardshuffle=False, handler=webdataset.ignore_and_continue)
+    assert [(s["__key__"], sorted(k for k in s if not k.startswith("__"))) for s in tolerant] == [("only", ["cls"])]
