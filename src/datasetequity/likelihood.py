@@ -6,7 +6,7 @@ the number of samples (eq. 1). What a noise sample's "cluster" is depends on the
 
 ``neighbourhood_likelihoods``: density, multiscale and groups, read from nearest neighbours
 in the PCA space without clustering; ``multiscale_groups``, the lower of the last two, is the
-default. ``ESTIMATOR_MEANINGS`` says in words what each estimator's L means.
+default. :mod:`.estimators` registers them all and says in words what each one's L means.
 """
 
 from __future__ import annotations

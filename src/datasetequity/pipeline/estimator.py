@@ -31,7 +31,7 @@ SAME_SAMPLE_TOLERANCE = 1e-4
 
 
 class DatasetEquity(ClusterMixin, BaseEstimator):
-    """Embeddings -> projection -> clustering -> cluster-size likelihood.
+    """Embeddings -> projection -> clustering -> every likelihood estimator; ``likelihood_`` is the chosen one's.
 
     A scikit-learn estimator: ``get_params``/``set_params``/``clone`` work, ``fit`` returns
     ``self`` and ``fit_predict`` the cluster labels. It keeps what it fitted (the PCA, the
