@@ -3,9 +3,10 @@
 Every backend embeds the same preprocessed real photos (scikit-learn's and scikit-image's
 bundled ones, cycled) in batches of 8, inference only (decoding is the same for all and is
 measured in embedding_throughput.md), each in a fresh process so that peak RSS is its own;
-every backend once per round, side by side, medians of --repeats rounds. Weights are random,
-saved to a local checkpoint and loaded through the backend's own code (what it costs does not
-depend on the values). Run it with the second environment's Python (.ci/vision-env), where
+every backend once per round, side by side, medians of --repeats rounds; every backend on both
+runtimes, eager PyTorch and ONNX Runtime (the graph exported before the timing), with its cosine
+to eager PyTorch per image. Weights are random, saved to a local checkpoint and loaded through the
+backend's own code (what it costs does not depend on the values). Run it with the second environment's Python (.ci/vision-env), where
 every backend imports:
 
     .venv-vision/bin/python benchmarks/backend_throughput.py [--images 32] [--repeats 3]
@@ -59,7 +60,7 @@ def _checkpoint(model: str, folder: Path) -> str | None:
     return str(path)
 
 
-def child(model: str, options: dict, images: int) -> None:
+def child(model: str, options: dict, images: int, runtime: str) -> None:
     import resource
 
     import numpy as np
@@ -73,54 +74,83 @@ def child(model: str, options: dict, images: int) -> None:
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = _checkpoint(model, Path(tmp))
-        backend = EmbedConfig(model=model, checkpoint=checkpoint, **options).create_backend()
+        backend = EmbedConfig(model=model, checkpoint=checkpoint, runtime=runtime, **options).create_backend()
         photos = [load_sample_image("china.jpg"), load_sample_image("flower.jpg"), data.astronaut(), data.coffee()]
         batch = np.stack([backend.preprocess(Image.fromarray(np.asarray(photos[k % 4])[..., :3])) for k in range(images)])
-        backend.embed(batch[:8])  # build and warm up
+        first = backend.embed(batch[:8])  # build (and export) and warm up
         start = time.perf_counter()
         for begin in range(0, images, 8):
             backend.embed(batch[begin:begin + 8])
         seconds = time.perf_counter() - start
-    print(json.dumps({"images_per_second": images / seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      "input": backend.preprocess.size, "dim": backend.resolve_dim()}))
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        cosine = 1.0
+        if runtime == "onnx":
+            from datasetequity.embedding.onnx_runtime import cosines
+
+            eager = EmbedConfig(model=model, checkpoint=checkpoint, runtime="torch", **options).create_backend()
+            cosine = float(cosines(eager.embed(batch[:8]), first).min())
+    print(json.dumps({"images_per_second": images / seconds, "peak_rss_mb": peak, "input": backend.preprocess.size,
+                      "dim": backend.resolve_dim(), "min_cosine_to_torch": cosine}))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.child[0], json.loads(args.child[1]), int(args.child[2]))
+        child(args.child[0], json.loads(args.child[1]), int(args.child[2]), args.child[3])
         return
-    runs: dict[str, list[dict]] = {}
+    runs: dict[tuple[str, str], list[dict]] = {}
     for _ in range(args.repeats):
-        for model, options in BACKENDS:  # side by side: every backend once per round
+        for model, options in BACKENDS:  # side by side: every backend and runtime once per round
             label = model + (f" --preset {options['preset']}" if "preset" in options else "")
-            done = subprocess.run([sys.executable, __file__, "--child", model, json.dumps(options), str(args.images)],
-                                  capture_output=True, text=True)
-            if done.returncode != 0:
-                raise SystemExit(f"{label} failed: {done.stderr[-2000:]}")
-            runs.setdefault(label, []).append(json.loads(done.stdout.strip().splitlines()[-1]))
-            print(label, runs[label][-1], flush=True)
+            for runtime in RUNTIMES:
+                done = subprocess.run([sys.executable, __file__, "--child", model, json.dumps(options), str(args.images), runtime],
+                                      capture_output=True, text=True)
+                if done.returncode != 0:
+                    raise SystemExit(f"{label} ({runtime}) failed: {done.stderr[-2000:]}")
+                runs.setdefault((label, runtime), []).append(json.loads(done.stdout.strip().splitlines()[-1]))
+                print(label, runtime, runs[label, runtime][-1], flush=True)
+    write_results("backend_throughput", {"machine": machine(), "rows": summarise(runs)}, render(summarise(runs), args))
+
+
+RUNTIMES = ("torch", "onnx")
+
+
+def summarise(runs: dict) -> list[dict]:
     import numpy as np
 
+    def median(results, key):
+        return float(np.median([r[key] for r in results]))
+
+    base = median(runs["efficientnet-lite0", "torch"], "images_per_second")
     rows = []
-    base = float(np.median([r["images_per_second"] for r in runs["efficientnet-lite0"]]))
-    for label, results in runs.items():
-        speed = float(np.median([r["images_per_second"] for r in results]))
-        rows.append({"backend": label, "input": results[0]["input"], "dim": results[0]["dim"], "images_per_second": speed,
-                     "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in results])), "vs_default": speed / base, "runs": results})
+    for (label, runtime), results in runs.items():
+        speed = median(results, "images_per_second")
+        eager = median(runs[label, "torch"], "images_per_second")
+        rows.append({"backend": label, "runtime": runtime, "input": results[0]["input"], "dim": results[0]["dim"],
+                     "images_per_second": speed, "vs_eager": speed / eager, "vs_default_eager": speed / base,
+                     "min_cosine_to_torch": min(r["min_cosine_to_torch"] for r in results),
+                     "peak_rss_mb": median(results, "peak_rss_mb"), "runs": results})
+    return rows
+
+
+def render(rows: list[dict], args) -> str:
     lines = ["# Embedding backends: speed and memory (inference only, 2 threads)", "",
              f"Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`. {args.images} preprocessed real photos per run in "
-             f"batches of 8, each backend in a fresh process, every backend once per round, medians of {args.repeats} rounds; "
-             "random weights loaded from a local checkpoint through each backend's own code.", "",
-             "| backend | input px | dim | images/s | vs efficientnet-lite0 | peak RSS MB |", "|---|---|---|---|---|---|"]
+             f"batches of 8, each backend and runtime in a fresh process, every one once per round, medians of {args.repeats} "
+             "rounds; random weights loaded from a local checkpoint through each backend's own code. *onnx*: ONNX Runtime on "
+             "the graph exported (and checked) before the timing; its cosine to eager PyTorch is the lowest per image over the "
+             "rounds.", "",
+             "| backend | runtime | input px | dim | images/s | onnx / torch | vs efficientnet-lite0 (torch) | min cosine to torch | "
+             "peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
-        lines.append(f"| {row['backend']} | {row['input']} | {row['dim']} | {row['images_per_second']:.1f} | {row['vs_default']:.2f}x | "
+        lines.append(f"| {row['backend']} | {row['runtime']} | {row['input']} | {row['dim']} | {row['images_per_second']:.1f} | "
+                     f"{row['vs_eager']:.2f}x | {row['vs_default_eager']:.2f}x | {row['min_cosine_to_torch']:.6f} | "
                      f"{row['peak_rss_mb']:.0f} |")
-    write_results("backend_throughput", {"machine": machine(), "rows": rows}, "\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

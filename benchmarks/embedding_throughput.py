@@ -1,16 +1,19 @@
-"""End-to-end embedding throughput: our pipeline against the authors' loop style, with a roofline.
+"""End-to-end embedding throughput: the default command's path against the ceiling of these cores.
 
 Folders of 1280x720 JPEGs (BDD100K-like) and 1242x375 PNGs (KITTI-like) made from the bundled
-real photos. Same model (EfficientNet-Lite0), same images, same 2 threads:
-  authors' loop   one image at a time: PIL full decode, PIL resize, batch 1, eager NCHW, no workers
-  datasetequity   embed_items: DCT-domain JPEG downscaling, DataLoader workers, batch 8 (the CPU default), channels_last,
-                  writing the sharded store (read + decode + resize + infer + store)
-  + ONNX Runtime  the same, with --runtime onnx (when onnxruntime is installed)
+real photos. Same model (EfficientNet-Lite0), same images, same 2 cores:
+  authors' loop     one image at a time: PIL full decode, PIL resize, batch 1, eager NCHW, no workers
+  previous default  embed_items with runtime torch and 2 DataLoader decode workers, batch 8: what
+                    `datasetequity embed` ran before ONNX Runtime and the pipelined engine
+  default           embed_items with EmbedConfig()'s defaults: ONNX Runtime, one decode+inference
+                    pipeline thread per core (engines/local.py), batch 8; writing the sharded store
+  (batch 4 and 16)  the default path at other batch sizes, to choose the default by measurement
 The roofline is a large fp32 matmul in the same run; achieved GFLOP/s = images/s x the model's
 FLOPs per image (counted with torch.utils.flop_counter). Medians of --repeats runs.
-Ceiling: what any pipeline could reach on these cores with this model and runtime, if decoding
-and inference used every core with no overhead: cores / (one-thread seconds to decode and
-preprocess an image our way + one-thread seconds to infer it at batch 8), both measured here.
+Ceiling: what any pipeline could reach on these cores with this model and the runtime that ran,
+if decoding and inference used every core with no overhead: cores / (one-thread seconds to
+decode and preprocess an image our way + one-thread seconds to infer it at batch 8), both
+measured here, in the same run. Target (the embedding-throughput issue): default >= 0.8 x ceiling.
 Run: python benchmarks/embedding_throughput.py [--images 96] [--repeats 3]
 """
 
@@ -69,18 +72,6 @@ def model_flops(backend) -> float:
     return float(counter.get_total_flops())
 
 
-def batch_inference(backend, batch_size: int) -> float:
-    """Inference alone (no decoding), channels_last, images/s at this batch size."""
-    x = torch.randn(batch_size, 3, 224, 224).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode():
-        backend.network.features(x)
-        n = max(2, 64 // batch_size)
-        start = time.perf_counter()
-        for _ in range(n):
-            backend.network.features(x)
-    return n * batch_size / (time.perf_counter() - start)
-
-
 def decode_seconds(paths, backend) -> float:
     """One thread: median seconds to decode and preprocess one image the way our workers do."""
     from datasetequity.image_decode import decode_image
@@ -93,18 +84,17 @@ def decode_seconds(paths, backend) -> float:
     return float(np.median(times))
 
 
-def one_thread_inference_seconds(make_backend, batch_size: int = 8, batches: int = 6) -> float:
-    """Seconds per image of inference alone with one thread (a fresh backend, so ONNX Runtime gets 1 thread)."""
+def one_thread_inference_seconds(backend, batch_size: int = 8, batches: int = 6) -> float:
+    """Seconds per image of inference alone on one thread."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # eager PyTorch's threads; ONNX Runtime gets threads=1 per call
     try:
-        backend = make_backend()
         x = torch.randn(batch_size, 3, 224, 224).contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            backend.embed(x)
+            backend.embed(x, threads=1)
             start = time.perf_counter()
             for _ in range(batches):
-                backend.embed(x)
+                backend.embed(x, threads=1)
         return (time.perf_counter() - start) / (batches * batch_size)
     finally:
         torch.set_num_threads(threads)
@@ -125,14 +115,15 @@ def authors_loop(paths, backend) -> float:
     return len(paths) / elapsed
 
 
-def ours(paths, backend, workers: int, batch_size: int) -> float:
-    from datasetequity.embed_config import EmbedConfig
-    from datasetequity.image_decode import DEFAULT_MAX_PIXELS
+def ours(paths, config) -> float:
+    """images/s of embed_items with ``config`` (read + decode + resize + infer + store)."""
     from datasetequity.engines import embed_items
+    from datasetequity.image_decode import DEFAULT_MAX_PIXELS
     from datasetequity.store import EmbeddingStore
 
+    backend = config.create_backend()
+    backend.embed(np.zeros((1, 3, 224, 224), np.float32))  # model load and ONNX session outside the timing
     items = [(str(p), (p, None), f"fp{i}") for i, p in enumerate(paths)]
-    config = EmbedConfig(batch_size=batch_size, workers=workers)
     with tempfile.TemporaryDirectory() as tmp:
         store = EmbeddingStore(tmp, backend.model_id, backend.dim)
         start = time.perf_counter()
@@ -140,74 +131,78 @@ def ours(paths, backend, workers: int, batch_size: int) -> float:
         return len(paths) / (time.perf_counter() - start)
 
 
+LABELS = {"jpeg": "1280x720 JPEG", "png": "1242x375 PNG"}
+BATCHES = (4, 16)
+
+
+def measure_kind(kind: str, folder: Path, args, flops: float) -> dict:
+    from datasetequity.embed_config import EmbedConfig
+    from datasetequity.embedding import EfficientNetLite0
+
+    paths = make_folder(folder, kind, args.images)
+    default, eager = EfficientNetLite0(), EfficientNetLite0(runtime="torch")
+    configs = {"previous": EmbedConfig(runtime="torch", workers=2), "default": EmbedConfig()}
+    configs.update({f"batch {b}": EmbedConfig(batch_size=b) for b in BATCHES})
+    ours(paths[:16], configs["default"])  # warm-up: the export, the page cache
+    decode_s = decode_seconds(paths, default)
+    infer_1t = {"torch": one_thread_inference_seconds(eager), default.runtime: one_thread_inference_seconds(default)}
+    cores = torch.get_num_threads()
+    ceilings = {runtime: cores / (decode_s + seconds) for runtime, seconds in infer_1t.items()}
+    runs = {"authors": [], **{name: [] for name in configs}, "roofline": []}
+    for _ in range(args.repeats):  # side by side: every variant once per round
+        runs["roofline"].append(roofline_gflops())
+        runs["authors"].append(authors_loop(paths, eager))
+        for name, config in configs.items():
+            runs[name].append(ours(paths, config))
+    med = {k: float(np.median(v)) for k, v in runs.items()}
+    ceiling = ceilings[default.runtime]
+    return {"images": LABELS[kind], "runtime": default.runtime, **med, "decode_ms_one_thread": 1000 * decode_s,
+            "inference_ms_one_thread": {r: 1000 * v for r, v in infer_1t.items()}, "ceiling_img_s": ceilings,
+            "fraction_of_ceiling": med["default"] / ceiling, "previous_fraction_of_ceiling": med["previous"] / ceiling,
+            "speedup_over_previous": med["default"] / med["previous"], "speedup_over_authors": med["default"] / med["authors"],
+            "achieved_gflops": med["default"] * flops / 1e9, "roofline_fraction": med["default"] * flops / 1e9 / med["roofline"],
+            "runs": runs}
+
+
+def render(payload: dict) -> str:
+    args, rows = payload["settings"], payload["results"]
+    md = ("# Embedding throughput (EfficientNet-Lite0, 2 cores)\n\n"
+          f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}. {args['images']} images per folder, "
+          f"medians of {args['repeats']} runs, every variant once per round; the model costs "
+          f"{payload['model_gflops_per_image']:.3f} GFLOP per 224x224 image (torch flop counter). *Default*: what "
+          "`datasetequity embed` runs with no options (ONNX Runtime, one decode+inference pipeline thread per core, batch 8); "
+          "*previous default*: eager PyTorch with 2 DataLoader decode workers. Ceiling: cores / (decode + inference) with "
+          "one-thread costs measured in the same run, for the runtime that ran. Target: default >= 0.8 x ceiling.\n\n")
+    md += markdown_table(
+        ["images", "authors' loop (img/s)", "previous default (img/s)", "default (img/s)", "ceiling (img/s)", "default / ceiling",
+         "previous / ceiling", "target >= 0.8", "default / previous"],
+        [[r["images"], r["authors"], r["previous"], r["default"], r["ceiling_img_s"][r["runtime"]], r["fraction_of_ceiling"],
+          r["previous_fraction_of_ceiling"], "met" if r["fraction_of_ceiling"] >= 0.8 else "missed", r["speedup_over_previous"]]
+         for r in rows])
+    md += ("\n## One-thread costs and the batch size\n\n"
+           + markdown_table(["images", "decode + preprocess ms", "torch inference ms", "ONNX inference ms", "ceiling img/s (torch)",
+                             "ceiling img/s (ONNX)"] + [f"default at batch {b} (img/s)" for b in BATCHES]
+                            + ["achieved GFLOP/s", "matmul roofline GFLOP/s", "fraction of roofline"],
+                            [[r["images"], r["decode_ms_one_thread"], r["inference_ms_one_thread"]["torch"],
+                              r["inference_ms_one_thread"].get("onnx", float("nan")), r["ceiling_img_s"]["torch"],
+                              r["ceiling_img_s"].get("onnx", float("nan"))] + [r[f"batch {b}"] for b in BATCHES]
+                             + [r["achieved_gflops"], r["roofline"], r["roofline_fraction"]] for r in rows]))
+    return md
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=96)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(2)
     from datasetequity.embedding import EfficientNetLite0
 
-    backend = EfficientNetLite0()
-    backend.network
-    try:
-        onnx_backend = EfficientNetLite0(runtime="onnx")
-        onnx_backend.embed(np.zeros((1, 3, 224, 224), np.float32))
-    except ImportError:
-        onnx_backend = None
-    flops = model_flops(backend)
-    rows, payload_rows, ceiling_rows = [], [], []
+    flops = model_flops(EfficientNetLite0(runtime="torch"))
     with tempfile.TemporaryDirectory() as tmp:
-        for kind in ("jpeg", "png"):
-            paths = make_folder(Path(tmp) / kind, kind, args.images)
-            ours(paths[:8], backend, 0, 8)  # warm-up
-            batch_rates = {bs: batch_inference(backend, bs) for bs in (1, 4, 8, 32)}
-            decode_s = decode_seconds(paths, backend)
-            infer_1t = {"torch": one_thread_inference_seconds(EfficientNetLite0)}
-            if onnx_backend is not None:
-                infer_1t["onnx"] = one_thread_inference_seconds(lambda: EfficientNetLite0(runtime="onnx"))
-            cores = torch.get_num_threads()
-            ceilings = {runtime: cores / (decode_s + seconds) for runtime, seconds in infer_1t.items()}
-            runs = {"authors": [], "ours": [], "onnx": [], "roofline": []}
-            for _ in range(args.repeats):
-                runs["roofline"].append(roofline_gflops())
-                runs["authors"].append(authors_loop(paths, backend))
-                runs["ours"].append(ours(paths, backend, args.workers, 8))
-                if onnx_backend is not None:
-                    runs["onnx"].append(ours(paths, onnx_backend, args.workers, 8))
-            med = {k: float(np.median(v)) if v else float("nan") for k, v in runs.items()}
-            best = max(med["ours"], med["onnx"] if runs["onnx"] else 0.0)
-            achieved = best * flops / 1e9
-            label = "1280x720 JPEG" if kind == "jpeg" else "1242x375 PNG"
-            rows.append([label, med["authors"], med["ours"], med["ours"] / med["authors"], med["onnx"], med["onnx"] / med["authors"],
-                         achieved, med["roofline"], achieved / med["roofline"]])
-            ceiling_rows.append([label, 1000 * decode_s] + [1000 * infer_1t.get(r, float("nan")) for r in ("torch", "onnx")]
-                                + [ceilings.get(r, float("nan")) for r in ("torch", "onnx")]
-                                + [max(ceilings.values()) / med["authors"], 4 * med["authors"],
-                                   cores * flops / min(infer_1t.values()) / 1e9 / med["roofline"]])
-            payload_rows.append({"images": label, **med, "inference_only_img_s_by_batch": batch_rates,
-                                 "decode_ms_one_thread": 1000 * decode_s,
-                                 "inference_ms_one_thread": {r: 1000 * v for r, v in infer_1t.items()},
-                                 "ceiling_img_s": ceilings, "ceiling_speedup": max(ceilings.values()) / med["authors"], "speedup": med["ours"] / med["authors"],
-                                 "speedup_onnx": med["onnx"] / med["authors"], "achieved_gflops": achieved,
-                                 "roofline_fraction": achieved / med["roofline"], "runs": runs})
-    payload = {"machine": machine(), "model_gflops_per_image": flops / 1e9, "settings": vars(args), "results": payload_rows}
-    md = (
-        "# Embedding throughput (EfficientNet-Lite0, 2 threads)\n\n"
-        f"Command: `{payload['machine']['command']}` on {payload['machine']['date']}. {args.images} images per folder, "
-        f"medians of {args.repeats} runs; the model costs {flops / 1e9:.3f} GFLOP per 224x224 image (torch flop counter).\n\n"
-        + markdown_table(["images", "authors' loop (img/s)", "datasetequity (img/s)", "speed-up", "+ ONNX Runtime (img/s)", "speed-up",
-                          "achieved GFLOP/s (best)", "matmul roofline GFLOP/s", "fraction of roofline"], rows)
-    )
-    md += "\nInference alone (no decoding), channels_last, images/s by batch size: " + "; ".join(
-        f"{r['images']}: " + ", ".join(f"batch {bs} {v:.1f}" for bs, v in r["inference_only_img_s_by_batch"].items()) for r in payload_rows) + ".\n"
-    md += ("\n## Ceiling on these cores\n\nOne-thread costs per image; ceiling = cores / (decode + inference), the rate"
-           " of a pipeline that kept every core busy with no overhead. The last column: the fastest runtime's inference"
-           " alone (no decoding), one thread per core, as a fraction of the matmul roofline.\n\n"
-           + markdown_table(["images", "decode + preprocess ms", "torch inference ms", "ONNX inference ms", "ceiling img/s (torch)",
-                             "ceiling img/s (ONNX)", "best ceiling / authors' loop", "4x the authors' loop (img/s)",
-                             "inference alone on every core, fraction of roofline"], ceiling_rows))
+        rows = [measure_kind(kind, Path(tmp) / kind, args, flops) for kind in ("jpeg", "png")]
+    payload = {"machine": machine(), "model_gflops_per_image": flops / 1e9, "settings": vars(args), "results": rows}
+    md = render(payload)
     write_results("embedding_throughput", payload, md)
     print(md)
 

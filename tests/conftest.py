@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
+
 import numpy as np
 import pytest
 from PIL import Image
 from sklearn.datasets import load_sample_image
 
 from datasetequity.demo import make_sample_folder
+
+# The exported ONNX graphs of this session (the default runtime exports on first use): shared by
+# every test and the processes they start, never the user's ~/.cache.
+if "DATASETEQUITY_CACHE" not in os.environ:
+    os.environ["DATASETEQUITY_CACHE"] = tempfile.mkdtemp(prefix="datasetequity-cache-")
+    atexit.register(shutil.rmtree, os.environ["DATASETEQUITY_CACHE"], True)
 
 
 @pytest.fixture(scope="session")

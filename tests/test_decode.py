@@ -99,3 +99,15 @@ def test_file_errors_name_the_file(tmp_path):
         decode_image(tmp_path / "empty.jpg")
     with pytest.raises(DecodeError, match="missing.jpg: file not found"):
         decode_image(tmp_path / "missing.jpg")
+
+
+def test_decoding_threads_leave_pillows_limit_as_it_was(photo):
+    """The local engine decodes in one thread per core; Pillow's limit is process-wide."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    data = encode(photo, "JPEG")
+    before = Image.MAX_IMAGE_PIXELS
+    with ThreadPoolExecutor(8) as pool:
+        sizes = set(pool.map(lambda _: decode_image(data).size, range(800)))
+    assert sizes == {(240, 160)}
+    assert Image.MAX_IMAGE_PIXELS == before  # was left None when two threads' set-and-restore interleaved

@@ -85,21 +85,68 @@ def test_bad_preprocess():
         Preprocess(size=4)
 
 
-def test_onnx_runtime_matches_torch(backend, china, flower, tmp_path, monkeypatch):
-    pytest.importorskip("onnxruntime", reason="the ONNX runtime needs the 'onnx' extra")
-    pytest.importorskip("onnx", reason="exporting needs the 'onnx' extra")
+@pytest.mark.parametrize("model, options", [
+    ("efficientnet-lite0", {}),
+    ("resnet101", {"checkpoint": "random", "preset": "authors"}),  # the paper's backbone at the authors' input
+])
+def test_onnx_runtime_gives_the_eager_embeddings(model, options, china, flower, tmp_path, monkeypatch):
+    """The default CPU runtime: per real photo, cosine >= 0.9999 against eager PyTorch."""
+    from datasetequity.embedding import create_embedding
+    from datasetequity.embedding.onnx_runtime import cosines
+
     monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path))
-    fast = EfficientNetLite0(runtime="onnx")
-    assert fast.model_id != backend.model_id  # never mixed with torch embeddings in a store
+    fast, eager = create_embedding(model, **options), create_embedding(model, runtime="torch", **options)
+    assert fast.runtime == "onnx"  # the default on the CPU
+    assert fast.model_id != eager.model_id  # never mixed with eager embeddings in a store
     batch = np.stack([fast.preprocess(Image.fromarray(a)) for a in (china, flower, china[:, ::-1])])
-    a, b = backend.embed(batch), fast.embed(batch)
-    cosine = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
-    assert b.shape == (3, 1280) and cosine.min() >= 0.999
+    a, b = eager.embed(batch), fast.embed(batch)
+    assert b.shape == a.shape and b.dtype == np.float32
+    assert cosines(a, b).min() >= 0.9999
     assert len(list(tmp_path.glob("*.onnx"))) == 1
-    again = EfficientNetLite0(runtime="onnx").embed(batch[:1])  # reuses the cached export
+    again = create_embedding(model, **options).embed(batch[:1], threads=1)  # the cached graph, another thread count
     np.testing.assert_allclose(again[0], b[0], rtol=1e-4, atol=1e-5)
-    with pytest.raises(ValueError, match="runtime must be"):
+
+
+def test_onnx_export_needs_no_onnx_package(china, tmp_path, monkeypatch):
+    """The default install has onnxruntime but not onnx; exporting must work without it."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx raises ImportError
+    monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path))
+    batch = EfficientNetLite0().preprocess(Image.fromarray(china))[None]
+    got, expected = EfficientNetLite0().embed(batch), EfficientNetLite0(runtime="torch").embed(batch)
+    assert np.dot(got[0], expected[0]) / np.linalg.norm(got[0]) / np.linalg.norm(expected[0]) >= 0.9999
+    from torch.onnx._internal.torchscript_exporter import onnx_proto_utils
+
+    assert onnx_proto_utils._add_onnxscript_fn.__name__ == "_add_onnxscript_fn"  # torch's own again afterwards
+
+
+def test_an_export_that_computes_something_else_is_refused(tmp_path, monkeypatch):
+    class Drifting(EfficientNetLite0):
+        """Eager PyTorch adds noise the traced graph does not have: the check must see it."""
+
+        def forward_with(self, network, batch):
+            import torch
+
+            features = network.features(batch)
+            if not torch.jit.is_tracing():
+                features = features + torch.randn(features.shape, generator=torch.Generator().manual_seed(1))
+            return features
+
+    monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path))
+    backend = Drifting(runtime="onnx")
+    with pytest.raises(ValueError, match="does not reproduce eager PyTorch.*--runtime torch"):
+        backend.embed(np.zeros((1, 3, 224, 224), np.float32))
+    assert not list(tmp_path.glob("*.onnx*"))  # nothing half-checked left in the cache
+
+
+def test_runtime_choices():
+    with pytest.raises(ValueError, match="runtime must be one of"):
         EfficientNetLite0(runtime="tensorrt")
+    with pytest.raises(ValueError, match="runs on the CPU"):
+        EfficientNetLite0(runtime="onnx", device="cuda")
+    assert EfficientNetLite0(runtime="torch").model_id != EfficientNetLite0().model_id
+    assert "runtime" not in EfficientNetLite0(runtime="torch").config()  # eager ids are what they were before runtimes
 
 
 def _tuned_checkpoint(path, scale=1.5):
@@ -124,7 +171,7 @@ def test_model_id_covers_the_checkpoints_content(tmp_path):
     assert EfficientNetLite0(checkpoint=tmp_path / "a.pth").model_id not in (tuned, default)
     # The bundled weights named by their path keep the default id.
     assert EfficientNetLite0(checkpoint=efficientnet_lite0_weights()).model_id == default
-    assert EfficientNetLite0(runtime="onnx").model_id != default
+    assert EfficientNetLite0(runtime="torch").model_id != default
     with pytest.warns(DeprecationWarning, match="checkpoint"):
         assert EfficientNetLite0(weights=tmp_path / "copy.pth").model_id == tuned
 
@@ -161,7 +208,7 @@ def test_model_id_does_not_change_when_the_network_reveals_its_size():
             self.dim = 7  # as timm and open_clip backends learn it from the model
             return torch.nn.Identity()
 
-        def _forward(self, batch):
+        def forward_with(self, network, batch):
             return batch.flatten(1)[:, :7]
 
     backend = Learns(checkpoint=None)

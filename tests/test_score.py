@@ -155,3 +155,52 @@ def test_a_bank_made_with_the_removed_fft_backend_still_loads_and_scores(sample_
     with pytest.raises(ValueError, match="fft t-SNE backend was removed"):
         analyze(sample_folder, tmp_path / "new", progress=False, tsne_backend="fft")
     assert not (tmp_path / "new").exists()
+
+
+def test_a_bank_of_the_eager_release_scores_on_eager_pytorch_and_a_rerun_never_mixes(sample_folder, tmp_path, monkeypatch, caplog):
+    """Banks written before ONNX Runtime became the CPU default recorded no runtime and ran eager
+    PyTorch: they score with it; rerunning analyze on such a folder resumes with eager PyTorch, and
+    asking for ONNX embeds everything again: one bank never mixes the two runtimes' embeddings."""
+    import json
+    import logging
+
+    from datasetequity.embed_config import EmbedConfig
+    from datasetequity.embedding import EfficientNetLite0
+
+    images = tmp_path / "images"
+    shutil.copytree(sample_folder / "night", images / "night")
+    shutil.copytree(sample_folder / "flower", images / "flower")
+    original = EmbedConfig.record
+
+    def as_the_earlier_release(self, backend):
+        record = original(self, backend)
+        record["embed"]["runtime"] = None  # what the release before wrote for eager PyTorch
+        return record
+
+    with monkeypatch.context() as earlier_release:
+        earlier_release.setattr(EmbedConfig, "record", as_the_earlier_release)
+        analyze(images, tmp_path / "run", progress=False, projection="pca", runtime="torch")
+    old = json.loads((tmp_path / "run" / "bank.json").read_text())["model"]
+    assert old["embed"]["runtime"] is None and "runtime" not in old and old["id"] == EfficientNetLite0(runtime="torch").model_id
+    assert EfficientNetLite0().runtime == "onnx"  # the default now
+    table = score(tmp_path / "run", images, progress=False).set_index("sample_id")
+    assert (table["nearest_id"] == table.index).all() and (table["nn_distance"] < 1e-3).all()  # rebuilt as eager PyTorch
+
+    with caplog.at_level(logging.WARNING, logger="datasetequity"):
+        resumed = analyze(images, tmp_path / "run", progress=False, projection="pca")
+    # Rerun under the new default: the folder's eager embeddings are reused, with their runtime.
+    assert resumed.embedded == 0 and resumed.bank.meta["model"]["id"] == old["id"]
+    assert resumed.bank.meta["model"]["embed"]["runtime"] == "torch"
+    assert "made with runtime torch: resuming with torch (pass --runtime onnx" in caplog.text
+    # Asked for ONNX Runtime: every image again; none of the eager embeddings enter its bank.
+    rerun = analyze(images, tmp_path / "run", progress=False, projection="pca", runtime="onnx")
+    assert rerun.embedded == 15
+    new = rerun.bank.meta["model"]
+    assert new["embed"]["runtime"] == "onnx" and new["id"] == EfficientNetLite0().model_id != old["id"]
+    assert bank_embeddings(rerun.bank, tmp_path / "run").shape == (15, 1280)
+    store = json.loads((tmp_path / "run" / "store" / new["id"] / "store.json").read_text())
+    assert store["config"]["runtime"] == "onnx"  # the bank's store holds ONNX Runtime's embeddings only
+    again = score(tmp_path / "run", images, progress=False).set_index("sample_id")
+    assert (again["nearest_id"] == again.index).all() and (again["nn_distance"] < 1e-3).all()
+    # Now the folder holds both: the default's own embeddings are used, nothing is resumed from the other.
+    assert analyze(images, tmp_path / "run", progress=False, projection="pca").bank.meta["model"]["id"] == new["id"]

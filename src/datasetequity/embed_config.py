@@ -59,8 +59,11 @@ class EmbedConfig:
     checkpoint: str | None = _option(None, "network weights to load instead of the backend's own (a state-dict file; "
                                      "resnet101 also 'imagenet'/'random', timm 'pretrained'/'random'); its content is "
                                      "part of the model id", type=str)
-    runtime: str | None = _option(None, "efficientnet-lite0 on ONNX Runtime: about 1.7x eager PyTorch on CPU "
-                                  "(extra 'onnx'); default torch", choices=RUNTIMES)
+    runtime: str | None = _option(None, "inference runtime: onnx (the network exported once to ONNX, checked against "
+                                  "PyTorch and run by ONNX Runtime on the CPU) or torch (eager PyTorch) (default: onnx on "
+                                  "the CPU with the local engine for efficientnet-lite0, resnet101, clip-vit-b32 and "
+                                  "dinov2-*, else torch); part of the model id",
+                                  choices=RUNTIMES)
     preset: str | None = _option(None, "resnet101 preprocessing preset: imagenet (default) or authors "
                                  "(384x384, Normalize(0.5, 0.5))", choices=("imagenet", "authors"))
     resize: str = _option("squash", "efficientnet-lite0 input: squash the whole frame to a square, or center-crop "
@@ -71,7 +74,9 @@ class EmbedConfig:
     device: str = _option("cpu", "torch device: cpu, cuda, cuda:1, mps (default: %(default)s)")
     batch_size: int | None = _option(None, "images per inference batch (default: 8 on CPU, where larger batches run "
                                      "slower, 64 on CUDA)", type=int)
-    workers: int | None = _option(None, "DataLoader decode workers (default: 0 for small inputs, else up to 4)", type=int)
+    workers: int | None = _option(None, "DataLoader decode worker processes, inference in the main process (default on the "
+                                  "CPU: none, one thread per core decodes and embeds its own batches; on a GPU: 0 for "
+                                  "small inputs, else up to 4)", type=int)
     max_pixels: int | None = _option(None, "refuse images with more pixels (default: 178,956,970, as Pillow)", type=int)
     store_dtype: str = _option("float32", "embedding storage type (default: %(default)s)", choices=STORE_DTYPES)
     shard_size: int = _option(1024, "embeddings per store shard, the most a kill can lose (default: %(default)s)", type=int)
@@ -109,8 +114,8 @@ class EmbedConfig:
             _check_str(self.ray_address, "ray_address")
         _check_int(self.ray_actors, "ray_actors", 1, optional=True)
         # Options that only one backend or engine reads are refused elsewhere, not dropped.
-        if self.runtime == "onnx" and self.model != DEFAULT_MODEL:
-            raise ValueError(f"runtime 'onnx' is available for {DEFAULT_MODEL} only, not {self.model!r}")
+        if self.runtime == "onnx" and not self.device.startswith("cpu"):
+            raise ValueError(f"runtime 'onnx' runs on the CPU; device {self.device!r} runs eager PyTorch (runtime 'torch')")
         if self.preset is not None and self.model != "resnet101":
             raise ValueError(f"preset applies to resnet101 only; {self.model!r} brings its own preprocessing")
         if self.model != DEFAULT_MODEL:
@@ -163,6 +168,8 @@ class EmbedConfig:
             options["checkpoint"] = self.checkpoint
         if self.runtime is not None:
             options["runtime"] = self.runtime
+        elif self.engine == "ray":
+            options["runtime"] = "torch"  # Ray's model actors may hold GPUs, where eager PyTorch runs
         if self.preset is not None:
             options["preset"] = self.preset
         return options
@@ -179,6 +186,7 @@ class EmbedConfig:
         from pathlib import Path
 
         rebuild = {name: getattr(self, name) for name in _MODEL_FIELDS}
+        rebuild["runtime"] = backend.runtime  # what ran, not "auto": score runs the same
         if self.checkpoint is not None and Path(self.checkpoint).is_file():
             rebuild["checkpoint"] = str(Path(self.checkpoint).resolve())
         return {"id": backend.model_id, **backend.config(), "dim": backend.resolve_dim(), "view_combine": self.view_combine,
@@ -199,6 +207,9 @@ class EmbedConfig:
                     rebuild["image_size"] = preprocess["size"]
             if record.get("runtime"):
                 rebuild["runtime"] = record["runtime"]
+        if rebuild.get("runtime") is None:
+            # Written before ONNX Runtime became the default on the CPU: those banks ran eager PyTorch.
+            rebuild["runtime"] = "torch"
         rebuild["view_combine"] = record.get("view_combine", "mean")
         unchanging = {name for name in _MODEL_FIELDS} | {"view_combine"}
         changed = sorted(set(overrides) & unchanging)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import os
+import threading
 import warnings
 from pathlib import Path
 
@@ -109,41 +110,54 @@ def decode_image(source, *, max_pixels: int = DEFAULT_MAX_PIXELS, draft_size: tu
         return _decode_stream(handle, label, max_pixels, draft_size)
 
 
-def _decode_stream(stream, label: str, max_pixels: int, draft_size):
-    from PIL import Image, ImageOps, UnidentifiedImageError
+# Pillow's bomb limit and the warnings filters are process-wide: decoding threads (the local
+# engine runs one per core) must not interleave setting and restoring them, or one thread's
+# "previous" value is another's temporary one and the user's limit is lost.
+_PILLOW_GLOBALS = threading.Lock()
 
-    previous_limit = Image.MAX_IMAGE_PIXELS
+
+def _open(stream, label: str):
+    from PIL import Image, UnidentifiedImageError
+
+    with _PILLOW_GLOBALS:
+        previous_limit = Image.MAX_IMAGE_PIXELS
+        try:
+            # Our own check (in _decode_stream) is the one that applies; keep Pillow's, made when
+            # it reads the header, from firing first.
+            Image.MAX_IMAGE_PIXELS = None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                return Image.open(stream)
+        except UnidentifiedImageError:
+            raise DecodeError(f"{label}: not a recognised image format") from None
+        except OSError as error:
+            raise DecodeError(f"{label}: cannot be read: {error.strerror or error}") from None
+        finally:
+            Image.MAX_IMAGE_PIXELS = previous_limit
+
+
+def _decode_stream(stream, label: str, max_pixels: int, draft_size):
+    from PIL import ImageOps
+
+    image = _open(stream, label)
+    width, height = image.size
+    if width * height > max_pixels:
+        raise DecodeError(
+            f"{label}: {width}x{height} = {width * height:,} pixels is above the limit of {max_pixels:,} "
+            "(decompression-bomb guard; raise max_pixels / --max-pixels to allow it)"
+        )
+    if width == 0 or height == 0:
+        raise DecodeError(f"{label}: image has zero size {width}x{height}")
+    if draft_size is not None and image.format == "JPEG":
+        wanted = draft_size(width, height) if callable(draft_size) else draft_size
+        if wanted is not None:
+            image.draft("RGB", tuple(int(v) for v in wanted))
     try:
-        # Our own check below is the one that applies; keep Pillow's from firing first.
-        Image.MAX_IMAGE_PIXELS = None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            try:
-                image = Image.open(stream)
-            except UnidentifiedImageError:
-                raise DecodeError(f"{label}: not a recognised image format") from None
-            except OSError as error:
-                raise DecodeError(f"{label}: cannot be read: {error.strerror or error}") from None
-            width, height = image.size
-            if width * height > max_pixels:
-                raise DecodeError(
-                    f"{label}: {width}x{height} = {width * height:,} pixels is above the limit of {max_pixels:,} "
-                    "(decompression-bomb guard; raise max_pixels / --max-pixels to allow it)"
-                )
-            if width == 0 or height == 0:
-                raise DecodeError(f"{label}: image has zero size {width}x{height}")
-            if draft_size is not None and image.format == "JPEG":
-                wanted = draft_size(width, height) if callable(draft_size) else draft_size
-                if wanted is not None:
-                    image.draft("RGB", tuple(int(v) for v in wanted))
-            try:
-                image.load()
-                image = ImageOps.exif_transpose(image)
-                return _to_rgb(image)
-            except DecodeError:
-                raise
-            except (OSError, SyntaxError, ValueError) as error:
-                reason = str(error) or type(error).__name__
-                raise DecodeError(f"{label}: cannot decode {image.format or 'image'}: {reason}") from None
-    finally:
-        Image.MAX_IMAGE_PIXELS = previous_limit
+        image.load()
+        image = ImageOps.exif_transpose(image)
+        return _to_rgb(image)
+    except DecodeError:
+        raise
+    except (OSError, SyntaxError, ValueError) as error:
+        reason = str(error) or type(error).__name__
+        raise DecodeError(f"{label}: cannot decode {image.format or 'image'}: {reason}") from None

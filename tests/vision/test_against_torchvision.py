@@ -34,7 +34,7 @@ def test_plain_resnet101_equals_torchvisions(tmp_path, preset):
                 module.weight.uniform_(0.5, 1.5)
                 module.bias.uniform_(-0.1, 0.1)
     torch.save(reference.state_dict(), tmp_path / "resnet101.pth")
-    ours = ResNet101(checkpoint=tmp_path / "resnet101.pth", preset=preset)
+    ours = ResNet101(checkpoint=tmp_path / "resnet101.pth", preset=preset, runtime="torch")  # the network itself
     batch = np.stack([ours.preprocess(im) for im in _photos()])
     features = ours.embed(batch)
     reference.fc = torch.nn.Identity()
@@ -108,3 +108,23 @@ def test_optional_backend_analyze_and_score_end_to_end(model, make, sample_folde
     np.testing.assert_allclose(ours, reference, rtol=1e-4, atol=1e-5)
     table = score(out, sample_folder / "night", progress=False)
     assert (table["nn_distance"] < 1e-3).all()
+
+
+@pytest.mark.parametrize("model, make", [
+    ("clip-vit-b32", lambda p: _clip_checkpoint("ViT-B-32", p)),
+    ("open_clip:RN50", lambda p: _clip_checkpoint("RN50", p)),
+    ("timm:resnet18", lambda p: _timm_checkpoint("resnet18", p)),
+    ("dinov2-small", lambda p: _timm_checkpoint("vit_small_patch14_dinov2.lvd142m", p)),
+])
+def test_every_torch_backend_on_onnx_runtime_gives_the_eager_embeddings(model, make, tmp_path, monkeypatch):
+    """--runtime onnx for the optional backends: per real photo, cosine >= 0.9999 against eager PyTorch."""
+    from datasetequity.embed_config import EmbedConfig
+    from datasetequity.embedding.onnx_runtime import cosines
+
+    monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path / "cache"))
+    checkpoint = str(make(tmp_path / "weights.pth"))
+    fast = EmbedConfig(model=model, checkpoint=checkpoint, runtime="onnx").create_backend()
+    eager = EmbedConfig(model=model, checkpoint=checkpoint, runtime="torch").create_backend()
+    batch = np.stack([eager.preprocess(im) for im in _photos()])
+    assert fast.model_id != eager.model_id
+    assert cosines(eager.embed(batch), fast.embed(batch)).min() >= 0.9999

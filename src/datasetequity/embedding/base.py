@@ -121,14 +121,23 @@ class EmbeddingBackend(abc.ABC):
     ``checkpoint`` is a file of network weights, or one of the subclass's
     ``checkpoint_tags`` (``"imagenet"``, ``"random"``, ...); a file's content is part of
     the model id (:meth:`config`).
+
+    ``runtime`` is ``"torch"`` (eager PyTorch) or ``"onnx"`` (the same network exported to ONNX
+    and run by ONNX Runtime on the CPU, :mod:`.onnx_runtime`); ``"auto"`` picks ONNX on the CPU
+    for backends whose ONNX embeddings are tested equal to eager ones on real photos
+    (``onnx_by_default``), else torch. ONNX has its own model id, so the two never mix in a store.
     """
 
     name = "backend"
     dim = 0
     checkpoint_tags: tuple = ()
     default_checkpoint = None
+    runtimes = ("torch", "onnx")
+    # True where tests check ONNX Runtime against eager PyTorch on real photos (cosine >= 0.9999).
+    onnx_by_default = False
 
-    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None):
+    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None,
+                 runtime: str = "auto"):
         if weights is not None:
             import warnings
 
@@ -145,7 +154,20 @@ class EmbeddingBackend(abc.ABC):
         if self.checkpoint is not None and not self.checkpoint_file() and not self._is_tag(str(self.checkpoint)):
             expected = f" or one of {list(self.checkpoint_tags)}" if self.checkpoint_tags else ""
             raise FileNotFoundError(f"checkpoint {str(self.checkpoint)!r} does not exist; expected a file of weights{expected}")
+        self.runtime = self._resolve_runtime(runtime)
         self._network = None
+
+    def _resolve_runtime(self, runtime) -> str:
+        if runtime == "auto":
+            from .onnx_runtime import onnxruntime_available
+
+            cpu = str(self.device).startswith("cpu")
+            return "onnx" if self.onnx_by_default and cpu and onnxruntime_available() else "torch"
+        if runtime not in self.runtimes:
+            raise ValueError(f"runtime must be one of {['auto', *self.runtimes]}, got {runtime!r}")
+        if runtime == "onnx" and not str(self.device).startswith("cpu"):
+            raise ValueError(f"runtime 'onnx' runs on the CPU; device {self.device!r} runs eager PyTorch (runtime 'torch')")
+        return runtime
 
     def _is_tag(self, text: str) -> bool:
         return text in self.checkpoint_tags
@@ -173,7 +195,10 @@ class EmbeddingBackend(abc.ABC):
     def config(self) -> dict:
         """Everything that changes the numbers an image maps to: model, preprocessing, and
         the checkpoint's content (its BLAKE2b, not its path)."""
-        return {"model": self.name, "dim": self._id_dim, "preprocess": asdict(self.preprocess), **self._checkpoint_record()}
+        config = {"model": self.name, "dim": self._id_dim, "preprocess": asdict(self.preprocess), **self._checkpoint_record()}
+        if self.runtime != "torch":
+            config["runtime"] = self.runtime  # torch ids stay what they were before runtimes existed
+        return config
 
     @property
     def model_id(self) -> str:
@@ -198,11 +223,29 @@ class EmbeddingBackend(abc.ABC):
         """Build the network (called once, on first use) and return it."""
 
     @abc.abstractmethod
-    def _forward(self, batch):
-        """Features (N, dim) of a preprocessed batch already on the device."""
+    def forward_with(self, network, batch):
+        """Features (N, dim) that ``network`` (this backend's network, or its copy being exported)
+        computes from a preprocessed batch already on its device."""
 
-    def embed(self, batch) -> np.ndarray:
-        """Embed a batch (torch tensor or array, N x 3 x H x W) -> float32 array (N, dim)."""
+    def _forward(self, batch):
+        return self.forward_with(self.network, batch)
+
+    def embed(self, batch, *, threads: int | None = None) -> np.ndarray:
+        """Embed a batch (torch tensor or array, N x 3 x H x W) -> float32 array (N, dim).
+
+        ``threads``: ONNX Runtime's intra-op threads for this call (default: torch's thread
+        count); eager PyTorch uses torch's own setting (``torch.set_num_threads``). Safe to call
+        from several threads at once.
+        """
+        if self.runtime == "onnx":
+            from .onnx_runtime import onnx_session
+
+            if threads is None:
+                import torch
+
+                threads = torch.get_num_threads()
+            array = batch.numpy() if hasattr(batch, "numpy") else np.asarray(batch)
+            return onnx_session(self, threads).run(None, {"images": np.ascontiguousarray(array, dtype=np.float32)})[0]
         import torch
 
         if not isinstance(batch, torch.Tensor):

@@ -22,18 +22,23 @@ class OpenCLIP(EmbeddingBackend):
     checkpoint : str, default="openai"
         open_clip's pretrained tag (downloaded to its cache on first use), a checkpoint
         file, or "random" (tests). ``pretrained`` is the old name.
+    runtime : {"auto", "torch", "onnx"}, default="auto"
+        ``"auto"`` is eager PyTorch: ``"onnx"`` exports the tower and checks it against eager
+        PyTorch on a probe image, but has not been run on real CLIP weights here (open_clip
+        needs torchvision, which does not install beside the CPU torch wheel).
     """
 
     name = "clip"
     default_checkpoint = "openai"
 
     def __init__(self, architecture: str = "ViT-B-32", *, checkpoint=None, preprocess: Preprocess | None = None,
-                 device: str = "cpu", weights=None, image_size: int = 224, pretrained=None):
+                 device: str = "cpu", weights=None, image_size: int = 224, pretrained=None, runtime: str = "auto"):
         preprocess = preprocess or Preprocess(size=image_size, resize="center-crop", mean=CLIP_MEAN, std=CLIP_STD, crop_fraction=1.0)
         self.architecture = architecture
         self.name = f"open_clip:{architecture}"
         self.dim = _KNOWN_DIMS.get(architecture)  # otherwise read from the model when it is built
-        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights)
+        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights,
+                         runtime=runtime)
 
     def _is_tag(self, text: str) -> bool:
         # open_clip names its pretrained weights freely ("openai", "laion2b_s34b_b79k");
@@ -51,10 +56,10 @@ class OpenCLIP(EmbeddingBackend):
         self.dim = int(model.visual.output_dim)
         return model.eval()
 
-    def _forward(self, batch):
+    def forward_with(self, network, batch):
         import torch
 
-        features = self.network.encode_image(batch.contiguous())
+        features = network.encode_image(batch.contiguous())
         return torch.nn.functional.normalize(features.float(), dim=-1)
 
 

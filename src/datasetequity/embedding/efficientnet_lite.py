@@ -125,23 +125,15 @@ class EfficientNetLite0(EmbeddingBackend):
         Another checkpoint with the same parameter names (default: the bundled one). Its
         content is part of the model id, so its embeddings never mix with the bundled
         model's in a store.
-    runtime : {"torch", "onnx"}, default="torch"
-        ``"onnx"`` exports the network once to ONNX (cached under
-        ``$DATASETEQUITY_CACHE``, default ``~/.cache/datasetequity``) and runs it with ONNX
-        Runtime on the CPU (extra ``onnx``): 1.7x eager PyTorch here, embeddings equal to
-        cosine >= 0.999 (tested). It has its own model id, so the two never mix in a store.
+    runtime : {"auto", "torch", "onnx"}, default="auto"
+        ``"auto"``: ONNX Runtime on the CPU (exported once, cached, checked against eager
+        PyTorch; embeddings equal to cosine >= 0.9999 on real photos, tested), eager PyTorch
+        on a GPU. See :class:`EmbeddingBackend`.
     """
 
     name = "efficientnet-lite0"
     dim = 1280
-
-    def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, runtime: str = "torch",
-                 weights=None):
-        if runtime not in ("torch", "onnx"):
-            raise ValueError(f"runtime must be 'torch' or 'onnx', got {runtime!r}")
-        super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint, weights=weights)
-        self.runtime = runtime
-        self._session = None
+    onnx_by_default = True
 
     def checkpoint_path(self) -> Path:
         """The file the network loads: the given checkpoint, else the bundled one."""
@@ -156,62 +148,6 @@ class EfficientNetLite0(EmbeddingBackend):
             return {}
         return super()._checkpoint_record()
 
-    def config(self) -> dict:
-        config = super().config()
-        if self.runtime != "torch":
-            config["runtime"] = self.runtime
-        return config
-
-    def _onnx_session(self):
-        """Export (once, cached by weights and input size) and open an ONNX Runtime session."""
-        if self._session is None:
-            import hashlib
-            import os
-            import warnings
-
-            import torch
-
-            from .._io import atomic_path
-            from .._optional import require
-
-            ort = require("onnxruntime", "onnx")
-            from .base import checkpoint_digest
-
-            key = hashlib.blake2b(f"{checkpoint_digest(self.checkpoint_path())}:{self.preprocess.size}".encode(), digest_size=6).hexdigest()
-            cache = Path(os.environ.get("DATASETEQUITY_CACHE", Path.home() / ".cache" / "datasetequity"))
-            path = cache / f"efficientnet-lite0-{self.preprocess.size}-{key}.onnx"
-            if not path.is_file():
-                require("onnx", "onnx")
-                network = self.network.to(memory_format=torch.contiguous_format)
-
-                class Features(torch.nn.Module):
-                    def __init__(self, inner):
-                        super().__init__()
-                        self.inner = inner
-
-                    def forward(self, x):
-                        return self.inner.features(x)
-
-                example = torch.zeros(2, 3, self.preprocess.size, self.preprocess.size)
-                with atomic_path(path) as tmp, warnings.catch_warnings():
-                    # The trace fixes the "SAME" padding for this input size, which the model id includes.
-                    warnings.simplefilter("ignore")
-                    torch.onnx.export(Features(network).eval(), (example,), str(tmp), input_names=["images"], output_names=["features"],
-                                      dynamic_axes={"images": {0: "batch"}, "features": {0: "batch"}}, opset_version=17, dynamo=False)
-                network.to(memory_format=torch.channels_last)
-            options = ort.SessionOptions()
-            options.intra_op_num_threads = torch.get_num_threads()
-            self._session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        return self._session
-
-    def embed(self, batch):
-        if self.runtime == "torch":
-            return super().embed(batch)
-        import numpy as np
-
-        array = batch.numpy() if hasattr(batch, "numpy") else np.asarray(batch)
-        return self._onnx_session().run(None, {"images": np.ascontiguousarray(array, dtype=np.float32)})[0]
-
     def _build(self):
         import torch
 
@@ -221,8 +157,8 @@ class EfficientNetLite0(EmbeddingBackend):
         load_state_dict(network, self.checkpoint_path(), self.name)
         return network.eval().to(self.device).to(memory_format=torch.channels_last)
 
-    def _forward(self, batch):
-        return self.network.features(batch)
+    def forward_with(self, network, batch):
+        return network.features(batch)
 
     def classify(self, batch):
         """ImageNet logits (N, 1000) of a preprocessed batch; proves weights and preprocessing."""

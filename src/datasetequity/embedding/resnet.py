@@ -113,18 +113,24 @@ class ResNet101(EmbeddingBackend):
         ``"imagenet"``: torchvision's download in the torch hub cache (:func:`hub_checkpoint`),
         refused with a message saying where to put one when there is none; ``"random"``:
         seeded random initialisation (tests). Runs on CPU and CUDA (``device``).
+    runtime : {"auto", "torch", "onnx"}, default="auto"
+        ``"auto"``: ONNX Runtime on the CPU (checked against eager PyTorch; 2x its speed at the
+        authors' 384-pixel preset here, benchmarks/results/backend_throughput.md), eager PyTorch
+        on a GPU. See :class:`EmbeddingBackend`.
     """
 
     name = "resnet101"
     dim = 2048
+    onnx_by_default = True
     checkpoint_tags = ("imagenet", "random")
     default_checkpoint = "imagenet"
 
     def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, preset: str = "imagenet",
-                 weights=None):
+                 weights=None, runtime: str = "auto"):
         if preset not in PRESETS:
             raise ValueError(f"resnet101 preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        super().__init__(preprocess=preprocess or PRESETS[preset], device=device, checkpoint=checkpoint, weights=weights)
+        super().__init__(preprocess=preprocess or PRESETS[preset], device=device, checkpoint=checkpoint, weights=weights,
+                         runtime=runtime)
 
     def checkpoint_file(self) -> Path | None:
         if self.checkpoint == "imagenet":
@@ -143,5 +149,5 @@ class ResNet101(EmbeddingBackend):
             load_state_dict(network, self.checkpoint_file(), self.name)
         return network.eval().to(self.device).to(memory_format=torch.channels_last)
 
-    def _forward(self, batch):
-        return self.network.features(batch)
+    def forward_with(self, network, batch):
+        return network.features(batch)

@@ -18,17 +18,22 @@ class TimmBackend(EmbeddingBackend):
 
     Preprocessing follows the model's own ``pretrained_cfg`` (input size, mean, std,
     crop fraction, interpolation) unless given. ``checkpoint`` is a state-dict file,
-    "pretrained" (timm's hub download, first use only) or "random".
+    "pretrained" (timm's hub download, first use only) or "random". ``runtime="auto"`` is eager
+    PyTorch; ``"onnx"`` exports the model and checks it against eager PyTorch on a probe image,
+    but has not been run here (timm needs torchvision, which does not install beside the CPU
+    torch wheel).
     """
 
     checkpoint_tags = ("pretrained", "random")
     default_checkpoint = "pretrained"
 
-    def __init__(self, model_name: str, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None):
+    def __init__(self, model_name: str, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None,
+                 runtime: str = "auto"):
         self.model_name = model_name
         self.name = f"timm:{model_name}"
         self.dim = _KNOWN_DIMS.get(model_name)  # otherwise read from the model when it is built
-        super().__init__(preprocess=preprocess or self._default_preprocess(), device=device, checkpoint=checkpoint, weights=weights)
+        super().__init__(preprocess=preprocess or self._default_preprocess(), device=device, checkpoint=checkpoint, weights=weights,
+                         runtime=runtime)
 
     def _default_preprocess(self) -> Preprocess:
         timm = require("timm", "timm")
@@ -51,8 +56,8 @@ class TimmBackend(EmbeddingBackend):
         self.dim = int(model.num_features)
         return model.eval().to(self.device)
 
-    def _forward(self, batch):
-        return self.network(batch)
+    def forward_with(self, network, batch):
+        return network(batch)
 
 
 @register_embedding_prefix("timm")

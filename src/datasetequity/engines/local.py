@@ -1,14 +1,29 @@
-"""The local engine: decoding in DataLoader worker processes, inference in this one."""
+"""The local engine, in this process.
+
+On the CPU (unless ``workers`` is given) every core runs one pipeline thread that decodes a
+batch and then embeds it with one inference thread: decoding and inference overlap across the
+threads, every core is busy, and intra-op threads x pipelines never exceed the cores (Pillow,
+numpy and both runtimes release the GIL while they work). The ceiling any split can reach is
+cores / (decode + inference seconds per image on one thread); this one needs no measurement to
+find the split, and measures 0.8-1.0 of that ceiling (benchmarks/results/embedding_throughput.md).
+
+On a GPU, or with ``workers`` given, DataLoader worker processes decode and this process runs
+inference.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import os
+import threading
+from collections import deque
 
 import numpy as np
 
 from .decoding import DecodeItems
 
-__all__ = ["local_batches"]
+__all__ = ["local_batches", "pipeline_threads", "pipelined_batches"]
 
 
 def _collate(items):
@@ -26,12 +41,77 @@ def _worker_init(worker_id: int) -> None:
     detach_from_parent()
 
 
+def pipeline_threads() -> int:
+    """Pipelines to run: torch's thread count (the cores it found, or what the user set with
+    ``torch.set_num_threads`` / ``OMP_NUM_THREADS``), at most the cores this process may use."""
+    import torch
+
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(torch.get_num_threads(), usable))
+
+
 def local_batches(items, backend, config, max_pixels: int):
-    """Yield ``(indices, vectors, bad)`` per batch: decode in workers, embed here."""
+    """Yield ``(indices, vectors, bad)`` per batch, in item order."""
+    batch_size = config.resolved_batch_size()
+    if config.workers is None and str(backend.device).startswith("cpu"):
+        yield from pipelined_batches(items, backend, batch_size, max_pixels, pipeline_threads())
+        return
+    yield from _loader_batches(items, backend, batch_size, max_pixels, config.workers)
+
+
+@contextlib.contextmanager
+def _torch_threads(count: int):
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def pipelined_batches(items, backend, batch_size: int, max_pixels: int, threads: int):
+    """``threads`` threads, each decoding a batch and embedding it with one inference thread.
+
+    At most two batches per thread are in flight; results come back in item order. Closing the
+    generator (an interrupted run) cancels what has not started and waits for what has.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    readers = threading.local()
+
+    def embed_batch(start: int):
+        if not hasattr(readers, "items"):  # a reader per thread: it keeps the Parquet row group / tar run it read last
+            readers.items = DecodeItems(items, backend.preprocess, max_pixels, run_length=batch_size)
+        decoded = [readers.items[k] for k in range(start, min(start + batch_size, len(items)))]
+        good = [(k, array) for k, array, error in decoded if error is None]
+        bad = [(k, error) for k, _, error in decoded if error is not None]
+        vectors = backend.embed(np.stack([a for _, a in good]), threads=1) if good else None
+        return [k for k, _ in good], vectors, bad
+
+    starts = iter(range(0, len(items), batch_size))
+    backend.resolve_dim()  # build the network (and its ONNX graph) once, before the threads need it
+    if backend.runtime == "onnx":
+        backend.embed(np.zeros((1, 3, backend.preprocess.size, backend.preprocess.size), np.float32), threads=1)
+    with _torch_threads(1) if backend.runtime == "torch" else contextlib.nullcontext(), ThreadPoolExecutor(threads) as pool:
+        pending = deque(pool.submit(embed_batch, start) for start in itertools.islice(starts, 2 * threads))
+        try:
+            while pending:
+                result = pending.popleft().result()
+                following = next(starts, None)
+                if following is not None:
+                    pending.append(pool.submit(embed_batch, following))
+                yield result
+        finally:
+            for future in pending:
+                future.cancel()
+
+
+def _loader_batches(items, backend, batch_size: int, max_pixels: int, workers):
+    """Decode in DataLoader worker processes, embed here."""
     from torch.utils.data import DataLoader
 
-    batch_size = config.resolved_batch_size()
-    workers = config.workers
     if workers is None:
         workers = 0 if len(items) < 4 * batch_size else min(4, os.cpu_count() or 1)
     loader = DataLoader(

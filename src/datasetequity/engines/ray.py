@@ -62,11 +62,12 @@ class _EmbedActor:
 
 def actor_options(backend, *, gpu: bool) -> dict:
     """What a model actor needs to rebuild ``backend`` exactly: everything in its model id."""
-    options = {"preprocess": backend.preprocess, "device": "auto" if gpu else "cpu"}
+    # The runtime always: an actor left to "auto" could pick another than the driver's, and put
+    # one runtime's embeddings under the other's model id. ONNX Runtime runs on the CPU.
+    runtime = getattr(backend, "runtime", "torch")
+    options = {"preprocess": backend.preprocess, "device": "auto" if gpu and runtime == "torch" else "cpu", "runtime": runtime}
     if backend.checkpoint is not None:
         options["checkpoint"] = str(backend.checkpoint)  # its content is in the model id
-    if getattr(backend, "runtime", "torch") != "torch":
-        options["runtime"] = backend.runtime  # else actors would run torch under the ONNX model id
     return options
 
 

@@ -4,6 +4,7 @@ record every skipped input (``AnalysisResult.errors``)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import logging
 import time
@@ -56,6 +57,29 @@ def write_errors(path: Path, errors) -> None:
             writer.writerows([printable_name(str(field)) for field in row] for row in errors)
 
 
+def _runtime_the_folder_was_made_with(root: Path, backend) -> str | None:
+    """The runtime of embeddings this run folder already holds for this very model (same name,
+    checkpoint and preprocessing) under another runtime, when it holds none under the chosen one:
+    most often a run of an earlier release (eager PyTorch) rerun under the ONNX default, or a run
+    started on a GPU resumed on a CPU. None when there is nothing to resume."""
+    import json
+
+    def apart_from_runtime(config: dict) -> dict:
+        return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "runtime"}
+
+    if not root.is_dir() or any((root / backend.model_id).glob("shard-*.parquet")):
+        return None
+    mine = apart_from_runtime(backend.config())
+    for folder in sorted(root.iterdir()):
+        try:
+            other = json.loads((folder / "store.json").read_text()).get("config") or {}
+        except (OSError, ValueError):
+            continue
+        if apart_from_runtime(other) == mine and any(folder.glob("shard-*.parquet")):
+            return other.get("runtime", "torch")
+    return None
+
+
 def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file: str | None = "errors.csv",
                   expected_model_id: str | None = None):
     from ..image_decode import DEFAULT_MAX_PIXELS
@@ -68,6 +92,15 @@ def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, pro
     # The backend (and its checkpoint's digest) before any image is read: a wrong model,
     # checkpoint or option stops here.
     backend = config.create_backend()
+    if config.runtime is None:
+        # Resume with the runtime the folder's embeddings were made with: a bank never mixes two
+        # runtimes, and embedding everything again because a default changed would lose hours.
+        earlier = _runtime_the_folder_was_made_with(out / "store", backend)
+        if earlier is not None and earlier != backend.runtime:
+            log.warning("%s holds this model's embeddings made with runtime %s: resuming with %s (pass --runtime %s to "
+                        "embed again with it)", out, earlier, earlier, backend.runtime)
+            config = dataclasses.replace(config, runtime=earlier)
+            backend = config.create_backend()
     model_id = backend.model_id
     if expected_model_id is not None and model_id != expected_model_id:
         raise ValueError(f"these settings build the model id {model_id!r}, but the bank's model is {expected_model_id!r}; "

@@ -1,0 +1,158 @@
+"""Any torch backend on ONNX Runtime: export once, cache the graph, check it against eager PyTorch.
+
+The graph is exported with PyTorch's TorchScript exporter and cached under
+``$DATASETEQUITY_CACHE`` (default ``~/.cache/datasetequity``), keyed by everything that changes it:
+the backend's config (model, preprocessing, the checkpoint's content), the opset, and the torch and
+onnxruntime versions. A fresh export is kept only when ONNX Runtime reproduces eager PyTorch on a
+probe batch (cosine >= :data:`MIN_COSINE` per image): a graph that computes something else is
+refused with a message, never used.
+
+Exporting needs no ``onnx`` package: the exporter imports it only to insert onnxscript custom
+functions, which these networks do not have, so when ``onnx`` is missing that step is skipped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["MIN_COSINE", "OPSET", "cache_folder", "onnx_session", "onnxruntime_available"]
+
+OPSET = 17
+# What "the same embeddings" means for a runtime: per image, against eager PyTorch.
+MIN_COSINE = 0.9999
+_SESSIONS: dict[tuple, object] = {}
+_LOCK = threading.Lock()
+
+
+def onnxruntime_available() -> bool:
+    """Whether ``onnxruntime`` can be imported (it is a core dependency; a platform without a
+    wheel falls back to eager PyTorch)."""
+    import importlib.util
+
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+def cache_folder() -> Path:
+    return Path(os.environ.get("DATASETEQUITY_CACHE") or Path.home() / ".cache" / "datasetequity")
+
+
+def _graph_key(backend) -> str:
+    import onnxruntime
+    import torch
+
+    key = {"config": backend.config(), "opset": OPSET, "torch": torch.__version__, "onnxruntime": onnxruntime.__version__}
+    return hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=8).hexdigest()
+
+
+def graph_path(backend) -> Path:
+    """Where ``backend``'s exported graph is cached."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in backend.name)
+    return cache_folder() / f"{safe}-{backend.preprocess.size}-{_graph_key(backend)}.onnx"
+
+
+@contextlib.contextmanager
+def _exporter_without_onnx():
+    """Let the TorchScript exporter run where the ``onnx`` package is not installed (see the module
+    docstring); with ``onnx`` installed, nothing changes."""
+    try:
+        import onnx  # noqa: F401
+
+        yield
+        return
+    except ImportError:
+        pass
+    try:
+        from torch.onnx._internal.torchscript_exporter import onnx_proto_utils
+    except ImportError:
+        raise ImportError("this torch's ONNX exporter needs the onnx package: pip install onnx "
+                          "(or use --runtime torch)") from None
+    original = onnx_proto_utils._add_onnxscript_fn
+    onnx_proto_utils._add_onnxscript_fn = lambda model_bytes, custom_opsets: model_bytes
+    try:
+        yield
+    finally:
+        onnx_proto_utils._add_onnxscript_fn = original
+
+
+def _probe_batch(size: int) -> np.ndarray:
+    """Two smooth images in the normalised range: the check's input (noise would test nothing a
+    photo exercises, zeros too little)."""
+    y, x = np.mgrid[0:size, 0:size].astype(np.float32) / size
+    first = np.stack([np.sin(6 * x + 1), np.cos(5 * y), np.sin(4 * (x + y))])
+    second = np.stack([np.cos(9 * x * y), 2 * x - 1, 1 - 2 * y])
+    return np.ascontiguousarray(np.stack([first, second]), dtype=np.float32)
+
+
+def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-row cosine similarity of two (n, d) arrays."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)
+
+
+def _export(backend, path: Path) -> None:
+    import copy
+    import warnings
+
+    import torch
+
+    from .._io import atomic_path
+
+    network = copy.deepcopy(backend.network).to("cpu", memory_format=torch.contiguous_format).eval()
+
+    class Features(torch.nn.Module):
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, x):
+            return backend.forward_with(self.inner, x)
+
+    # eval() on the wrapper too: export restores the wrapper's training flag on every submodule
+    # afterwards, and a wrapper left in training mode would switch BatchNorm to batch statistics.
+    wrapper = Features(network).eval()
+    probe = _probe_batch(backend.preprocess.size)
+    with torch.inference_mode():
+        expected = backend.forward_with(network, torch.from_numpy(probe)).float().numpy()
+    with atomic_path(path) as tmp:
+        with warnings.catch_warnings(), _exporter_without_onnx():
+            warnings.simplefilter("ignore")  # the exporter's deprecation and tracer warnings
+            torch.onnx.export(wrapper, (torch.from_numpy(probe),), str(tmp), input_names=["images"], output_names=["features"],
+                              dynamic_axes={"images": {0: "batch"}, "features": {0: "batch"}}, opset_version=OPSET, dynamo=False)
+        got = _open(tmp, threads=1).run(None, {"images": probe})[0]
+        agreement = float(cosines(expected, got).min())
+        if not agreement >= MIN_COSINE:
+            raise ValueError(f"{backend.name} on ONNX Runtime does not reproduce eager PyTorch (cosine {agreement:.6f} < "
+                             f"{MIN_COSINE} on a probe image); use --runtime torch")
+
+
+def _open(path, threads: int):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(1, int(threads))
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3  # ONNX Runtime's own warnings (unused initialisers) are not the user's business
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def onnx_session(backend, threads: int):
+    """An ONNX Runtime session of ``backend``'s network with ``threads`` intra-op threads, exported
+    and checked on first use. Sessions are shared within the process (``run`` is thread-safe)."""
+    from .._optional import require
+
+    require("onnxruntime", "onnx")  # a core dependency; missing only where a platform has no wheel
+    path = graph_path(backend)
+    with _LOCK:
+        key = (str(path), int(threads))
+        if key not in _SESSIONS:
+            if not path.is_file():
+                _export(backend, path)
+            _SESSIONS[key] = _open(path, threads)
+        return _SESSIONS[key]
