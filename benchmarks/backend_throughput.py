@@ -97,6 +97,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--only", default=None, help="comma-separated backends to run (default: all; the default install "
+                        "runs efficientnet-lite0,resnet101)")
+    parser.add_argument("--name", default="backend_throughput", help="results file name (default: %(default)s)")
     parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -104,7 +107,8 @@ def main() -> None:
         return
     runs: dict[tuple[str, str], list[dict]] = {}
     for _ in range(args.repeats):
-        for model, options in BACKENDS:  # side by side: every backend and runtime once per round
+        for model, options in [b for b in BACKENDS if not args.only or b[0] in args.only.split(",")]:  # side by side: every
+            # backend and runtime once per round
             label = model + (f" --preset {options['preset']}" if "preset" in options else "")
             for runtime in RUNTIMES:
                 done = subprocess.run([sys.executable, __file__, "--child", model, json.dumps(options), str(args.images), runtime],
@@ -113,7 +117,7 @@ def main() -> None:
                     raise SystemExit(f"{label} ({runtime}) failed: {done.stderr[-2000:]}")
                 runs.setdefault((label, runtime), []).append(json.loads(done.stdout.strip().splitlines()[-1]))
                 print(label, runtime, runs[label, runtime][-1], flush=True)
-    write_results("backend_throughput", {"machine": machine(), "rows": summarise(runs)}, render(summarise(runs), args))
+    write_results(args.name, {"machine": machine(), "rows": summarise(runs)}, render(summarise(runs), args))
 
 
 RUNTIMES = ("torch", "onnx")

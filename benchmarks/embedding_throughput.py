@@ -141,6 +141,7 @@ def measure_kind(kind: str, folder: Path, args, flops: float) -> dict:
 
     paths = make_folder(folder, kind, args.images)
     default, eager = EfficientNetLite0(), EfficientNetLite0(runtime="torch")
+    eager.network  # built outside inference mode: the authors' loop changes its memory format
     configs = {"previous": EmbedConfig(runtime="torch", workers=2), "default": EmbedConfig()}
     configs.update({f"batch {b}": EmbedConfig(batch_size=b) for b in BATCHES})
     ours(paths[:16], configs["default"])  # warm-up: the export, the page cache

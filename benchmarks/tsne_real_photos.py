@@ -65,7 +65,7 @@ def crops_and_embeddings(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray,
     rng = np.random.default_rng(seed)
     share = 1.0 / np.arange(1, len(scenes) + 1) ** 1.1
     groups = rng.choice(len(scenes), size=n, p=share / share.sum())
-    backend = EfficientNetLite0()
+    backend = EfficientNetLite0(runtime="torch")  # as its results file was measured
     vectors = np.empty((n, backend.dim), dtype=np.float32)
     batch, where = [], []
     for i in tqdm(range(n), desc="crops", unit="img"):

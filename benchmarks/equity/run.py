@@ -235,7 +235,10 @@ def efficientnet_embeddings(images: np.ndarray) -> np.ndarray:
 
     from datasetequity.embedding import EfficientNetLite0
 
-    _BACKEND = _BACKEND or EfficientNetLite0()
+    # Eager PyTorch, pinned: every results file built on these embeddings (equity, likelihoods, peers,
+    # separability, weight_strength, ...) was measured with it; ONNX Runtime, the CPU default since,
+    # gives cosine >= 0.9999 but not the same bits, and these files measure the estimators, not the runtime.
+    _BACKEND = _BACKEND or EfficientNetLite0(runtime="torch")
     # Cached on disk by the images' content and the model id (model, preprocessing, checkpoint
     # digest), so the benchmarks that share these images embed them once.
     import hashlib

@@ -61,8 +61,8 @@ class EmbedConfig:
                                      "part of the model id", type=str)
     runtime: str | None = _option(None, "inference runtime: onnx (the network exported once to ONNX, checked against "
                                   "PyTorch and run by ONNX Runtime on the CPU) or torch (eager PyTorch) (default: onnx on "
-                                  "the CPU with the local engine for efficientnet-lite0, resnet101, clip-vit-b32 and "
-                                  "dinov2-*, else torch); part of the model id",
+                                  "the CPU with the local engine for efficientnet-lite0, resnet101 and clip-vit-b32, else "
+                                  "torch); part of the model id",
                                   choices=RUNTIMES)
     preset: str | None = _option(None, "resnet101 preprocessing preset: imagenet (default) or authors "
                                  "(384x384, Normalize(0.5, 0.5))", choices=("imagenet", "authors"))

@@ -97,11 +97,12 @@ def test_optional_backend_analyze_and_score_end_to_end(model, make, sample_folde
     bank = LikelihoodBank.load(out)
     assert len(bank) == 3 and bank.meta["model"]["embed"]["model"] == model
     assert bank.meta["model"]["checkpoint"]["blake2b"]
+    assert bank.meta["model"]["embed"]["runtime"] == ("onnx" if model == "clip-vit-b32" else "torch")  # the defaults
     # The checkpoint's weights are the ones that ran: the backend's own features equal the
     # library's model loaded from the same file.
     from datasetequity.embed_config import EmbedConfig
 
-    backend = EmbedConfig(model=model, checkpoint=str(checkpoint)).create_backend()
+    backend = EmbedConfig(model=model, checkpoint=str(checkpoint), runtime="torch").create_backend()  # the weights themselves
     image = Image.open(next((sample_folder / "night").glob("*.jpg"))).convert("RGB")
     ours = backend.embed(backend.preprocess(image)[None])[0]
     reference = _reference_features(model, checkpoint, backend.preprocess(image)[None])

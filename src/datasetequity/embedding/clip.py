@@ -10,6 +10,7 @@ __all__ = ["CLIP_MEAN", "CLIP_STD", "OpenCLIP"]
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+_ONNX_BY_DEFAULT = ("ViT-B-32",)
 _KNOWN_DIMS = {"ViT-B-32": 512, "ViT-B-16": 512, "ViT-L-14": 768, "RN50": 1024}
 
 
@@ -23,9 +24,10 @@ class OpenCLIP(EmbeddingBackend):
         open_clip's pretrained tag (downloaded to its cache on first use), a checkpoint
         file, or "random" (tests). ``pretrained`` is the old name.
     runtime : {"auto", "torch", "onnx"}, default="auto"
-        ``"auto"`` is eager PyTorch: ``"onnx"`` exports the tower and checks it against eager
-        PyTorch on a probe image, but has not been run on real CLIP weights here (open_clip
-        needs torchvision, which does not install beside the CPU torch wheel).
+        ``"auto"``: ONNX Runtime on the CPU for ViT-B-32 (tested against eager PyTorch on real
+        photos in the second environment, .ci/vision-env; faster there), eager PyTorch for other
+        towers and on a GPU. ``"onnx"`` exports any tower and keeps the graph only when it
+        reproduces eager PyTorch on a probe image.
     """
 
     name = "clip"
@@ -37,6 +39,9 @@ class OpenCLIP(EmbeddingBackend):
         self.architecture = architecture
         self.name = f"open_clip:{architecture}"
         self.dim = _KNOWN_DIMS.get(architecture)  # otherwise read from the model when it is built
+        # ONNX by default where tested against eager PyTorch and measured faster (ViT-B/32: 1.2-1.3x,
+        # benchmarks/results/backend_throughput.md); other towers run ONNX when asked.
+        self.onnx_by_default = architecture in _ONNX_BY_DEFAULT
         super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights,
                          runtime=runtime)
 

@@ -19,9 +19,10 @@ class TimmBackend(EmbeddingBackend):
     Preprocessing follows the model's own ``pretrained_cfg`` (input size, mean, std,
     crop fraction, interpolation) unless given. ``checkpoint`` is a state-dict file,
     "pretrained" (timm's hub download, first use only) or "random". ``runtime="auto"`` is eager
-    PyTorch; ``"onnx"`` exports the model and checks it against eager PyTorch on a probe image,
-    but has not been run here (timm needs torchvision, which does not install beside the CPU
-    torch wheel).
+    PyTorch (DINOv2-small on ONNX Runtime measured no faster, benchmarks/results/backend_throughput.md);
+    ``"onnx"`` exports the model and keeps the graph only when it reproduces eager PyTorch on a
+    probe image (tested on real photos for resnet18 and DINOv2-small in the second environment,
+    .ci/vision-env).
     """
 
     checkpoint_tags = ("pretrained", "random")
