@@ -174,7 +174,7 @@ def test_help_documents_every_flag():
 
     for command in ("analyze", "embed", "cluster", "weights", "sample"):
         sub = subparser(parser, command)
-        for action in sub._actions:
+        for action in sub.options.values():
             if action.option_strings and action.dest != "help":
                 assert action.help, f"{command} {action.option_strings} has no help"
         text = sub.format_help()
@@ -202,8 +202,7 @@ def test_embedding_flags_come_from_embed_config():
     from datasetequity.embed_config import EmbedConfig
 
     parser = build_parser()
-    sub = next(a for a in parser._actions if a.dest == "command").choices["analyze"]
-    dests = {a.dest: a for a in sub._actions}
+    dests = parser.commands["analyze"].options
     for spec in fields(EmbedConfig):
         assert spec.name in dests, spec.name
         assert spec.metadata["help"].split(" (default")[0].split("}")[-1][-20:] in dests[spec.name].help, spec.name

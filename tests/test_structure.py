@@ -153,3 +153,14 @@ def test_no_module_over_500_lines_and_no_function_over_80():
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES:
                 over[f"{name}.{node.name}"] = node.end_lineno - node.lineno + 1
     assert over == {}, f"over {MAX_MODULE_LINES} lines a module or {MAX_FUNCTION_LINES} a function (name: lines): {over}"
+
+
+def test_no_argparse_private_api():
+    """argparse's underscored names (``_actions``, ``_StoreTrueAction``, ...) change between Python
+    releases; the command line keeps its own record of its options (cli/parser.py OptionsParser)."""
+    import re
+
+    offenders = [f"{path.relative_to(PACKAGE)}:{number}" for path in sorted(PACKAGE.rglob("*.py"))
+                 for number, line in enumerate(path.read_text().splitlines(), start=1)
+                 if re.search(r"\._actions\b|\._action_groups\b|\._group_actions\b|argparse\._[A-Za-z]", line)]
+    assert not offenders, offenders

@@ -58,7 +58,7 @@ def _run_command(parser, args, argv) -> int:
         from ..presets import preset_options
 
         sub = subparser(parser, args.command)
-        dests = {a.dest for a in sub._actions}
+        dests = set(sub.options)
         defaults = {k: v for k, v in preset_options(preset).items() if k in dests} if preset is not None else {}
         sub.set_defaults(**{**defaults, **config})
         args = parser.parse_args(argv)

@@ -33,7 +33,7 @@ def load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
         data = data["datasetequity"]
     if not isinstance(data, dict):
         raise SystemExit(f"datasetequity: error: {path}: [datasetequity] must be a table of settings")
-    actions = {a.dest: a for a in parser._actions if a.dest not in ("help", "config", "out")}
+    actions = {dest: a for dest, a in parser.options.items() if dest not in ("help", "config", "out")}
     config = {}
     spelled: dict = {}
     for key, value in data.items():
@@ -44,7 +44,7 @@ def load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
         if dest not in actions:
             raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(actions)}")
         action = actions[dest]
-        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)) and not isinstance(value, bool):
+        if _is_switch(action) and not isinstance(value, bool):
             raise SystemExit(f"datasetequity: error: {path}: {key} must be true or false, got {value!r}")
         if action.choices is not None and value not in action.choices:
             raise SystemExit(f"datasetequity: error: {path}: {key} must be one of {list(action.choices)}, got {value!r}")
@@ -63,11 +63,14 @@ def load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
     return config
 
 
+def _is_switch(action: argparse.Action) -> bool:
+    """A flag that takes no value and stores true or false (store_true, store_false, --x/--no-x)."""
+    return isinstance(action, argparse.BooleanOptionalAction) or (action.nargs == 0 and isinstance(action.const, bool))
+
+
 def subparser(parser, name):
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return action.choices[name]
-    raise KeyError(name)
+    """The parser of command ``name`` (a parser made by :func:`~datasetequity.cli.parser.build_parser`)."""
+    return parser.commands[name]
 
 
 # Settings that name files: config.toml records them absolute.

@@ -192,8 +192,47 @@ def _add_weight_flags(parser, what: str) -> None:
                         help=f"GFL γ of {what}: larger weighs common samples down harder (default: %(default)s)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+class OptionsParser(argparse.ArgumentParser):
+    """An ArgumentParser that keeps the options it is given, by destination (``options``), and its
+    commands by name (``commands``): argparse has no public list of either, and ``--config`` files
+    and presets are checked against them."""
+
+    def __init__(self, *args, **kwargs):
+        self.options: dict[str, argparse.Action] = {}  # before argparse adds --help
+        self.commands: dict[str, OptionsParser] = {}
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        self.options[action.dest] = action
+        return action
+
+    def add_argument_group(self, *args, **kwargs):
+        group = super().add_argument_group(*args, **kwargs)
+        add_to_group = group.add_argument
+
+        def add_argument(*a, **k):
+            action = add_to_group(*a, **k)
+            self.options[action.dest] = action
+            return action
+
+        group.add_argument = add_argument
+        return group
+
+    def add_subparsers(self, **kwargs):
+        subparsers = super().add_subparsers(parser_class=OptionsParser, **kwargs)
+        add_parser = subparsers.add_parser
+
+        def add_command(name, **k):
+            self.commands[name] = add_parser(name, **k)
+            return self.commands[name]
+
+        subparsers.add_parser = add_command
+        return subparsers
+
+
+def build_parser() -> OptionsParser:
+    parser = OptionsParser(
         prog="datasetequity",
         description="Find appearance imbalance in an image dataset and turn it into per-sample loss weights (DatasetEquity).",
     )
@@ -204,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_export_commands(sub)
     _add_scoring_commands(sub)
     _add_view_commands(sub)
-    for command in sub.choices.values():
+    for command in parser.commands.values():
         command.add_argument("-v", "--verbose", action="count", default=0,
                              help="log each stage, the defaults chosen and every skipped input to stderr (-vv: debug)")
 
