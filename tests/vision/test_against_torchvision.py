@@ -79,12 +79,16 @@ def _reference_features(model, checkpoint, batch):
         return net(batch)[0].numpy()
 
 
-@pytest.mark.parametrize("model, make", [
+# The optional backends, each with a maker of a random local checkpoint for it.
+OPTIONAL_BACKENDS = [
     ("clip-vit-b32", lambda p: _clip_checkpoint("ViT-B-32", p)),
     ("open_clip:RN50", lambda p: _clip_checkpoint("RN50", p)),
     ("timm:resnet18", lambda p: _timm_checkpoint("resnet18", p)),
     ("dinov2-small", lambda p: _timm_checkpoint("vit_small_patch14_dinov2.lvd142m", p)),
-])
+]
+
+
+@pytest.mark.parametrize("model, make", OPTIONAL_BACKENDS)
 def test_optional_backend_analyze_and_score_end_to_end(model, make, sample_folder, tmp_path):
     from datasetequity import LikelihoodBank
     from datasetequity.cli import main
@@ -111,12 +115,7 @@ def test_optional_backend_analyze_and_score_end_to_end(model, make, sample_folde
     assert (table["nn_distance"] < 1e-3).all()
 
 
-@pytest.mark.parametrize("model, make", [
-    ("clip-vit-b32", lambda p: _clip_checkpoint("ViT-B-32", p)),
-    ("open_clip:RN50", lambda p: _clip_checkpoint("RN50", p)),
-    ("timm:resnet18", lambda p: _timm_checkpoint("resnet18", p)),
-    ("dinov2-small", lambda p: _timm_checkpoint("vit_small_patch14_dinov2.lvd142m", p)),
-])
+@pytest.mark.parametrize("model, make", OPTIONAL_BACKENDS)
 def test_every_torch_backend_on_onnx_runtime_gives_the_eager_embeddings(model, make, tmp_path, monkeypatch):
     """--runtime onnx for the optional backends: per real photo, cosine >= 0.9999 against eager PyTorch."""
     from datasetequity.embed_config import EmbedConfig

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .base import EmbeddingBackend, Preprocess
+from .base import EmbeddingBackend
 from .registry import register_embedding
 
 __all__ = ["EfficientNetLite0", "efficientnet_lite0_weights"]
