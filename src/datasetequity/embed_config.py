@@ -131,9 +131,10 @@ class EmbedConfig:
     def resolved_batch_size(self) -> int:
         """``batch_size``, or 8 on CPU and 64 on a GPU.
 
-        EfficientNet-Lite0 on 2 CPU threads runs 72 img/s at batch 4-8 but 46 img/s at batch
-        32 (its depthwise convolutions stop fitting in cache;
-        benchmarks/results/embedding_throughput.md); embeddings do not depend on it.
+        On the CPU the default path (ONNX Runtime, one pipeline thread per core) ran batches of
+        4 and 16 within 4% of 8 (benchmarks/results/embedding_throughput.md); eager PyTorch
+        slowed at 32 (its depthwise convolutions stop fitting in cache). Embeddings do not
+        depend on it.
         """
         if self.batch_size is not None:
             return self.batch_size

@@ -5,7 +5,7 @@ batch and then embeds it with one inference thread: decoding and inference overl
 threads, every core is busy, and intra-op threads x pipelines never exceed the cores (Pillow,
 numpy and both runtimes release the GIL while they work). The ceiling any split can reach is
 cores / (decode + inference seconds per image on one thread); this one needs no measurement to
-find the split, and measures 0.8-1.0 of that ceiling (benchmarks/results/embedding_throughput.md).
+find the split, and measures 0.83-0.94 of that ceiling (benchmarks/results/embedding_throughput.md).
 
 On a GPU, or with ``workers`` given, DataLoader worker processes decode and this process runs
 inference.
