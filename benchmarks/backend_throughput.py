@@ -85,7 +85,7 @@ def child(model: str, options: dict, images: int, runtime: str) -> None:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         cosine = 1.0
         if runtime == "onnx":
-            from datasetequity.embedding.onnx_runtime import cosines
+            from datasetequity.embedding.agreement import cosines
 
             eager = EmbedConfig(model=model, checkpoint=checkpoint, runtime="torch", **options).create_backend()
             cosine = float(cosines(eager.embed(batch[:8]), first).min())

@@ -92,7 +92,7 @@ def test_bad_preprocess():
 def test_onnx_runtime_gives_the_eager_embeddings(model, options, china, flower, tmp_path, monkeypatch):
     """The default CPU runtime: per real photo, cosine >= 0.9999 against eager PyTorch."""
     from datasetequity.embedding import create_embedding
-    from datasetequity.embedding.onnx_runtime import cosines
+    from datasetequity.embedding.agreement import cosines
 
     monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path))
     fast, eager = create_embedding(model, **options), create_embedding(model, runtime="torch", **options)
@@ -147,6 +147,70 @@ def test_runtime_choices():
         EfficientNetLite0(runtime="onnx", device="cuda")
     assert EfficientNetLite0(runtime="torch").model_id != EfficientNetLite0().model_id
     assert "runtime" not in EfficientNetLite0(runtime="torch").config()  # eager ids are what they were before runtimes
+
+
+@pytest.mark.parametrize("model, options", [
+    ("efficientnet-lite0", {}),
+    ("resnet101", {"checkpoint": "random", "preset": "authors"}),
+])
+def test_half_precision_keeps_the_embeddings(model, options, china, flower):
+    """What a GPU runs by default, run here on the CPU's float16 autocast: per real photo, cosine
+    >= 0.999 against float32, under its own model id."""
+    from datasetequity.embedding import create_embedding
+    from datasetequity.embedding.agreement import MIN_HALF_COSINE, cosines
+
+    half, full = create_embedding(model, precision="fp16", **options), create_embedding(model, runtime="torch", **options)
+    assert (half.runtime, half.precision, full.precision) == ("torch", "fp16", "fp32")  # fp16 picks eager PyTorch
+    assert half.model_id != full.model_id and "precision" not in full.config()  # fp32 ids are what they were
+    batch = np.stack([half.preprocess(Image.fromarray(a)) for a in (china, flower, china[:, ::-1])])
+    a, b = full.embed(batch), half.embed(batch)
+    assert b.dtype == np.float32 and cosines(a, b).min() >= MIN_HALF_COSINE
+    assert not np.array_equal(a, b)  # it did run in half precision
+
+
+def test_half_precision_that_drifts_is_refused_or_not_chosen(monkeypatch):
+    from datasetequity.embedding import agreement
+
+    monkeypatch.setattr(agreement, "half_precision_agreement", lambda backend: 0.998)
+    with pytest.raises(ValueError, match=r"half precision does not reproduce float32.*0\.998000.*--precision fp32"):
+        EfficientNetLite0(precision="fp16").embed(np.zeros((1, 3, 224, 224), np.float32))
+    # "auto" on CUDA checks before the model id is read, and keeps fp32 where the check fails
+    # (the network is not built: the check is patched, so no CUDA device is needed).
+    assert EfficientNetLite0(device="cuda").precision == "fp32"
+    monkeypatch.setattr(agreement, "half_precision_agreement", lambda backend: 0.9995)
+    chosen = EfficientNetLite0(device="cuda")
+    assert (chosen.runtime, chosen.precision) == ("torch", "fp16")
+    assert chosen.model_id == EfficientNetLite0(precision="fp16").model_id  # the device is not in the id
+    assert EfficientNetLite0().precision == "fp32"  # the CPU's default: ONNX Runtime, float32
+    with pytest.raises(ValueError, match="precision must be one of"):
+        EfficientNetLite0(precision="bf16")
+    with pytest.raises(ValueError, match="'fp16' runs on eager PyTorch"):
+        EfficientNetLite0(precision="fp16", runtime="onnx")
+
+
+def test_precision_is_recorded_and_rebuilt():
+    from datasetequity import EmbedConfig
+
+    config = EmbedConfig(precision="fp16")
+    record = config.record(config.create_backend())
+    assert record["embed"]["precision"] == "fp16" and record["precision"] == "fp16"
+    rebuilt = EmbedConfig.from_record(record).create_backend()
+    assert (rebuilt.precision, rebuilt.model_id) == ("fp16", record["id"])
+    earlier = EmbedConfig(runtime="torch").record(EfficientNetLite0(runtime="torch"))
+    del earlier["embed"]["precision"]  # what banks written before precisions hold
+    assert EmbedConfig.from_record(earlier).precision == "fp32"
+    with pytest.raises(ValueError, match="precision.*change"):
+        EmbedConfig.from_record(record, precision="fp32")
+    with pytest.raises(ValueError, match="'fp16' runs on eager PyTorch"):
+        EmbedConfig(precision="fp16", runtime="onnx")
+
+
+def test_decode_workers_on_a_gpu():
+    from datasetequity.engines.local import loader_workers, usable_cores
+
+    assert loader_workers(10, 64, "cuda") == 0  # small inputs: in this process
+    assert loader_workers(10_000, 64, "cuda:1") == max(1, usable_cores() - 1)
+    assert loader_workers(10_000, 8, "mps") == min(4, usable_cores())
 
 
 def _tuned_checkpoint(path, scale=1.5):

@@ -77,13 +77,14 @@ def test_interrupted_ray_run_keeps_its_shards_and_resumes(ray_local, sample_fold
     assert resumed.embedded == 45 - kept and len(resumed.bank) == 45
 
 
-@pytest.mark.parametrize("runtime", ["torch", "onnx"])
-def test_model_actors_rebuild_the_drivers_model_id(runtime):
+@pytest.mark.parametrize("runtime, precision", [("torch", "fp32"), ("onnx", "fp32"), ("torch", "fp16")])
+def test_model_actors_rebuild_the_drivers_model_id(runtime, precision):
     # An actor rebuilds the backend from these options; a different model id would put one
     # runtime's embeddings into the other's store.
     from datasetequity.embedding import EfficientNetLite0, Preprocess, create_embedding
     from datasetequity.engines.ray import actor_options
 
-    backend = EfficientNetLite0(runtime=runtime, preprocess=Preprocess(size=160))
+    backend = EfficientNetLite0(runtime=runtime, precision=precision, preprocess=Preprocess(size=160))
     options = actor_options(backend, gpu=False)
+    assert actor_options(backend, gpu=True)["precision"] == precision  # an actor on a GPU must not pick its own
     assert create_embedding(backend.name, **options).model_id == backend.model_id

@@ -191,7 +191,7 @@ def test_a_bank_of_the_eager_release_scores_on_eager_pytorch_and_a_rerun_never_m
     # Rerun under the new default: the folder's eager embeddings are reused, with their runtime.
     assert resumed.embedded == 0 and resumed.bank.meta["model"]["id"] == old["id"]
     assert resumed.bank.meta["model"]["embed"]["runtime"] == "torch"
-    assert "made with runtime torch: resuming with torch (pass --runtime onnx" in caplog.text
+    assert "made with runtime torch, precision fp32: resuming with runtime torch (pass --runtime onnx" in caplog.text
     # Asked for ONNX Runtime: every image again; none of the eager embeddings enter its bank.
     rerun = analyze(images, tmp_path / "run", progress=False, projection="pca", runtime="onnx")
     assert rerun.embedded == 15
@@ -204,3 +204,25 @@ def test_a_bank_of_the_eager_release_scores_on_eager_pytorch_and_a_rerun_never_m
     assert (again["nearest_id"] == again.index).all() and (again["nn_distance"] < 1e-3).all()
     # Now the folder holds both: the default's own embeddings are used, nothing is resumed from the other.
     assert analyze(images, tmp_path / "run", progress=False, projection="pca").bank.meta["model"]["id"] == new["id"]
+
+
+def test_a_half_precision_bank_scores_and_resumes_in_half_precision(sample_folder, tmp_path, caplog):
+    """A bank made in half precision (a GPU's default; the CPU's float16 autocast here) records it:
+    score rebuilds it, and a rerun under the CPU's default resumes with it instead of mixing in
+    ONNX Runtime's float32 embeddings or embedding everything again."""
+    import logging
+
+    images = tmp_path / "images"
+    shutil.copytree(sample_folder / "night", images / "night")
+    made = analyze(images, tmp_path / "run", progress=False, projection="pca", precision="fp16")
+    model = made.bank.meta["model"]
+    assert (model["embed"]["runtime"], model["embed"]["precision"], model["precision"]) == ("torch", "fp16", "fp16")
+    table = score(tmp_path / "run", images, progress=False).set_index("sample_id")
+    assert (table["nearest_id"] == table.index).all() and (table["nn_distance"] < 1e-3).all()
+    with caplog.at_level(logging.WARNING, logger="datasetequity"):
+        resumed = analyze(images, tmp_path / "run", progress=False, projection="pca")
+    assert resumed.embedded == 0 and resumed.bank.meta["model"]["id"] == model["id"]
+    assert "made with runtime torch, precision fp16: resuming with runtime torch, precision fp16" in caplog.text
+    # Asked for float32 on eager PyTorch: that setting is kept, so every image again, none mixed in.
+    assert analyze(images, tmp_path / "run", progress=False, projection="pca", precision="fp32",
+                   runtime="torch").embedded == len(table)

@@ -20,6 +20,7 @@ VIEW_COMBINE = ("mean", "concat")
 ENGINE_NAMES = tuple(ENGINES)
 STORE_DTYPES = ("float32", "float16")
 RUNTIMES = ("torch", "onnx")
+PRECISIONS = ("fp32", "fp16")
 DEFAULT_MODEL = "efficientnet-lite0"
 MAX_IMAGE_SIZE = 4096
 # Old option names users may have in scripts and config files: accepted for one release.
@@ -64,6 +65,10 @@ class EmbedConfig:
                                   "the CPU with the local engine for efficientnet-lite0, resnet101 and clip-vit-b32, else "
                                   "torch); part of the model id",
                                   choices=RUNTIMES)
+    precision: str | None = _option(None, "eager PyTorch's arithmetic: fp32, or fp16 (float16 autocast, used only where it "
+                                    "reproduces fp32 on a probe batch, cosine >= 0.999 per image, else refused) (default: "
+                                    "fp16 on CUDA where that check passes, else fp32); part of the model id",
+                                    choices=PRECISIONS)
     preset: str | None = _option(None, "resnet101 preprocessing preset: imagenet (default) or authors "
                                  "(384x384, Normalize(0.5, 0.5))", choices=("imagenet", "authors"))
     resize: str = _option("squash", "efficientnet-lite0 input: squash the whole frame to a square, or center-crop "
@@ -76,7 +81,7 @@ class EmbedConfig:
                                      "slower, 64 on CUDA)", type=int)
     workers: int | None = _option(None, "DataLoader decode worker processes, inference in the main process (default on the "
                                   "CPU: none, one thread per core decodes and embeds its own batches; on a GPU: 0 for "
-                                  "small inputs, else up to 4)", type=int)
+                                  "small inputs, else one per core but one)", type=int)
     max_pixels: int | None = _option(None, "refuse images with more pixels (default: 178,956,970, as Pillow)", type=int)
     store_dtype: str = _option("float32", "embedding storage type (default: %(default)s)", choices=STORE_DTYPES)
     shard_size: int = _option(1024, "embeddings per store shard, the most a kill can lose (default: %(default)s)", type=int)
@@ -97,6 +102,7 @@ class EmbedConfig:
             _check_str(self.checkpoint, "checkpoint", allow_path=True)
             object.__setattr__(self, "checkpoint", str(self.checkpoint))
         _check_choice(self.runtime, "runtime", RUNTIMES, optional=True)
+        _check_choice(self.precision, "precision", PRECISIONS, optional=True)
         _check_choice(self.preset, "preset", ("imagenet", "authors"), optional=True)
         _check_choice(self.resize, "resize", ("squash", "center-crop"))
         _check_int(self.image_size, "image_size", 8, MAX_IMAGE_SIZE)
@@ -116,6 +122,8 @@ class EmbedConfig:
         # Options that only one backend or engine reads are refused elsewhere, not dropped.
         if self.runtime == "onnx" and not self.device.startswith("cpu"):
             raise ValueError(f"runtime 'onnx' runs on the CPU; device {self.device!r} runs eager PyTorch (runtime 'torch')")
+        if self.runtime == "onnx" and self.precision == "fp16":
+            raise ValueError("precision 'fp16' runs on eager PyTorch (runtime 'torch'); ONNX Runtime runs fp32")
         if self.preset is not None and self.model != "resnet101":
             raise ValueError(f"preset applies to resnet101 only; {self.model!r} brings its own preprocessing")
         if self.model != DEFAULT_MODEL:
@@ -171,6 +179,8 @@ class EmbedConfig:
             options["runtime"] = self.runtime
         elif self.engine == "ray":
             options["runtime"] = "torch"  # Ray's model actors may hold GPUs, where eager PyTorch runs
+        if self.precision is not None:
+            options["precision"] = self.precision
         if self.preset is not None:
             options["preset"] = self.preset
         return options
@@ -188,6 +198,7 @@ class EmbedConfig:
 
         rebuild = {name: getattr(self, name) for name in _MODEL_FIELDS}
         rebuild["runtime"] = backend.runtime  # what ran, not "auto": score runs the same
+        rebuild["precision"] = backend.precision
         if self.checkpoint is not None and Path(self.checkpoint).is_file():
             rebuild["checkpoint"] = str(Path(self.checkpoint).resolve())
         return {"id": backend.model_id, **backend.config(), "dim": backend.resolve_dim(), "view_combine": self.view_combine,
@@ -211,6 +222,8 @@ class EmbedConfig:
         if rebuild.get("runtime") is None:
             # Written before ONNX Runtime became the default on the CPU: those banks ran eager PyTorch.
             rebuild["runtime"] = "torch"
+        if rebuild.get("precision") is None:
+            rebuild["precision"] = "fp32"  # written before half precision existed: those banks ran fp32
         rebuild["view_combine"] = record.get("view_combine", "mean")
         unchanging = {name for name in _MODEL_FIELDS} | {"view_combine"}
         changed = sorted(set(overrides) & unchanging)
@@ -243,7 +256,7 @@ class EmbedConfig:
         return cls(**given)
 
 
-_MODEL_FIELDS = ("model", "checkpoint", "runtime", "preset", "resize", "image_size", "draft")
+_MODEL_FIELDS = ("model", "checkpoint", "runtime", "precision", "preset", "resize", "image_size", "draft")
 _DEFAULTS = {f.name: f.default for f in fields(EmbedConfig)}
 
 

@@ -119,7 +119,7 @@ def test_optional_backend_analyze_and_score_end_to_end(model, make, sample_folde
 def test_every_torch_backend_on_onnx_runtime_gives_the_eager_embeddings(model, make, tmp_path, monkeypatch):
     """--runtime onnx for the optional backends: per real photo, cosine >= 0.9999 against eager PyTorch."""
     from datasetequity.embed_config import EmbedConfig
-    from datasetequity.embedding.onnx_runtime import cosines
+    from datasetequity.embedding.agreement import cosines
 
     monkeypatch.setenv("DATASETEQUITY_CACHE", str(tmp_path / "cache"))
     checkpoint = str(make(tmp_path / "weights.pth"))

@@ -126,6 +126,10 @@ class EmbeddingBackend(abc.ABC):
     and run by ONNX Runtime on the CPU, :mod:`.onnx_runtime`); ``"auto"`` picks ONNX on the CPU
     for backends whose ONNX embeddings are tested equal to eager ones on real photos
     (``onnx_by_default``), else torch. ONNX has its own model id, so the two never mix in a store.
+
+    ``precision`` is ``"fp32"`` or ``"fp16"`` (eager PyTorch under float16 autocast, allowed only
+    where it reproduces fp32 on a probe batch: cosine >= 0.999 per image, else refused);
+    ``"auto"`` is fp16 on CUDA where that check passes, else fp32. fp16 has its own model id.
     """
 
     name = "backend"
@@ -133,11 +137,12 @@ class EmbeddingBackend(abc.ABC):
     checkpoint_tags: tuple = ()
     default_checkpoint = None
     runtimes = ("torch", "onnx")
+    precisions = ("fp32", "fp16")
     # True where tests check ONNX Runtime against eager PyTorch on real photos (cosine >= 0.9999).
     onnx_by_default = False
 
     def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None,
-                 runtime: str = "auto"):
+                 runtime: str = "auto", precision: str = "auto"):
         if weights is not None:
             import warnings
 
@@ -154,8 +159,12 @@ class EmbeddingBackend(abc.ABC):
         if self.checkpoint is not None and not self.checkpoint_file() and not self._is_tag(str(self.checkpoint)):
             expected = f" or one of {list(self.checkpoint_tags)}" if self.checkpoint_tags else ""
             raise FileNotFoundError(f"checkpoint {str(self.checkpoint)!r} does not exist; expected a file of weights{expected}")
-        self.runtime = self._resolve_runtime(runtime)
+        if precision not in ("auto", *self.precisions):
+            raise ValueError(f"precision must be one of {['auto', *self.precisions]}, got {precision!r}")
+        self.runtime = self._resolve_runtime("torch" if runtime == "auto" and precision == "fp16" else runtime)
         self._network = None
+        self._half_checked = False
+        self.precision = self._resolve_precision(precision)
 
     def _resolve_runtime(self, runtime) -> str:
         if runtime == "auto":
@@ -168,6 +177,30 @@ class EmbeddingBackend(abc.ABC):
         if runtime == "onnx" and not str(self.device).startswith("cpu"):
             raise ValueError(f"runtime 'onnx' runs on the CPU; device {self.device!r} runs eager PyTorch (runtime 'torch')")
         return runtime
+
+    def _resolve_precision(self, precision: str) -> str:
+        if precision == "fp16" and self.runtime != "torch":
+            raise ValueError("precision 'fp16' runs on eager PyTorch (runtime 'torch'); ONNX Runtime runs fp32")
+        if precision != "auto":
+            return precision
+        if self.runtime != "torch" or not str(self.device).startswith("cuda"):
+            return "fp32"
+        # Decided before the model id is needed: the id must say which precision made the numbers.
+        from .agreement import MIN_HALF_COSINE, half_precision_agreement
+
+        self._half_checked = True
+        return "fp16" if half_precision_agreement(self) >= MIN_HALF_COSINE else "fp32"
+
+    def _check_half_precision(self) -> None:
+        if self._half_checked:
+            return
+        from .agreement import MIN_HALF_COSINE, half_precision_agreement
+
+        agreement = half_precision_agreement(self)
+        if not agreement >= MIN_HALF_COSINE:
+            raise ValueError(f"{self.name} in half precision does not reproduce float32 on {self.device} (cosine "
+                             f"{agreement:.6f} < {MIN_HALF_COSINE} on a probe image); use --precision fp32")
+        self._half_checked = True
 
     def _is_tag(self, text: str) -> bool:
         return text in self.checkpoint_tags
@@ -198,6 +231,8 @@ class EmbeddingBackend(abc.ABC):
         config = {"model": self.name, "dim": self._id_dim, "preprocess": asdict(self.preprocess), **self._checkpoint_record()}
         if self.runtime != "torch":
             config["runtime"] = self.runtime  # torch ids stay what they were before runtimes existed
+        if getattr(self, "precision", "fp32") != "fp32":
+            config["precision"] = self.precision  # and fp32 ids what they were before precisions
         return config
 
     @property
@@ -248,10 +283,15 @@ class EmbeddingBackend(abc.ABC):
             return onnx_session(self, threads).run(None, {"images": np.ascontiguousarray(array, dtype=np.float32)})[0]
         import torch
 
+        from .agreement import autocast
+
         if not isinstance(batch, torch.Tensor):
             batch = torch.from_numpy(np.asarray(batch, dtype=np.float32))
-        with torch.inference_mode():
-            batch = batch.to(self.device).contiguous(memory_format=torch.channels_last)
+        if self.precision == "fp16":
+            self._check_half_precision()
+        with torch.inference_mode(), autocast(self.device, self.precision):
+            # From a pinned batch (the DataLoader's on CUDA) the copy overlaps the work queued before it.
+            batch = batch.to(self.device, non_blocking=True).contiguous(memory_format=torch.channels_last)
             features = self._forward(batch)
         return features.float().cpu().numpy()
 

@@ -28,13 +28,17 @@ class OpenCLIP(EmbeddingBackend):
         photos in the second environment, .ci/vision-env; faster there), eager PyTorch for other
         towers and on a GPU. ``"onnx"`` exports any tower and keeps the graph only when it
         reproduces eager PyTorch on a probe image.
+    precision : {"auto", "fp32", "fp16"}, default="auto"
+        ``"auto"``: half precision on CUDA where it reproduces fp32 on a probe batch, else fp32.
+        See :class:`EmbeddingBackend`.
     """
 
     name = "clip"
     default_checkpoint = "openai"
 
     def __init__(self, architecture: str = "ViT-B-32", *, checkpoint=None, preprocess: Preprocess | None = None,
-                 device: str = "cpu", weights=None, image_size: int = 224, pretrained=None, runtime: str = "auto"):
+                 device: str = "cpu", weights=None, image_size: int = 224, pretrained=None, runtime: str = "auto",
+                 precision: str = "auto"):
         preprocess = preprocess or Preprocess(size=image_size, resize="center-crop", mean=CLIP_MEAN, std=CLIP_STD, crop_fraction=1.0)
         self.architecture = architecture
         self.name = f"open_clip:{architecture}"
@@ -43,7 +47,7 @@ class OpenCLIP(EmbeddingBackend):
         # benchmarks/results/backend_throughput.md); other towers run ONNX when asked.
         self.onnx_by_default = architecture in _ONNX_BY_DEFAULT
         super().__init__(preprocess=preprocess, device=device, checkpoint=checkpoint or pretrained, weights=weights,
-                         runtime=runtime)
+                         runtime=runtime, precision=precision)
 
     def _is_tag(self, text: str) -> bool:
         # open_clip names its pretrained weights freely ("openai", "laion2b_s34b_b79k");

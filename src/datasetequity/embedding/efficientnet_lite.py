@@ -129,6 +129,9 @@ class EfficientNetLite0(EmbeddingBackend):
         ``"auto"``: ONNX Runtime on the CPU (exported once, cached, checked against eager
         PyTorch; embeddings equal to cosine >= 0.9999 on real photos, tested), eager PyTorch
         on a GPU. See :class:`EmbeddingBackend`.
+    precision : {"auto", "fp32", "fp16"}, default="auto"
+        ``"auto"``: half precision on CUDA where it reproduces fp32 on a probe batch, else fp32.
+        See :class:`EmbeddingBackend`.
     """
 
     name = "efficientnet-lite0"

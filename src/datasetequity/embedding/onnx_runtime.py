@@ -20,7 +20,7 @@ import os
 import threading
 from pathlib import Path
 
-import numpy as np
+from .agreement import cosines, probe_batch
 
 __all__ = ["MIN_COSINE", "OPSET", "cache_folder", "onnx_session", "onnxruntime_available"]
 
@@ -81,21 +81,6 @@ def _exporter_without_onnx():
         onnx_proto_utils._add_onnxscript_fn = original
 
 
-def _probe_batch(size: int) -> np.ndarray:
-    """Two smooth images in the normalised range: the check's input (noise would test nothing a
-    photo exercises, zeros too little)."""
-    y, x = np.mgrid[0:size, 0:size].astype(np.float32) / size
-    first = np.stack([np.sin(6 * x + 1), np.cos(5 * y), np.sin(4 * (x + y))])
-    second = np.stack([np.cos(9 * x * y), 2 * x - 1, 1 - 2 * y])
-    return np.ascontiguousarray(np.stack([first, second]), dtype=np.float32)
-
-
-def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-row cosine similarity of two (n, d) arrays."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)
-
-
 def _export(backend, path: Path) -> None:
     import copy
     import warnings
@@ -117,7 +102,7 @@ def _export(backend, path: Path) -> None:
     # eval() on the wrapper too: export restores the wrapper's training flag on every submodule
     # afterwards, and a wrapper left in training mode would switch BatchNorm to batch statistics.
     wrapper = Features(network).eval()
-    probe = _probe_batch(backend.preprocess.size)
+    probe = probe_batch(backend.preprocess.size)
     with torch.inference_mode():
         expected = backend.forward_with(network, torch.from_numpy(probe)).float().numpy()
     with atomic_path(path) as tmp:

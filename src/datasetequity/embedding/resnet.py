@@ -117,6 +117,9 @@ class ResNet101(EmbeddingBackend):
         ``"auto"``: ONNX Runtime on the CPU (checked against eager PyTorch; 2x its speed at the
         authors' 384-pixel preset here, benchmarks/results/backend_throughput.md), eager PyTorch
         on a GPU. See :class:`EmbeddingBackend`.
+    precision : {"auto", "fp32", "fp16"}, default="auto"
+        ``"auto"``: half precision on CUDA where it reproduces fp32 on a probe batch, else fp32.
+        See :class:`EmbeddingBackend`.
     """
 
     name = "resnet101"
@@ -126,11 +129,11 @@ class ResNet101(EmbeddingBackend):
     default_checkpoint = "imagenet"
 
     def __init__(self, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, preset: str = "imagenet",
-                 weights=None, runtime: str = "auto"):
+                 weights=None, runtime: str = "auto", precision: str = "auto"):
         if preset not in PRESETS:
             raise ValueError(f"resnet101 preset must be one of {sorted(PRESETS)}, got {preset!r}")
         super().__init__(preprocess=preprocess or PRESETS[preset], device=device, checkpoint=checkpoint, weights=weights,
-                         runtime=runtime)
+                         runtime=runtime, precision=precision)
 
     def checkpoint_file(self) -> Path | None:
         if self.checkpoint == "imagenet":

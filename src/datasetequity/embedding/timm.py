@@ -22,19 +22,20 @@ class TimmBackend(EmbeddingBackend):
     PyTorch (DINOv2-small on ONNX Runtime measured no faster, benchmarks/results/backend_throughput.md);
     ``"onnx"`` exports the model and keeps the graph only when it reproduces eager PyTorch on a
     probe image (tested on real photos for resnet18 and DINOv2-small in the second environment,
-    .ci/vision-env).
+    .ci/vision-env). ``precision="auto"`` is half precision on CUDA where it reproduces fp32 on a
+    probe batch, else fp32 (see :class:`EmbeddingBackend`).
     """
 
     checkpoint_tags = ("pretrained", "random")
     default_checkpoint = "pretrained"
 
     def __init__(self, model_name: str, *, preprocess: Preprocess | None = None, device: str = "cpu", checkpoint=None, weights=None,
-                 runtime: str = "auto"):
+                 runtime: str = "auto", precision: str = "auto"):
         self.model_name = model_name
         self.name = f"timm:{model_name}"
         self.dim = _KNOWN_DIMS.get(model_name)  # otherwise read from the model when it is built
         super().__init__(preprocess=preprocess or self._default_preprocess(), device=device, checkpoint=checkpoint, weights=weights,
-                         runtime=runtime)
+                         runtime=runtime, precision=precision)
 
     def _default_preprocess(self) -> Preprocess:
         timm = require("timm", "timm")

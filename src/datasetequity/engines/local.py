@@ -8,7 +8,11 @@ cores / (decode + inference seconds per image on one thread); this one needs no 
 find the split, and measures 0.83-0.94 of that ceiling (benchmarks/results/embedding_throughput.md).
 
 On a GPU, or with ``workers`` given, DataLoader worker processes decode and this process runs
-inference.
+inference. On CUDA the batches come in pinned memory and are copied without blocking, the
+network runs channels-last (in half precision where :mod:`..embedding.agreement` allows), and by
+default every core but the one feeding the device decodes: a GPU embeds far faster than one core
+decodes. None of the GPU path has run on a GPU in this project's tests (none was available);
+``benchmarks/gpu_throughput.py`` measures it where one is.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 
 from .decoding import DecodeItems
 
-__all__ = ["local_batches", "pipeline_threads", "pipelined_batches"]
+__all__ = ["loader_workers", "local_batches", "pipeline_threads", "pipelined_batches"]
 
 
 def _collate(items):
@@ -46,8 +50,21 @@ def pipeline_threads() -> int:
     ``torch.set_num_threads`` / ``OMP_NUM_THREADS``), at most the cores this process may use."""
     import torch
 
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(torch.get_num_threads(), usable))
+    return max(1, min(torch.get_num_threads(), usable_cores()))
+
+
+def usable_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def loader_workers(count: int, batch_size: int, device) -> int:
+    """Decode workers for the DataLoader path: none for small inputs; on CUDA every core but the
+    one feeding the device; elsewhere up to 4."""
+    if count < 4 * batch_size:
+        return 0
+    if str(device).startswith("cuda"):
+        return max(1, usable_cores() - 1)
+    return min(4, usable_cores())
 
 
 def local_batches(items, backend, config, max_pixels: int):
@@ -113,7 +130,8 @@ def _loader_batches(items, backend, batch_size: int, max_pixels: int, workers):
     from torch.utils.data import DataLoader
 
     if workers is None:
-        workers = 0 if len(items) < 4 * batch_size else min(4, os.cpu_count() or 1)
+        workers = loader_workers(len(items), batch_size, backend.device)
+    cuda = str(backend.device).startswith("cuda")
     loader = DataLoader(
         DecodeItems(items, backend.preprocess, max_pixels, run_length=batch_size),
         batch_size=batch_size,
@@ -121,7 +139,8 @@ def _loader_batches(items, backend, batch_size: int, max_pixels: int, workers):
         num_workers=workers,
         collate_fn=_collate,
         persistent_workers=False,
-        prefetch_factor=2 if workers > 0 else None,
+        pin_memory=cuda,  # pinned batches let embed's copy to the device run without blocking
+        prefetch_factor=(4 if cuda else 2) if workers > 0 else None,
         worker_init_fn=_worker_init if workers > 0 else None,
     )
     for indices, batch, bad in loader:

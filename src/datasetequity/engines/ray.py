@@ -62,10 +62,11 @@ class _EmbedActor:
 
 def actor_options(backend, *, gpu: bool) -> dict:
     """What a model actor needs to rebuild ``backend`` exactly: everything in its model id."""
-    # The runtime always: an actor left to "auto" could pick another than the driver's, and put
-    # one runtime's embeddings under the other's model id. ONNX Runtime runs on the CPU.
+    # The runtime and precision always: an actor left to "auto" could pick others than the
+    # driver's, and put their embeddings under the driver's model id. ONNX Runtime runs on the CPU.
     runtime = getattr(backend, "runtime", "torch")
-    options = {"preprocess": backend.preprocess, "device": "auto" if gpu and runtime == "torch" else "cpu", "runtime": runtime}
+    options = {"preprocess": backend.preprocess, "device": "auto" if gpu and runtime == "torch" else "cpu", "runtime": runtime,
+               "precision": getattr(backend, "precision", "fp32")}
     if backend.checkpoint is not None:
         options["checkpoint"] = str(backend.checkpoint)  # its content is in the model id
     return options

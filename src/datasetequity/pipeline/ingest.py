@@ -57,27 +57,58 @@ def write_errors(path: Path, errors) -> None:
             writer.writerows([printable_name(str(field)) for field in row] for row in errors)
 
 
-def _runtime_the_folder_was_made_with(root: Path, backend) -> str | None:
-    """The runtime of embeddings this run folder already holds for this very model (same name,
-    checkpoint and preprocessing) under another runtime, when it holds none under the chosen one:
-    most often a run of an earlier release (eager PyTorch) rerun under the ONNX default, or a run
-    started on a GPU resumed on a CPU. None when there is nothing to resume."""
+# How a store's numbers were computed, beside the model: what a store.json without the key ran.
+_ARITHMETIC = {"runtime": "torch", "precision": "fp32"}
+
+
+def _arithmetic_the_folder_was_made_with(root: Path, backend, free) -> dict | None:
+    """The runtime and precision of embeddings this run folder already holds for this very model
+    (same name, checkpoint and preprocessing, and the same value of every setting not in
+    ``free``), when it holds none under the chosen ones: most often a run of an earlier release
+    (eager PyTorch) rerun under the ONNX default, or a run started on a GPU resumed on a CPU.
+    None when there is nothing to resume."""
     import json
 
-    def apart_from_runtime(config: dict) -> dict:
-        return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "runtime"}
+    def apart_from_free(config: dict) -> dict:
+        config = {**_ARITHMETIC, **json.loads(json.dumps(config))}
+        return {k: v for k, v in config.items() if k not in free}
 
     if not root.is_dir() or any((root / backend.model_id).glob("shard-*.parquet")):
         return None
-    mine = apart_from_runtime(backend.config())
+    mine = apart_from_free(backend.config())
     for folder in sorted(root.iterdir()):
         try:
             other = json.loads((folder / "store.json").read_text()).get("config") or {}
         except (OSError, ValueError):
             continue
-        if apart_from_runtime(other) == mine and any(folder.glob("shard-*.parquet")):
-            return other.get("runtime", "torch")
+        if apart_from_free(other) == mine and any(folder.glob("shard-*.parquet")):
+            return {name: other.get(name, default) for name, default in _ARITHMETIC.items()}
     return None
+
+
+def _resume_arithmetic(out: Path, config: EmbedConfig, backend):
+    """The config and backend to embed with: the runtime and precision the folder's embeddings
+    were made with, for those the user left to their defaults. A bank never mixes two, and
+    embedding everything again because a default changed would lose hours."""
+    free = [name for name in _ARITHMETIC if getattr(config, name) is None]
+    earlier = _arithmetic_the_folder_was_made_with(out / "store", backend, free) if free else None
+    change = {name: earlier[name] for name in free if earlier and earlier[name] != getattr(backend, name)}
+    if not change:
+        return config, backend
+    try:
+        resumed = dataclasses.replace(config, **change)
+    except ValueError as error:  # ONNX Runtime's embeddings in a folder now run on a GPU
+        log.warning("%s holds this model's embeddings made with %s, which cannot run here (%s): embedding with %s", out,
+                    _describe(earlier), error, _describe({name: getattr(backend, name) for name in _ARITHMETIC}))
+        return config, backend
+    flags = " ".join(f"--{name} {getattr(backend, name)}" for name in change)
+    log.warning("%s holds this model's embeddings made with %s: resuming with %s (pass %s to embed again with it)", out,
+                _describe(earlier), ", ".join(f"{name} {value}" for name, value in change.items()), flags)
+    return resumed, resumed.create_backend()
+
+
+def _describe(arithmetic: dict) -> str:
+    return ", ".join(f"{name} {value}" for name, value in arithmetic.items())
 
 
 def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, progress=True, errors_file: str | None = "errors.csv",
@@ -92,15 +123,7 @@ def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, pro
     # The backend (and its checkpoint's digest) before any image is read: a wrong model,
     # checkpoint or option stops here.
     backend = config.create_backend()
-    if config.runtime is None:
-        # Resume with the runtime the folder's embeddings were made with: a bank never mixes two
-        # runtimes, and embedding everything again because a default changed would lose hours.
-        earlier = _runtime_the_folder_was_made_with(out / "store", backend)
-        if earlier is not None and earlier != backend.runtime:
-            log.warning("%s holds this model's embeddings made with runtime %s: resuming with %s (pass --runtime %s to "
-                        "embed again with it)", out, earlier, earlier, backend.runtime)
-            config = dataclasses.replace(config, runtime=earlier)
-            backend = config.create_backend()
+    config, backend = _resume_arithmetic(out, config, backend)
     model_id = backend.model_id
     if expected_model_id is not None and model_id != expected_model_id:
         raise ValueError(f"these settings build the model id {model_id!r}, but the bank's model is {expected_model_id!r}; "
