@@ -111,12 +111,50 @@ def test_every_source_flag_of_analyze_is_taken_by_score_and_embed():
         assert flags <= taken, f"{command} lacks {sorted(flags - taken)}"
 
 
-def test_the_clis_fit_defaults_are_the_estimators():
-    from datasetequity import DatasetEquity
+def _fit_parity_gaps(estimator_class, parser, tmp_path) -> list[str]:
+    """Each parameter of ``estimator_class`` that analyze or cluster lacks as a flag with the same
+    default, or that a --config TOML file cannot set."""
+    from datasetequity.cli.config import load_config
 
-    args = build_parser().parse_args(["cluster", "x.npy", "--out", "o"])
-    for name, default in DatasetEquity().get_params().items():
-        assert getattr(args, name) == default, name
+    params = estimator_class().get_params()
+    gaps = []
+    for command in ("analyze", "cluster"):
+        options = parser.commands[command].options
+        args = parser.parse_args([command, "x", "--out", "o"])
+        gaps += [f"{command}: no flag for {name}" for name in params if name not in options]
+        gaps += [f"{command}: {name} defaults to {getattr(args, name)!r}, the estimator to {default!r}"
+                 for name, default in params.items() if name in options and getattr(args, name) != default]
+        toml = tmp_path / f"{command}.toml"  # every parameter as a TOML key (TOML has no null: set ones only)
+        toml.write_text("".join(f"{name} = {json.dumps(value)}\n" for name, value in params.items() if value is not None))
+        try:
+            read = load_config(toml, parser.commands[command])
+        except SystemExit as error:
+            gaps.append(f"{command}: {error}")
+        else:
+            gaps += [f"{command}: TOML key {name} read as {read.get(name)!r}" for name, value in params.items()
+                     if value is not None and read.get(name) != value]
+    return gaps
+
+
+def test_every_fit_parameter_has_a_flag_and_a_toml_key_with_the_estimators_default(tmp_path):
+    import dataclasses
+
+    from datasetequity import DatasetEquity
+    from datasetequity.fit_options import FIT_OPTIONS
+
+    assert sorted(o.name for o in FIT_OPTIONS) == sorted(DatasetEquity().get_params())  # the table is the parameters
+    assert _fit_parity_gaps(DatasetEquity, build_parser(), tmp_path) == []
+    # A parameter added beside the table, not in it, has no flag: the check says so.
+    extended = dataclasses.make_dataclass("Extended", [("new_knob", int, dataclasses.field(default=1))], bases=(DatasetEquity,),
+                                          kw_only=True, repr=False, eq=False)
+    assert "analyze: no flag for new_knob" in _fit_parity_gaps(extended, build_parser(), tmp_path)
+
+
+def test_docs_options_is_the_option_table():
+    from datasetequity.fit_options import options_markdown
+
+    written = (Path(__file__).resolve().parents[1] / "docs" / "options.md").read_text(encoding="utf-8")
+    assert written == options_markdown(), "docs/options.md is stale: rewrite it with the command at its top"
 
 
 @pytest.mark.parametrize("command", ["analyze", "embed", "cluster", "weights", "export", "import-pkl", "explain", "score",

@@ -139,11 +139,17 @@ def test_banks_made_with_a_checkpoint_or_onnx_are_scored_with_that_model(sample_
 def test_a_bank_made_with_the_removed_fft_backend_still_loads_and_scores(sample_folder, tmp_path, monkeypatch):
     # Earlier releases had a PyTorch FFT t-SNE backend; their banks record tsne_backend "fft".
     # Make one (the backend's name let through; the t-SNE then runs as scikit-learn's).
+    import dataclasses
     import importlib
     import json
 
+    from datasetequity import fit_options
+
+    let_through = tuple(dataclasses.replace(o, check=None, choices=None) if o.name == "tsne_backend" else o
+                        for o in fit_options.FIT_OPTIONS)
     with monkeypatch.context() as earlier_release:
-        for name in ("datasetequity.pipeline.estimator", "datasetequity.projection", "datasetequity.projection.tsne"):
+        earlier_release.setattr(fit_options, "FIT_OPTIONS", let_through)
+        for name in ("datasetequity.projection", "datasetequity.projection.tsne"):
             module = importlib.import_module(name)
             earlier_release.setattr(module, "check_backend", lambda backend: backend)
         analyze(sample_folder, tmp_path / "run", progress=False, tsne_backend="fft")

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from .. import __version__
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA
 
@@ -19,98 +17,19 @@ SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_vers
                 ("image_column", "image_column"), ("id_column", "id_column"), ("image_key", "image_key"))
 
 
-def _auto_or(convert, expected: str):
-    """An argparse type: "auto" or ``convert(text)`` (its range is checked with the other options)."""
-
-    def parse(text: str):
-        if text == "auto":
-            return text
-        try:
-            return convert(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected 'auto' or {expected}, got {text!r}") from None
-
-    return parse
-
-
-_max_samples = _auto_or(int, "an integer >= 0")  # --tsne-max-samples
-
-
-_theta = _auto_or(float, "a number in (0, 1]")  # --tsne-theta
-
-
-def _dof(text: str):
-    """--tsne-dof: "auto" or a number > 0."""
-    if text == "auto":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a number > 0, got {text!r}") from None
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number > 0, got {text!r}")
-    return value
-
-
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
-    from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
-    from ..estimators import LIKELIHOOD_ESTIMATORS
-    from ..likelihood import NOISE_POLICIES
-    from ..knn import KNN_BACKENDS
-    from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS
+    """One flag per fit option, from the option table (fit_options.FIT_OPTIONS)."""
+    from ..fit_options import FIT_OPTIONS
 
-    g = parser.add_argument_group("projection and clustering")
-    g.add_argument("--projection", choices=PROJECTIONS, default="tsne3d",
-                   help="tsne3d: PCA then 3-D t-SNE with PCA init (the paper); tsne2d; pca: 3 principal components; none: raw embeddings (default: %(default)s)")
-    g.add_argument("--pca-components", type=int, default=50, help="PCA components before t-SNE, capped by n and dims (default: %(default)s)")
-    g.add_argument("--normalize-embeddings", action=argparse.BooleanOptionalAction, default=True,
-                   help="divide each embedding by its norm before PCA (cosine geometry); --no-normalize-embeddings keeps "
-                        "magnitudes, as the paper did and as raw-pixel features need (docs/method.md#defaults) (default: on)")
-    g.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity, capped at (n-1)/3 (default: %(default)s)")
-    g.add_argument("--tsne-backend", choices=TSNE_BACKENDS, default="opentsne",
-                   help="opentsne: Barnes-Hut; sklearn: reference (default: %(default)s)")
-    g.add_argument("--tsne-max-samples", type=_max_samples, default="auto",
-                   help="above this many samples t-SNE embeds a seeded random subset of this size, the subset is "
-                        "clustered, and every other sample takes the majority label of its 5 nearest subset members "
-                        f"(and the median of their coordinates); 0: embed all; auto: {DEFAULT_MAX_SAMPLES} when "
-                        f"--likelihood is cluster or combined, else {PICTURE_MAX_SAMPLES} (t-SNE then only draws the "
-                        "picture and fills the cluster column) (default: %(default)s)")
-    g.add_argument("--tsne-dof", type=_dof, default="auto",
-                   help="degrees of freedom of t-SNE's output kernel; auto: scikit-learn's max(1, dims - 1), 2 in 3-D "
-                        "(default: %(default)s)")
-    g.add_argument("--tsne-theta", type=_theta, default="auto",
-                   help="Barnes-Hut opening angle in (0, 1] (opentsne, sklearn): larger is faster and coarser; auto: 0.5 "
-                        "when --likelihood is cluster or combined, else 0.8 (t-SNE then only draws the picture) "
-                        "(default: %(default)s)")
-    g.add_argument("--cluster", choices=CLUSTER_METHODS, default="auto",
-                   help="clustering method; auto: HDBSCAN from 400 clustered points, DBSCAN below (the paper: dbscan) "
-                        "(default: %(default)s)")
-    g.add_argument("--eps", type=float, default=None,
-                   help="DBSCAN radius in projected units; omitted: chosen from the k-distance curve and recorded in bank.json")
-    g.add_argument("--eps-method", choices=EPS_METHODS, default="quantile",
-                   help="how to choose eps when --eps is omitted: a quantile of the k-distances, or their knee (default: %(default)s)")
-    g.add_argument("--eps-quantile", type=float, default=0.9, help="k-distance quantile for --eps-method quantile (default: %(default)s)")
-    g.add_argument("--min-samples", type=int, default=5, help="DBSCAN/HDBSCAN min_samples, the point itself included (default: %(default)s)")
-    g.add_argument("--min-cluster-size", type=int, default=None, help="HDBSCAN min_cluster_size (default: max(2, min-samples))")
-    g.add_argument("--hdbscan-backend", choices=HDBSCAN_BACKENDS, default="auto",
-                   help="auto: fast_hdbscan when installed (pip install 'datasetequity[hdbscan]'), else scikit-learn (default: %(default)s)")
-    g.add_argument("--noise-policy", choices=NOISE_POLICIES, default="singleton",
-                   help="singleton: each noise sample is a cluster of one; group: all noise is one cluster (the authors' code); "
-                        "nearest: noise joins its nearest cluster (default: %(default)s)")
-    g.add_argument("--likelihood", choices=LIKELIHOOD_ESTIMATORS, default="multiscale_groups",
-                   help="the estimator in the bank's likelihood column (every one gets a column of its own): cluster, the "
-                        "paper's |C_i|/max|C|; density, k-NN distance in the PCA space; multiscale, k-NN distance at "
-                        "several data-chosen scales; groups, the size of the sample's mutual-nearest-neighbour group; "
-                        "multiscale_groups, the lower of multiscale and groups; combined, the lower of cluster and "
-                        "multiscale (docs/method.md) (default: %(default)s)")
-    g.add_argument("--density-k", type=int, default=10, help="k of the density likelihood (default: %(default)s)")
-    g.add_argument("--knn-backend", choices=KNN_BACKENDS, default="auto",
-                   help="nearest neighbours for density, multiscale and groups: auto is faiss when installed (pip install "
-                        "'datasetequity[density]'), else scikit-learn (default: %(default)s)")
-    g.add_argument("--seed", type=int, default=0, help="seed for every random step (default: %(default)s)")
-    g.add_argument("--jobs", dest="n_jobs", type=int, default=None, help="threads for t-SNE (default: all cores)")
-    g.add_argument("--max-dbscan-gb", dest="max_dbscan_bytes", type=lambda v: int(float(v) * 1e9), default=None,
-                   help="refuse a DBSCAN whose neighbourhoods are estimated above this many GB (default: 8.6, i.e. 8 GiB)")
+    group = parser.add_argument_group("projection and clustering")
+    for option in FIT_OPTIONS:
+        text = f"{option.flag_help or option.help} (default: {option.described_default()})"
+        if isinstance(option.default, bool):
+            group.add_argument(option.cli_flag, dest=option.name, action=argparse.BooleanOptionalAction, default=option.default,
+                               help=text)
+            continue
+        group.add_argument(option.cli_flag, dest=option.name, type=option.parse, choices=option.choices, default=option.default,
+                           help=text)
 
 
 def _add_preset_flag(parser: argparse.ArgumentParser) -> None:

@@ -11,14 +11,13 @@ import numpy as np
 import pandas as pd
 from sklearn.base import BaseEstimator, ClusterMixin
 
-from .._validation import check_embeddings, check_positive_int, check_sample_ids
+from .._validation import check_embeddings, check_sample_ids
 from ..bank import LikelihoodBank
-from ..clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS, cluster_points
-from ..estimators import ESTIMATOR_MEANINGS, LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
-from ..likelihood import NOISE_POLICIES, cluster_likelihood, neighbourhood_likelihoods, place_samples
-from ..knn import KNN_BACKENDS
-from ..projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, PROJECTIONS, TSNE_DIMS, check_backend,
-                          check_max_samples, check_theta, project, resolve_dof, unit_rows)
+from ..clustering import cluster_points
+from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, reads_clusters
+from ..fit_options import FitParams, check_fit_options, parameters_doc
+from ..likelihood import cluster_likelihood, neighbourhood_likelihoods, place_samples
+from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 from .fitted_state import fitted_arrays as state_arrays, load_estimator
 
@@ -30,7 +29,7 @@ __all__ = ["DatasetEquity"]
 SAME_SAMPLE_TOLERANCE = 1e-4
 
 
-class DatasetEquity(ClusterMixin, BaseEstimator):
+class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
     """Embeddings -> projection -> clustering -> every likelihood estimator; ``likelihood_`` is the chosen one's.
 
     A scikit-learn estimator: ``get_params``/``set_params``/``clone`` work, ``fit`` returns
@@ -40,66 +39,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
 
     Parameters
     ----------
-    projection : {"tsne3d", "tsne2d", "pca", "none"}, default="tsne3d"
-        PCA then t-SNE with PCA initialisation to 3-D is the paper's setting.
-    pca_components : int, default=50
-    normalize_embeddings : bool, default=True
-        Divide each embedding by its Euclidean norm before PCA (cosine geometry, as retrieval
-        with network embeddings uses). It found night photo crops at AUROC 0.98 instead of
-        0.87 (benchmarks/results/likelihoods.md); on raw pixels, where brightness is the rare
-        style, it hides it: ``normalize_embeddings=False`` (the paper's preset) keeps magnitudes.
-    perplexity : float, default=30.0
-    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
-    tsne_max_samples : int or "auto", default="auto"
-        Above this many samples, t-SNE embeds a seeded random subset of this size and
-        places the others at the median of their 5 nearest subset members; the subset is
-        clustered and each other sample takes the majority label of those 5; 0: never.
-        ``"auto"``: 5,000 when the chosen likelihood uses the clusters (``cluster``,
-        ``combined``), else 1,000 (t-SNE then only draws the picture and fills the
-        ``cluster`` column, at a fraction of the cost).
-    tsne_dof : float or "auto", default="auto"
-        Degrees of freedom of t-SNE's output kernel: "auto" is scikit-learn's
-        ``max(1, dims - 1)``, 2 in 3-D.
-    tsne_theta : float or "auto", default="auto"
-        Barnes-Hut opening angle in (0, 1] of the opentsne and sklearn backends (larger:
-        faster, coarser). ``"auto"``: 0.5, both libraries' default, when the chosen likelihood
-        uses the clusters; 0.8 when t-SNE only draws the picture (the same planted clusters
-        found in about two thirds of the time: docs/performance.md).
-    cluster : {"auto", "dbscan", "hdbscan"}, default="auto"
-        ``"auto"``: HDBSCAN from 400 clustered points, DBSCAN below (docs/method.md#defaults);
-        the paper used DBSCAN.
-    eps : float, optional
-        DBSCAN radius in projected units. When omitted it is chosen from the
-        k-distance curve (``eps_method``); the chosen value is in ``eps_``.
-    eps_method : {"quantile", "knee"}, default="quantile"
-    eps_quantile : float, default=0.9
-    min_samples : int, default=5
-    min_cluster_size : int, optional
-        HDBSCAN only.
-    hdbscan_backend : {"auto", "fast_hdbscan", "sklearn"}, default="auto"
-        HDBSCAN only: fast_hdbscan when installed (the ``hdbscan`` extra), else scikit-learn.
-    noise_policy : {"singleton", "group", "nearest"}, default="singleton"
-        What a noise sample's cluster is; see :func:`cluster_likelihood`.
-    likelihood : {"cluster", "density", "multiscale", "groups", "multiscale_groups", "combined"}, default="multiscale_groups"
-        Which estimator ``likelihood_`` (and the bank's ``likelihood`` column) holds (the paper's
-        is ``cluster``: ``DatasetEquity.from_preset("paper")``). Every
-        one is computed, each in ``likelihoods_`` and a bank column of its own:
-        ``cluster`` the paper's |C_i| / max |C|; ``density`` the k-NN distance in the PCA
-        space; ``multiscale`` the k-NN distance at several data-chosen scales; ``groups`` the
-        size of the sample's mutual-nearest-neighbour group; ``multiscale_groups`` the lower of
-        ``multiscale`` and ``groups``; ``combined`` the lower of ``cluster`` and ``multiscale``
-        (docs/method.md has the formulas and benchmarks/results/likelihoods.md where each wins
-        and loses).
-    density_k : int, default=10
-        ``k`` of the density likelihood.
-    knn_backend : {"auto", "faiss", "faiss-hnsw", "sklearn"}, default="auto"
-        Nearest-neighbour search for ``density``, ``multiscale`` and ``groups`` (:mod:`datasetequity.knn`).
-    seed : int, default=0
-        Seeds every random step: the same inputs and seed give the same result.
-    n_jobs : int, optional
-        Threads for t-SNE (all cores by default).
-    max_dbscan_bytes : int, optional
-        Refuse a DBSCAN whose neighbourhoods are estimated to need more memory (default 8 GiB).
+    <the fit options>
 
     Attributes
     ----------
@@ -142,55 +82,6 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
     True
     """
 
-    def __init__(
-        self,
-        *,
-        projection: str = "tsne3d",
-        pca_components: int = 50,
-        normalize_embeddings: bool = True,
-        perplexity: float = 30.0,
-        tsne_backend: str = "opentsne",
-        tsne_max_samples: int | str = "auto",
-        tsne_dof: float | str = "auto",
-        tsne_theta: float | str = "auto",
-        cluster: str = "auto",
-        eps: float | None = None,
-        eps_method: str = "quantile",
-        eps_quantile: float = 0.9,
-        min_samples: int = 5,
-        min_cluster_size: int | None = None,
-        hdbscan_backend: str = "auto",
-        noise_policy: str = "singleton",
-        likelihood: str = "multiscale_groups",
-        density_k: int = 10,
-        knn_backend: str = "auto",
-        seed: int = 0,
-        n_jobs: int | None = None,
-        max_dbscan_bytes: int | None = None,
-    ):
-        self.projection = projection
-        self.pca_components = pca_components
-        self.normalize_embeddings = normalize_embeddings
-        self.perplexity = perplexity
-        self.tsne_backend = tsne_backend
-        self.tsne_max_samples = tsne_max_samples
-        self.tsne_dof = tsne_dof
-        self.tsne_theta = tsne_theta
-        self.cluster = cluster
-        self.eps = eps
-        self.eps_method = eps_method
-        self.eps_quantile = eps_quantile
-        self.min_samples = min_samples
-        self.min_cluster_size = min_cluster_size
-        self.hdbscan_backend = hdbscan_backend
-        self.noise_policy = noise_policy
-        self.likelihood = likelihood
-        self.density_k = density_k
-        self.knn_backend = knn_backend
-        self.seed = seed
-        self.n_jobs = n_jobs
-        self.max_dbscan_bytes = max_dbscan_bytes
-
     @classmethod
     def from_preset(cls, name: str, **params) -> "DatasetEquity":
         """An estimator with preset ``name``'s settings (:data:`datasetequity.presets.PRESETS`);
@@ -209,45 +100,7 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
 
         ``fit`` calls it first, and ``analyze`` calls it before any image is read.
         """
-        choices = {
-            "projection": (self.projection, PROJECTIONS),
-            "cluster": (self.cluster, CLUSTER_METHODS),
-            "eps_method": (self.eps_method, EPS_METHODS),
-            "hdbscan_backend": (self.hdbscan_backend, HDBSCAN_BACKENDS),
-            "noise_policy": (self.noise_policy, NOISE_POLICIES),
-            "likelihood": (self.likelihood, LIKELIHOOD_ESTIMATORS),
-            "knn_backend": (self.knn_backend, KNN_BACKENDS),
-        }
-        check_backend(self.tsne_backend)
-        for name, (value, allowed) in choices.items():
-            if value not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        check_positive_int(self.min_samples, "min_samples")
-        check_positive_int(self.pca_components, "pca_components")
-        dims = TSNE_DIMS.get(self.projection)
-        if dims is not None and self.pca_components < dims:
-            raise ValueError(f"pca_components (--pca-components) must be at least {dims} for projection {self.projection!r}: "
-                             f"t-SNE starts from the first {dims} of those components (PCA initialisation); got {self.pca_components}")
-        check_positive_int(self.density_k, "density_k")
-        check_positive_int(self.seed, "seed", minimum=0)
-        if not isinstance(self.normalize_embeddings, (bool, np.bool_)):
-            raise TypeError(f"normalize_embeddings must be True or False, got {self.normalize_embeddings!r}")
-        if self.tsne_max_samples != "auto":
-            check_max_samples(self.tsne_max_samples)
-        resolve_dof(self.tsne_dof, TSNE_DIMS.get(self.projection, 2), self.tsne_backend)
-        check_theta(None if self.tsne_theta == "auto" else self.tsne_theta)
-        if not (_is_real(self.perplexity) and np.isfinite(self.perplexity) and self.perplexity > 0):
-            raise ValueError(f"perplexity must be a finite number > 0, got {self.perplexity!r}")
-        if self.eps is not None and not (_is_real(self.eps) and np.isfinite(self.eps) and self.eps > 0):
-            raise ValueError(f"eps must be a finite number > 0, got {self.eps!r}")
-        if not (_is_real(self.eps_quantile) and 0 < self.eps_quantile <= 1):
-            raise ValueError(f"eps_quantile must be a number in (0, 1], got {self.eps_quantile!r}")
-        if self.min_cluster_size is not None:
-            check_positive_int(self.min_cluster_size, "min_cluster_size", minimum=2)
-        if self.n_jobs is not None:
-            check_positive_int(self.n_jobs, "n_jobs")
-        if self.max_dbscan_bytes is not None:
-            check_positive_int(self.max_dbscan_bytes, "max_dbscan_bytes")
+        check_fit_options(self.get_params())
         return self
 
     def fit(self, X, y=None, *, sample_ids=None) -> "DatasetEquity":
@@ -458,6 +311,10 @@ class DatasetEquity(ClusterMixin, BaseEstimator):
         :meth:`place` new samples and :meth:`to_bank`, not refit.
         """
         return load_estimator(cls, folder)
+
+
+# The parameters' entries come from the option table, written once (fit_options.py).
+DatasetEquity.__doc__ = DatasetEquity.__doc__.replace("    <the fit options>", parameters_doc())
 
 
 def _validate_data(estimator, X):
