@@ -42,7 +42,8 @@ from peers import KINDS, PEERS, SHARES, SPACES, TITLES, local_outlier_factor  # 
 from run import digits_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
-from datasetequity.likelihood import MULTISCALE_SHARES, cluster_likelihood, mutual_groups, neighbourhood_likelihoods  # noqa: E402
+from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood import MULTISCALE_SHARES, cluster_likelihood, mutual_groups  # noqa: E402
 from datasetequity.projection import fit_pca, project  # noqa: E402
 
 TARGET, TOLERANCE = 0.9, 0.01

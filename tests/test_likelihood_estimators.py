@@ -12,7 +12,8 @@ from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity, LikelihoodBank
 from datasetequity.estimators import LIKELIHOOD_ESTIMATORS
-from datasetequity.likelihood import density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups, neighbourhood_likelihoods
+from datasetequity.estimators import neighbourhood_likelihoods
+from datasetequity.likelihood import density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups
 from datasetequity.knn import knn
 from datasetequity.projection import pca
 
@@ -290,24 +291,48 @@ def test_a_bank_older_than_an_estimator_gets_it_computed_on_load(planted, tmp_pa
 
 def test_the_estimator_registry_is_the_one_list(planted, monkeypatch):
     # Every name, column, meaning and lower-of comes from estimators.ESTIMATORS; an entry added
-    # there is computed by every_likelihood and gets its bank column name without another edit.
-    from datasetequity import estimators, likelihood
+    # there is computed without another edit: a lower-of by every_likelihood, a measured one (its
+    # class: parameters, neighbours needed, what it reads) by the one neighbour search.
+    from datasetequity import estimators
     from datasetequity.bank import ESTIMATOR_COLUMNS
+    from datasetequity.estimators import neighbourhood_likelihoods
 
     assert estimators.LIKELIHOOD_ESTIMATORS == tuple(estimators.ESTIMATORS)
     assert ESTIMATOR_COLUMNS == tuple(f"likelihood_{name}" for name in estimators.ESTIMATORS)
     for name, estimator in estimators.ESTIMATORS.items():
         assert estimator.meaning and all(part in estimators.ESTIMATORS for part in estimator.lower_of), name
     X, _ = planted
-    neighbourhood = likelihood.neighbourhood_likelihoods(X, seed=0)
+    neighbourhood = neighbourhood_likelihoods(X, seed=0)
     cluster = np.linspace(0.05, 1.0, len(neighbourhood.density))
     every = estimators.every_likelihood(cluster, neighbourhood)
     np.testing.assert_array_equal(every["multiscale_groups"], np.minimum(neighbourhood.multiscale, neighbourhood.groups))
     np.testing.assert_array_equal(every["combined"], np.minimum(cluster, neighbourhood.multiscale))
-    added = {**estimators.ESTIMATORS, "density_groups": estimators.Estimator("density_groups", "the lower of density and groups",
-                                                                              lower_of=("density", "groups"))}
+
+    class MeanDistance(estimators.NeighbourhoodEstimator):
+        """A new measured estimator: the mean distance to the 4 nearest, against the median's."""
+
+        name, meaning = "mean_distance", "the mean distance to the 4 nearest references, against the median sample's"
+
+        def neighbours(self, n_reference):
+            return 4
+
+        def prepare(self, reference):
+            typical = float(np.median(reference.distances[:, :4].mean(1)))
+            return estimators.Measurement(lambda chunk: {self.name: np.minimum(1, typical / chunk.distances[:, :4].mean(1))}, {})
+
+    added = {**estimators.ESTIMATORS, "density_groups": estimators.LowerOf("density_groups", ("density", "groups"),
+                                                                           "the lower of density and groups"),
+             "mean_distance": MeanDistance()}
     monkeypatch.setattr(estimators, "ESTIMATORS", added)
-    every = estimators.every_likelihood(cluster, neighbourhood)
-    assert list(every) == list(added) and estimators.Estimator("x", "").column == "likelihood_x"
+    from sklearn.neighbors import NearestNeighbors
+
+    grown = neighbourhood_likelihoods(X, seed=0, backend="sklearn")
+    mean = NearestNeighbors(n_neighbors=5).fit(X.astype(np.float32)).kneighbors()[0][:, :4].mean(1)
+    np.testing.assert_allclose(grown.mean_distance, np.minimum(1, np.median(mean) / mean), rtol=1e-5)
+    np.testing.assert_array_equal(grown.groups, neighbourhood_likelihoods(X, seed=0, backend="sklearn").groups)
+    assert neighbourhood_likelihoods(X, seed=0, reference_size=300).mean_distance.shape == (len(X),)  # chunked, subset
+    every = estimators.every_likelihood(cluster, neighbourhood_likelihoods(X, seed=0))
+    assert list(every) == list(added) and MeanDistance().column == "likelihood_mean_distance"
     np.testing.assert_array_equal(every["density_groups"], np.minimum(neighbourhood.density, neighbourhood.groups))
+    np.testing.assert_array_equal(every["multiscale_groups"], np.minimum(neighbourhood.multiscale, neighbourhood.groups))
     assert not estimators.reads_clusters("density_groups") and estimators.reads_clusters("combined")

@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _common import RESULTS, machine, markdown_table  # noqa: E402
 
 from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
-from datasetequity.likelihood import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.projection import fit_pca  # noqa: E402
 from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402
 

@@ -1,7 +1,15 @@
-"""The likelihood estimators, registered once: what each is called (its bank column), what its L
-means, and whether it is a measured part or the lower of others. Adding an estimator is an entry
-in :data:`ESTIMATORS` (and, for a new measurement, its part in :func:`every_likelihood`); the
-CLI's choices, the bank's columns, bank.json's meaning and the report read it from here."""
+"""The likelihood estimators, one class each, registered once in :data:`ESTIMATORS`.
+
+Each class says what its estimator is called (its bank column), what its L means, whether it is
+made from the clusters or is the lower of others, which parameters it takes, and, for a
+neighbourhood estimator, how it computes L from the nearest reference samples: how many it needs
+(:meth:`~NeighbourhoodEstimator.neighbours`), what it derives from the reference samples' own
+neighbours (:meth:`~NeighbourhoodEstimator.prepare`) and how it measures a chunk of samples
+against them. :func:`neighbourhood_likelihoods` runs one neighbour search for all of them. Adding
+an estimator is one class here and its entry in :data:`ESTIMATORS`; the CLI's choices, the bank's
+columns, bank.json's meaning and the report read them from here. The formulas are the functions
+of :mod:`.likelihood` (docs/method.md).
+"""
 
 from __future__ import annotations
 
@@ -9,50 +17,192 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .likelihood import (GROUP_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood, group_likelihood, linked_group_sizes,
+                         multiscale_likelihood, mutual_groups)
+
 __all__ = ["ESTIMATORS", "ESTIMATOR_COLUMNS", "ESTIMATOR_MEANINGS", "Estimator", "LIKELIHOOD_ESTIMATORS", "LOWER_OF",
-           "every_likelihood", "reads_clusters"]
+           "NeighbourhoodEstimator", "NeighbourhoodLikelihoods", "every_likelihood", "neighbourhood_likelihoods", "reads_clusters"]
 
 
-@dataclass(frozen=True)
 class Estimator:
-    """One likelihood estimator, registered in :data:`ESTIMATORS`: adding one is an entry there
-    (and, for a new measurement, its part in :func:`every_likelihood`).
+    """One likelihood estimator. ``name`` is also its bank column (``likelihood_<name>``);
+    ``meaning`` says what its L means (bank.json records it, the report shows it); ``lower_of``:
+    the estimators it is the lower of, empty for a measured one; ``made_from_clusters``: its L is
+    computed from the clusters (the cluster sizes)."""
 
-    ``name`` is also its bank column (``likelihood_<name>``); ``meaning`` says what its L means
-    (bank.json records it, the report shows it); ``lower_of``: the estimators it is the lower of,
-    empty for a measured part (the cluster sizes or a neighbourhood estimator).
-    """
-
-    name: str
-    meaning: str
+    name: str = ""
+    meaning: str = ""
     lower_of: tuple[str, ...] = ()
+    made_from_clusters = False
 
     @property
     def column(self) -> str:
         return f"likelihood_{self.name}"
 
+    @classmethod
+    def from_options(cls, options: dict) -> "Estimator":
+        """The estimator with the parameters ``options`` sets (the fit options and the
+        neighbourhood settings of :func:`neighbourhood_likelihoods`); the rest at their defaults."""
+        return cls()
 
-ESTIMATORS = {estimator.name: estimator for estimator in (
-    Estimator("cluster",
-              "the size of the sample's cluster over the largest cluster's (the paper's |C_i| / max |C_j|): how "
-              "many samples share its appearance, against the most common appearance"),
-    Estimator("density",
-              "how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in "
-              "the PCA space; 1 at or above the median density): low where a sample has few close neighbours"),
-    Estimator("multiscale",
-              "the k-NN density against the median's at several data-chosen scales, the lowest of them: low for "
-              "scattered images and for compact rare groups, which are dense at small scales but empty at a "
-              "scale larger than the group"),
-    Estimator("groups",
-              "the size of the sample's group of mutual nearest neighbours against a fixed share of the data (1 "
-              "for groups larger than it, and for groups too small to judge)"),
-    Estimator("multiscale_groups",
-              "the lower of multiscale (the k-NN density against the median's, at several scales) and groups "
-              "(the size of the sample's group of mutual nearest neighbours): says that a sample ranks rare, "
-              "and how far; it is not a count of the samples that share its appearance", lower_of=("multiscale", "groups")),
-    Estimator("combined",
-              "the lower of cluster (its cluster's size over the largest cluster's) and multiscale (the k-NN "
-              "density against the median's, at several scales)", lower_of=("cluster", "multiscale")),
+
+class ClusterSizes(Estimator):
+    name = "cluster"
+    meaning = ("the size of the sample's cluster over the largest cluster's (the paper's |C_i| / max |C_j|): how many "
+               "samples share its appearance, against the most common appearance")
+    made_from_clusters = True  # computed from the clustering by likelihood.cluster_likelihood
+
+
+class LowerOf(Estimator):
+    """The lower of other estimators' likelihoods, per sample."""
+
+    def __init__(self, name: str, parts: tuple[str, ...], meaning: str):
+        self.name, self.lower_of, self.meaning = name, tuple(parts), meaning
+
+
+@dataclass(frozen=True)
+class ReferenceNeighbours:
+    """The reference samples' own nearest other reference samples (``k`` columns, nearest first)."""
+
+    distances: np.ndarray
+    indices: np.ndarray
+    count: int
+    k: int
+
+
+@dataclass(frozen=True)
+class NeighbourChunk:
+    """Some samples' nearest reference samples; ``own[i]``: sample i's position among the
+    references (a fitted reference sample, whose own entry was left out), -1 for any other."""
+
+    distances: np.ndarray
+    indices: np.ndarray
+    own: np.ndarray
+
+
+class NeighbourhoodEstimator(Estimator):
+    """An estimator read from each sample's nearest reference samples."""
+
+    def neighbours(self, n_reference: int) -> int:
+        """How many nearest reference samples it reads, among ``n_reference``."""
+        raise NotImplementedError
+
+    def prepare(self, reference: ReferenceNeighbours) -> "Measurement":
+        """What it needs from the reference samples' own neighbours, and how it then measures."""
+        raise NotImplementedError
+
+    def alone(self, count: int) -> dict:
+        """Its arrays where there are too few samples to have neighbours: typical (1) for all."""
+        return {self.name: np.ones(count)}
+
+
+@dataclass
+class Measurement:
+    """A prepared neighbourhood estimator: ``measure(chunk)`` returns its arrays (its likelihood
+    under its name, and any other per-sample array it keeps); ``record``: what it used."""
+
+    measure: object
+    record: dict
+
+
+class Density(NeighbourhoodEstimator):
+    name = "density"
+    meaning = ("how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in the PCA "
+               "space; 1 at or above the median density): low where a sample has few close neighbours")
+
+    def __init__(self, k: int = 10):
+        self.k = int(k)
+
+    @classmethod
+    def from_options(cls, options: dict) -> "Density":
+        return cls(options.get("density_k", 10))
+
+    def neighbours(self, n_reference: int) -> int:
+        return self.k
+
+    def prepare(self, reference: ReferenceNeighbours) -> Measurement:
+        k = min(self.k, reference.k)
+        typical = float(np.median(reference.distances[:, k - 1]))
+        return Measurement(lambda chunk: {self.name: density_likelihood(chunk.distances, k, reference=typical)}, {"density_k": k})
+
+
+class Multiscale(NeighbourhoodEstimator):
+    name = "multiscale"
+    meaning = ("the k-NN density against the median's at several data-chosen scales, the lowest of them: low for scattered "
+               "images and for compact rare groups, which are dense at small scales but empty at a scale larger than the group")
+
+    def __init__(self, scales=MULTISCALE_SHARES):
+        self.scales = tuple(scales)
+
+    @classmethod
+    def from_options(cls, options: dict) -> "Multiscale":
+        return cls(options.get("scales", MULTISCALE_SHARES))
+
+    def neighbours(self, n_reference: int) -> int:
+        return max(5, round(max(self.scales) * n_reference))
+
+    def prepare(self, reference: ReferenceNeighbours) -> Measurement:
+        measurement = Measurement(None, {})
+
+        def measure(chunk):
+            likelihood, used = multiscale_likelihood(chunk.distances, reference.distances, scales=self.scales,
+                                                     n_reference=reference.count)
+            measurement.record = {"multiscale": used}  # from the reference samples alone: the same for every chunk
+            return {self.name: likelihood}
+
+        measurement.measure = measure
+        return measurement
+
+
+class Groups(NeighbourhoodEstimator):
+    name = "groups"
+    meaning = ("the size of the sample's group of mutual nearest neighbours against a fixed share of the data (1 for "
+               "groups larger than it, and for groups too small to judge)")
+
+    def __init__(self, k: int = GROUP_K, share: float = max(MULTISCALE_SHARES), min_group: int = MIN_GROUP):
+        self.k, self.share, self.min_group = int(k), float(share), int(min_group)
+
+    @classmethod
+    def from_options(cls, options: dict) -> "Groups":
+        return cls(options.get("group_k", GROUP_K), max(options.get("scales", MULTISCALE_SHARES)), options.get("min_group", MIN_GROUP))
+
+    def neighbours(self, n_reference: int) -> int:
+        return self.k
+
+    def alone(self, count: int) -> dict:
+        return {self.name: np.ones(count), "group_size": np.zeros(count, dtype=np.int64)}
+
+    def prepare(self, reference: ReferenceNeighbours) -> Measurement:
+        k = min(self.k, reference.k)
+        labels = mutual_groups(reference.indices, k, reference.distances)
+        group_sizes = np.bincount(labels)
+        reference_group_size = group_sizes[labels]
+        radius = reference.distances[:, k - 1]
+
+        def measure(chunk):
+            # A reference sample's group is its own component; any other sample links to groups.
+            size = np.empty(len(chunk.own), dtype=np.int64)
+            own = chunk.own >= 0
+            size[own] = reference_group_size[chunk.own[own]]
+            size[~own] = linked_group_sizes(chunk.distances[~own], chunk.indices[~own], radius, labels, group_sizes, k)
+            return {self.name: group_likelihood(size, reference.count, self.share, self.min_group), "group_size": size}
+
+        return Measurement(measure, {"groups": {"k": k, "share": self.share, "min_group": self.min_group,
+                                                "groups_of_min_size": int(np.sum(group_sizes >= self.min_group))}})
+
+
+ESTIMATORS: dict[str, Estimator] = {estimator.name: estimator for estimator in (
+    ClusterSizes(),
+    Density(),
+    Multiscale(),
+    Groups(),
+    LowerOf("multiscale_groups", ("multiscale", "groups"),
+            "the lower of multiscale (the k-NN density against the median's, at several scales) and groups (the size of "
+            "the sample's group of mutual nearest neighbours): says that a sample ranks rare, and how far; it is not a count "
+            "of the samples that share its appearance"),
+    LowerOf("combined", ("cluster", "multiscale"),
+            "the lower of cluster (its cluster's size over the largest cluster's) and multiscale (the k-NN density against "
+            "the median's, at several scales)"),
 )}
 # Views of the registry, for the callers that take names (docs/method.md says what each is).
 LIKELIHOOD_ESTIMATORS = tuple(ESTIMATORS)
@@ -68,17 +218,111 @@ def reads_clusters(estimator: str) -> bool:
     >>> [reads_clusters(name) for name in ("cluster", "combined", "multiscale_groups")]
     [True, True, False]
     """
-    return estimator == "cluster" or any(reads_clusters(part) for part in ESTIMATORS[estimator].lower_of)
+    entry = ESTIMATORS[estimator]
+    return entry.made_from_clusters or any(reads_clusters(part) for part in entry.lower_of)
 
 
-def every_likelihood(cluster: np.ndarray, neighbourhood) -> dict:
-    """Every estimator's likelihood, in :data:`ESTIMATORS` order: the measured parts, then each
-    lower-of from its parts (docs/method.md)."""
-    parts = {"cluster": cluster, "density": neighbourhood.density, "multiscale": neighbourhood.multiscale, "groups": neighbourhood.groups}
+def _lower_ofs(parts: dict) -> dict:
+    """``parts`` and every lower-of estimator that can be made from them, in registry order."""
+    values = dict(parts)
 
-    def value(name):
-        if name not in parts:
-            parts[name] = np.minimum.reduce([value(part) for part in ESTIMATORS[name].lower_of])
-        return parts[name]
+    def computable(name: str) -> bool:
+        return name in parts or bool(ESTIMATORS[name].lower_of) and all(computable(p) for p in ESTIMATORS[name].lower_of)
 
-    return {name: value(name) for name in ESTIMATORS}
+    def value(name: str) -> np.ndarray:
+        if name not in values:
+            values[name] = np.minimum.reduce([value(part) for part in ESTIMATORS[name].lower_of])
+        return values[name]
+
+    return {name: value(name) for name in ESTIMATORS if computable(name)}
+
+
+@dataclass(frozen=True)
+class NeighbourhoodLikelihoods:
+    """Every neighbourhood estimator's likelihood per sample (``values``, by name; read them as
+    attributes: ``.density``, ``.multiscale``, ``.groups``, and the lower-ofs of them such as
+    ``.multiscale_groups``), ``group_size`` (the number of reference samples in each sample's
+    mutual-neighbour group; 0: linked to none), and how they were computed (``params``)."""
+
+    values: dict
+    params: dict
+
+    def __getattr__(self, name: str):
+        values = self.__dict__.get("values", {})
+        if name in values:
+            return values[name]
+        likelihoods = _lower_ofs({k: v for k, v in values.items() if k in ESTIMATORS})
+        if name in likelihoods:
+            return likelihoods[name]
+        raise AttributeError(name)
+
+
+def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=MULTISCALE_SHARES, reference_size: int = 5000,
+                              seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None,
+                              group_k: int = GROUP_K, min_group: int = MIN_GROUP) -> NeighbourhoodLikelihoods:
+    """Every registered neighbourhood estimator's likelihood of every row of ``space`` (or of
+    ``queries``, new samples measured against ``space`` without refitting), from one search.
+
+    Neighbours are counted among a seeded reference subset of ``reference_size`` samples
+    (every sample when there are fewer), so memory and time grow linearly with N: each
+    sample's ``K`` nearest references are found in chunks and only what the estimators keep is
+    kept. The reference radii, the typical density and the mutual-neighbour groups come from the
+    reference samples alone, so a new sample gets what it would have got as one of the
+    fitted ones: the groups of the references it would be mutual neighbours with.
+    """
+    options = {"density_k": density_k, "scales": scales, "group_k": group_k, "min_group": min_group}
+    estimators = [type(e).from_options(options) for e in ESTIMATORS.values() if isinstance(e, NeighbourhoodEstimator)]
+    space = np.ascontiguousarray(space, dtype=np.float32)
+    n = space.shape[0]
+    count = n if queries is None else len(queries)
+    if n < 2:
+        return NeighbourhoodLikelihoods({k: v for e in estimators for k, v in e.alone(count).items()}, {"skipped": f"only {n} samples"})
+    m = min(n, int(reference_size))
+    reference = np.arange(n) if m == n else np.sort(np.random.default_rng(seed).choice(n, size=m, replace=False))
+    k_needed = int(max(1, min(m - 1, max(e.neighbours(m) for e in estimators))))
+    from .knn import knn
+
+    ref_distances, ref_indices, used_backend = knn(space[reference], k_needed, backend=backend)
+    measurements = [e.prepare(ReferenceNeighbours(ref_distances, ref_indices, m, k_needed)) for e in estimators]
+    values: dict[str, np.ndarray] = {}
+    for rows, neighbours in _chunks(space, reference, ref_distances, ref_indices, k_needed, backend, chunk, queries):
+        for measurement in measurements:
+            for name, array in measurement.measure(neighbours).items():
+                if name not in values:
+                    values[name] = np.empty(count, dtype=array.dtype)
+                values[name][rows] = array
+    params = {key: value for measurement in measurements for key, value in measurement.record.items()}
+    params.update({"reference_samples": int(m), "knn_backend": used_backend, "neighbours": int(k_needed)})
+    return NeighbourhoodLikelihoods(values, params)
+
+
+def _chunks(space, reference, ref_distances, ref_indices, k_needed: int, backend: str, chunk: int, queries):
+    """``(rows, NeighbourChunk)`` for every sample (or query): each one's nearest references,
+    its own entry left out for a fitted reference sample."""
+    from .knn import drop_own, knn
+
+    n, m = space.shape[0], len(reference)
+    if m == n and queries is None:  # every sample is a reference: the search already made is theirs
+        yield np.arange(n), NeighbourChunk(ref_distances, ref_indices, np.arange(m))
+        return
+    targets = space if queries is None else np.ascontiguousarray(queries, dtype=np.float32)
+    position = np.full(n, -1, dtype=np.int64)
+    position[reference] = np.arange(m)
+    ref_points = space[reference]
+    for start in range(0, len(targets), chunk):
+        rows = np.arange(start, min(len(targets), start + chunk))
+        if queries is None:  # fitted samples: leave each reference sample's own entry out
+            distances, indices, _ = knn(ref_points, k_needed + 1, backend=backend, queries=targets[rows])
+            distances, indices = drop_own(distances, indices, position[rows])
+            own = position[rows]
+        else:
+            distances, indices, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
+            own = np.full(len(rows), -1, dtype=np.int64)
+        yield rows, NeighbourChunk(distances, indices, own)
+
+
+def every_likelihood(cluster: np.ndarray, neighbourhood: NeighbourhoodLikelihoods) -> dict:
+    """Every estimator's likelihood, in :data:`ESTIMATORS` order: the cluster sizes' and the
+    neighbourhood estimators', then each lower-of from its parts (docs/method.md)."""
+    parts = {"cluster": cluster, **{k: v for k, v in neighbourhood.values.items() if k in ESTIMATORS}}
+    return _lower_ofs(parts)

@@ -4,9 +4,11 @@
 size over the largest cluster's size (eq. 3), and its probability is its cluster's size over
 the number of samples (eq. 1). What a noise sample's "cluster" is depends on the noise policy.
 
-``neighbourhood_likelihoods``: density, multiscale and groups, read from nearest neighbours
-in the PCA space without clustering; ``multiscale_groups``, the lower of the last two, is the
-default. :mod:`.estimators` registers them all and says in words what each one's L means.
+The neighbourhood estimators' formulas: density, multiscale and groups, read from nearest
+neighbours in the PCA space without clustering; ``multiscale_groups``, the lower of the last two,
+is the default. :mod:`.estimators` has one class per estimator (its parameters, and what it reads
+of the one neighbour search, ``estimators.neighbourhood_likelihoods``) and says in words what
+each one's L means.
 """
 
 from __future__ import annotations
@@ -16,9 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .estimators import LOWER_OF
-
-__all__ = ["NOISE_POLICIES", "ClusterLikelihood", "Placement", "cluster_likelihood", "place_samples"]
+__all__ = ["GROUP_K", "MIN_GROUP", "MULTISCALE_SHARES", "NOISE_POLICIES", "ClusterLikelihood", "Placement", "cluster_likelihood",
+           "density_likelihood", "group_likelihood", "linked_group_sizes", "multiscale_likelihood", "mutual_groups", "place_samples"]
 
 NOISE_POLICIES = ("singleton", "group", "nearest")
 
@@ -280,12 +281,6 @@ def multiscale_likelihood(distances: np.ndarray, reference_distances: np.ndarray
     return likelihood, used
 
 
-def neighbours_needed(n_reference: int, density_k: int = 10, scales=MULTISCALE_SHARES, group_k: int = GROUP_K) -> int:
-    """How many reference neighbours the density, multi-scale and group likelihoods need."""
-    largest = max(5, round(max(scales) * n_reference))
-    return int(max(1, min(n_reference - 1, max(density_k, largest, group_k))))
-
-
 def mutual_groups(indices: np.ndarray, k: int = GROUP_K, distances: np.ndarray | None = None) -> np.ndarray:
     """Connected components of the mutual ``k``-nearest-neighbour graph of the reference samples.
 
@@ -338,7 +333,7 @@ def group_likelihood(group_size: np.ndarray, n_reference: int, share: float = ma
     return np.where(size >= min_group, np.minimum(1.0, size / (share * n_reference)), 1.0)
 
 
-def _linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.ndarray, labels: np.ndarray, group_sizes: np.ndarray,
+def linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.ndarray, labels: np.ndarray, group_sizes: np.ndarray,
                         k: int) -> np.ndarray:
     """Size of the group a sample outside the reference graph would join: the total size of
     the distinct groups of the references it would be mutual neighbours with (reference ``r``
@@ -349,92 +344,3 @@ def _linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.n
     first = np.ones_like(group, dtype=bool)
     first[:, 1:] = group[:, 1:] != group[:, :-1]
     return np.where(first, sizes[group], 0).sum(axis=1)
-
-
-@dataclass(frozen=True)
-class NeighbourhoodLikelihoods:
-    """The density, multi-scale and group likelihoods of every sample, and how they were computed.
-
-    ``multiscale_groups`` is the lower of ``multiscale`` and ``groups``; ``group_size`` the
-    number of reference samples in each sample's mutual-neighbour group (0: linked to none).
-    """
-
-    density: np.ndarray
-    multiscale: np.ndarray
-    groups: np.ndarray
-    group_size: np.ndarray
-    params: dict
-
-    @property
-    def multiscale_groups(self) -> np.ndarray:
-        first, second = LOWER_OF["multiscale_groups"]
-        return np.minimum(getattr(self, first), getattr(self, second))
-
-
-def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=MULTISCALE_SHARES, reference_size: int = 5000,
-                              seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None,
-                              group_k: int = GROUP_K, min_group: int = MIN_GROUP) -> NeighbourhoodLikelihoods:
-    """:func:`density_likelihood`, :func:`multiscale_likelihood` and :func:`group_likelihood` of
-    every row of ``space`` (or of ``queries``, new samples measured against ``space`` without
-    refitting).
-
-    Neighbours are counted among a seeded reference subset of ``reference_size`` samples
-    (every sample when there are fewer), so memory and time grow linearly with N: each
-    sample's ``K`` nearest references are found in chunks and only the counts are kept.
-    The reference radii, the typical density and the mutual-neighbour groups come from the
-    reference samples alone, so a new sample gets what it would have got as one of the
-    fitted ones: the groups of the references it would be mutual neighbours with.
-    """
-    from .knn import drop_own, knn
-
-    space = np.ascontiguousarray(space, dtype=np.float32)
-    n = space.shape[0]
-    if n < 2:
-        ones = np.ones(n if queries is None else len(queries))
-        return NeighbourhoodLikelihoods(ones, ones, ones, np.zeros(len(ones), dtype=np.int64), {"skipped": f"only {n} samples"})
-    m = min(n, int(reference_size))
-    reference = np.arange(n) if m == n else np.sort(np.random.default_rng(seed).choice(n, size=m, replace=False))
-    k_needed = neighbours_needed(m, density_k, scales, group_k)
-    density_k = min(density_k, k_needed)
-    group_k = min(group_k, k_needed)
-    ref_points = space[reference]
-    ref_distances, ref_indices, used_backend = knn(ref_points, k_needed, backend=backend)
-    density_reference = float(np.median(ref_distances[:, density_k - 1]))
-    labels = mutual_groups(ref_indices, group_k, ref_distances)
-    group_sizes = np.bincount(labels)
-    reference_group_size = group_sizes[labels]
-    if m == n and queries is None:
-        density = density_likelihood(ref_distances, density_k)
-        multiscale, multiscale_params = multiscale_likelihood(ref_distances, scales=scales, n_reference=m)
-        group_size = reference_group_size
-    else:
-        targets = space if queries is None else np.ascontiguousarray(queries, dtype=np.float32)
-        position = np.full(n, -1, dtype=np.int64)
-        position[reference] = np.arange(m)
-        radius = ref_distances[:, group_k - 1]
-        density = np.empty(len(targets))
-        multiscale = np.empty(len(targets))
-        group_size = np.empty(len(targets), dtype=np.int64)
-        for start in range(0, len(targets), chunk):
-            rows = np.arange(start, min(len(targets), start + chunk))
-            if queries is None:  # fitted samples: leave each reference sample's own entry out
-                distances, indices, _ = knn(ref_points, k_needed + 1, backend=backend, queries=targets[rows])
-                distances, indices = drop_own(distances, indices, position[rows])
-            else:
-                distances, indices, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
-            density[rows] = density_likelihood(distances, density_k, reference=density_reference)
-            multiscale[rows], multiscale_params = multiscale_likelihood(distances, ref_distances, scales=scales, n_reference=m)
-            if queries is None:  # a reference sample's group is its own component; the others link to groups
-                own = position[rows] >= 0
-                group_size[rows[own]] = reference_group_size[position[rows[own]]]
-                linked = ~own
-            else:
-                linked = np.ones(len(rows), dtype=bool)
-            group_size[rows[linked]] = _linked_group_sizes(distances[linked], indices[linked], radius, labels, group_sizes, group_k)
-    share = float(max(scales))
-    groups = group_likelihood(group_size, m, share, min_group)
-    params = {"density_k": int(density_k), "multiscale": multiscale_params, "reference_samples": int(m), "knn_backend": used_backend,
-              "neighbours": int(k_needed),
-              "groups": {"k": int(group_k), "share": share, "min_group": int(min_group),
-                         "groups_of_min_size": int(np.sum(group_sizes >= min_group))}}
-    return NeighbourhoodLikelihoods(density, multiscale, groups, group_size, params)

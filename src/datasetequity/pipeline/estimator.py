@@ -14,9 +14,9 @@ from sklearn.base import BaseEstimator, ClusterMixin
 from .._validation import check_embeddings, check_sample_ids
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
-from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, reads_clusters
+from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters
 from ..fit_options import FitParams, check_fit_options, parameters_doc
-from ..likelihood import cluster_likelihood, neighbourhood_likelihoods, place_samples
+from ..likelihood import cluster_likelihood, place_samples
 from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 from .fitted_state import fitted_arrays as state_arrays, load_estimator
@@ -144,7 +144,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
                  f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "", clustering.n_clusters,
                  100 * clustering.noise_fraction, self.timings_["cluster"])
         start = time.perf_counter()
-        neighbourhood = neighbourhood_likelihoods(projected.space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend)
+        neighbourhood = self.neighbourhoods(projected.space)
         self.timings_["density"] = time.perf_counter() - start
         log.info("neighbourhood likelihoods in %.1f s", self.timings_["density"])
         self.likelihoods_ = every_likelihood(result.likelihood, neighbourhood)
@@ -196,6 +196,11 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         return replace(clustering, labels=labels, params={
             **clustering.params, "clustered": f"landmarks; the others take the majority label of their {layout.nearest.shape[1]} nearest"})
 
+    def neighbourhoods(self, space, queries=None):
+        """Every neighbourhood estimator of the rows of ``space`` (or of ``queries`` against them),
+        with this estimator's settings: fit, place and loading an older bank all measure so."""
+        return neighbourhood_likelihoods(space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend, queries=queries)
+
     def _max_samples(self) -> int:
         if self.tsne_max_samples != "auto":
             return self.tsne_max_samples
@@ -242,8 +247,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         else:
             space = unit_rows(X_new) if self.params_.get("normalize_embeddings", False) else X_new.astype(np.float32)
         placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"], space, k=k, novelty_quantile=novelty_quantile)
-        neighbourhood = neighbourhood_likelihoods(self.space_, density_k=self.density_k, seed=self.seed, backend=self.knn_backend,
-                                                  queries=space)
+        neighbourhood = self.neighbourhoods(self.space_, queries=space)
         likelihoods = every_likelihood(placed.likelihood, neighbourhood)
         # A fitted image scored again (its nearest fitted sample within float round-off of PCA's
         # transform) is that sample: it keeps its fitted likelihoods. Measured as new, it would

@@ -10,7 +10,6 @@ import numpy as np
 
 from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood
-from ..likelihood import neighbourhood_likelihoods
 from ..projection import PCAFit
 
 __all__ = ["fitted_arrays", "load_estimator"]
@@ -77,7 +76,7 @@ def load_estimator(cls, folder):
         model.likelihoods_["cluster"] = (model.cluster_size_ / model.largest_cluster_size_).astype(np.float64)
     missing = [name for name in LIKELIHOOD_ESTIMATORS if name not in model.likelihoods_]
     if missing:  # a bank older than some estimator: compute it from the fitted space, as fit() would have
-        neighbourhood = neighbourhood_likelihoods(model.space_, density_k=model.density_k, seed=model.seed, backend=model.knn_backend)
+        neighbourhood = model.neighbourhoods(model.space_)
         every = every_likelihood(model.likelihoods_["cluster"], neighbourhood)
         model.likelihoods_.update({name: every[name] for name in missing})
     model.probability_ = table["probability"].to_numpy(dtype=np.float64)
