@@ -30,8 +30,7 @@ SIZES = (50, 100, 200, 400, 800, 1000)
 SEEDS = (0, 1, 2)
 
 
-# "picture": the t-SNE the default draws when a report asks for it (projection "auto" runs none otherwise).
-SETTINGS = {"likelihood cluster": {"likelihood": "cluster"}, "picture": {"projection": "tsne3d"}}
+SETTINGS = {"likelihood cluster": {"likelihood": "cluster"}, "picture": {}}
 METHODS = {"dbscan": "DBSCAN (auto eps)", "hdbscan": "HDBSCAN"}
 
 

@@ -272,12 +272,8 @@ def test_tsne_theta_flag_and_config_key_reach_the_bank(tmp_path, capsys):
     assert main(["cluster", emb, "--out", str(tmp_path / "flag"), "--tsne-theta", "0.6", "--quiet"]) == 0
     (tmp_path / "t.toml").write_text("tsne_theta = 0.7\n")
     assert main(["cluster", emb, "--out", str(tmp_path / "key"), "--config", str(tmp_path / "t.toml"), "--quiet"]) == 0
-    # Nothing reads the clusters or draws a picture: no t-SNE; a t-SNE option given makes it run.
-    assert LikelihoodBank.load(tmp_path / "auto").meta["parameters"]["projection"] == "pca"
-    assert main(["cluster", emb, "--out", str(tmp_path / "picture"), "--projection", "tsne3d", "--quiet"]) == 0
-    for name, expected in (("picture", 0.8), ("flag", 0.6), ("key", 0.7)):
-        parameters = LikelihoodBank.load(tmp_path / name).meta["parameters"]
-        assert (parameters["projection"], parameters["tsne_theta"]) == ("tsne3d", expected), name
+    for name, expected in (("auto", 0.8), ("flag", 0.6), ("key", 0.7)):
+        assert LikelihoodBank.load(tmp_path / name).meta["parameters"]["tsne_theta"] == expected, name
     with pytest.raises(SystemExit):
         main(["cluster", emb, "--out", str(tmp_path / "bad"), "--tsne-theta", "fine"])
     assert "--tsne-theta: expected 'auto' or a number in (0, 1]" in capsys.readouterr().err

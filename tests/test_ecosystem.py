@@ -390,8 +390,7 @@ def test_the_functions_defaults_are_the_estimators():
     # What the estimator's "auto" resolves to where the clusters are the likelihood, as they are
     # for a caller who clusters project()'s points.
     clustering = DatasetEquity(likelihood="cluster")
-    resolved = {**params, "tsne_max_samples": clustering._max_samples(), "tsne_theta": clustering._theta(),
-                "projection": clustering._projection()}
+    resolved = {**params, "tsne_max_samples": clustering._max_samples(), "tsne_theta": clustering._theta()}
     names = {
         project: {"method": "projection", "normalize": "normalize_embeddings", "pca_components": "pca_components",
                   "perplexity": "perplexity", "seed": "seed", "n_jobs": "n_jobs", "tsne_backend": "tsne_backend",

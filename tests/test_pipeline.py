@@ -22,8 +22,7 @@ def test_analyze_writes_a_complete_bank(analyzed, sample_folder):
     assert (table["likelihood"] > 0).all() and table["likelihood"].max() == 1.0
     assert table[["x", "y", "z"]].notna().all().all()
     meta = bank.meta
-    # No report asked for and the likelihood reads no clusters: no t-SNE, the clusters come from PCA.
-    assert meta["parameters"]["projection"] == "pca" and meta["parameters"]["eps_source"].startswith("auto")
+    assert meta["parameters"]["projection"] == "tsne3d" and meta["parameters"]["eps_source"].startswith("auto")
     assert meta["model"]["model"] == "efficientnet-lite0" and meta["source"]["name"] == "folder"
     assert meta["versions"]["datasetequity"] and meta["created"]
     assert meta["counts"]["samples"] == 45
@@ -204,20 +203,3 @@ def test_property_same_seed_same_bank(seed, n, projection):
     second = DatasetEquity(projection=projection, seed=seed).fit(X, sample_ids=ids).to_bank().to_pandas()
     pd.testing.assert_frame_equal(first, second)
     assert (first["likelihood"] > 0).all() and first["likelihood"].max() == 1.0
-
-
-def test_projection_auto_runs_t_sne_only_where_something_reads_it():
-    """The default likelihood reads no clusters: without a picture to draw, t-SNE is not run (the
-    clusters come from the 3 principal components) and the likelihood is the same as with t-SNE."""
-    from sklearn.datasets import make_blobs
-
-    X, _ = make_blobs([400, 150, 20], n_features=24, cluster_std=1.0, random_state=0)
-    auto = DatasetEquity(seed=0).fit(X)
-    drawn = DatasetEquity(seed=0, projection="tsne3d").fit(X)
-    assert (auto.params_["projection"], drawn.params_["projection"]) == ("pca", "tsne3d")
-    np.testing.assert_array_equal(auto.likelihood_, drawn.likelihood_)  # made in the PCA space either way
-    np.testing.assert_allclose(auto.coordinates_, auto.space_[:, :3], rtol=1e-5, atol=1e-6)  # the picture: PCA's
-    assert auto.timings_["project"] < drawn.timings_["project"]
-    assert DatasetEquity(likelihood="combined")._projection() == "tsne3d"  # its clusters make the likelihood
-    assert DatasetEquity(perplexity=20.0)._projection() == "tsne3d"  # a t-SNE option given is honoured
-    assert DatasetEquity(projection="none")._projection() == "none"

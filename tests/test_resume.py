@@ -38,9 +38,7 @@ def _wait(condition, process, timeout=120.0):
 
 @pytest.mark.subprocess
 def test_sigkill_at_many_points_then_resume_gives_the_same_bank(sample_folder, tmp_path):
-    # projection tsne3d: what the command line's analyze runs, its report drawing the t-SNE picture.
-    reference = analyze(sample_folder, tmp_path / "reference", progress=False, shard_size=4, batch_size=2, workers=0,
-                        projection="tsne3d")
+    reference = analyze(sample_folder, tmp_path / "reference", progress=False, shard_size=4, batch_size=2, workers=0)
     out = tmp_path / "killed"
     kill_points = [
         ("during start-up, before any shard", lambda: True, 0.3),

@@ -463,9 +463,7 @@ def main() -> None:
             default_features = features.get("efficientnet-lite0", features["raw pixels"])
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                # t-SNE pinned, as the results were measured: projection "auto" now runs none without a
-                # report; the chosen likelihood does not depend on it, the cluster and combined rows do.
-                default = DatasetEquity(seed=seed, projection="tsne3d").fit(default_features)
+                default = DatasetEquity(seed=seed).fit(default_features)
             timing["likelihood"] = timing.get("likelihood", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
             from sklearn.metrics import roc_auc_score

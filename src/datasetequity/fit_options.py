@@ -28,8 +28,7 @@ from .likelihood import NOISE_POLICIES
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, check_backend,
                          check_max_samples, check_theta, resolve_dof)
 
-__all__ = ["FIT_OPTIONS", "OPTIONS_BY_NAME", "TSNE_OPTIONS", "FitOption", "FitParams", "check_fit_options", "options_markdown", "parameters_doc",
-           "write_options_markdown"]
+__all__ = ["FIT_OPTIONS", "FitOption", "FitParams", "check_fit_options", "options_markdown", "parameters_doc", "write_options_markdown"]
 
 
 @dataclass(frozen=True)
@@ -137,11 +136,8 @@ def _check_theta(value) -> None:
 
 
 FIT_OPTIONS: tuple[FitOption, ...] = (
-    FitOption("projection", "auto", "str", "tsne3d: PCA then 3-D t-SNE with PCA initialisation (the paper); tsne2d; pca: 3 "
-              "principal components; none: the embeddings themselves; auto: tsne3d where the likelihood reads the clusters "
-              "(cluster, combined), a t-SNE option is set, or a report draws the picture (analyze without --no-report), else "
-              "pca: t-SNE would only draw a picture nobody asked for (the clusters then come from the 3 principal components)",
-              choices=("auto", *PROJECTIONS)),
+    FitOption("projection", "tsne3d", "str", "tsne3d: PCA then 3-D t-SNE with PCA initialisation (the paper); tsne2d; pca: 3 "
+              "principal components; none: the embeddings themselves", choices=PROJECTIONS),
     FitOption("pca_components", 50, "int", "PCA components before t-SNE, capped by the samples and dimensions",
               check=_positive_int("pca_components"), parse=int),
     FitOption("normalize_embeddings", True, "bool", "divide each embedding by its norm before PCA (cosine geometry; night "
@@ -195,8 +191,6 @@ FIT_OPTIONS: tuple[FitOption, ...] = (
               default_text="8 GiB (8.6 GB)"),
 )
 OPTIONS_BY_NAME = {option.name: option for option in FIT_OPTIONS}
-# The options only t-SNE reads: one set away from its default makes projection "auto" t-SNE.
-TSNE_OPTIONS = ("perplexity", "tsne_backend", "tsne_max_samples", "tsne_dof", "tsne_theta")
 
 # The parameters of DatasetEquity, with the table's defaults: its __init__ (keyword-only, as
 # scikit-learn asks: it sets each parameter and does nothing else) and get_params come from here.
@@ -212,13 +206,10 @@ def check_fit_options(params: dict) -> None:
     depend on each other: t-SNE starts from the first PCA components; dof with the backend."""
     for option in FIT_OPTIONS:
         option.check_value(params[option.name])
-    auto = params["projection"] == "auto"
-    projection = "tsne3d" if auto else params["projection"]  # auto runs it where something reads it
-    dims = TSNE_DIMS.get(projection)
+    dims = TSNE_DIMS.get(params["projection"])
     if dims is not None and params["pca_components"] < dims:
-        raise ValueError(f"pca_components (--pca-components) must be at least {dims} for projection {projection!r}"
-                         f"{' (which auto runs where something reads it)' if auto else ''}: t-SNE starts from the first "
-                         f"{dims} of those components (PCA initialisation); got {params['pca_components']}")
+        raise ValueError(f"pca_components (--pca-components) must be at least {dims} for projection {params['projection']!r}: "
+                         f"t-SNE starts from the first {dims} of those components (PCA initialisation); got {params['pca_components']}")
     resolve_dof(params["tsne_dof"], dims or 2, params["tsne_backend"])
 
 

@@ -63,8 +63,6 @@ def _run_analyze(args) -> int:
     from ..pipeline import analyze
 
     config = _embed_config(args)
-    if args.report and args.projection == "auto":
-        args.projection = "tsne3d"  # the report draws the t-SNE picture (config.toml records it so)
     result = analyze(args.source, args.out, embed=config, dataset_options=_dataset_options(args), progress=not args.quiet,
                      **_fit_options(args))
     if result.interrupted:  # nothing of the run's outputs is replaced: only the store holds the new work

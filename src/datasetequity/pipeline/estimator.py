@@ -15,7 +15,7 @@ from .._validation import check_embeddings, check_sample_ids
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
 from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters
-from ..fit_options import OPTIONS_BY_NAME, TSNE_OPTIONS, FitParams, check_fit_options, parameters_doc
+from ..fit_options import FitParams, check_fit_options, parameters_doc
 from ..likelihood import cluster_likelihood, place_samples
 from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
@@ -124,23 +124,18 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             ids = check_sample_ids(ids, X.shape[0])
         self.timings_ = {}
         log.info("fit: %d samples x %d features; likelihood %s", X.shape[0], X.shape[1], self.likelihood)
-        if self.projection == "auto":
-            log.info("chosen: projection %s (%s)", self._projection(), "the clusters make the likelihood, or a t-SNE option is set"
-                     if self._projection() == "tsne3d" else "the likelihood does not read the clusters and no picture was asked for")
-        if self._projection().startswith("tsne") and (self.tsne_max_samples == "auto" or self.tsne_theta == "auto"):
+        if self.tsne_max_samples == "auto" or self.tsne_theta == "auto":
             log.info("chosen: tsne_max_samples %s, tsne_theta %s (%s)", self._max_samples(), self._theta() or "library default 0.5",
                      "the clusters make the likelihood" if reads_clusters(self.likelihood) else "t-SNE only draws the picture")
         start = time.perf_counter()
         projected = project(
-            X, self._projection(), pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
+            X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
             n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self._max_samples(), tsne_dof=self.tsne_dof,
             tsne_theta=self._theta(),
             normalize=bool(self.normalize_embeddings),
-            # auto without t-SNE: the neighbourhoods keep the t-SNE path's space, the picture its first 3 components
-            space_components=self.pca_components if self.projection == "auto" and self._projection() == "pca" else None,
         )
         self.timings_["project"] = time.perf_counter() - start
-        log.info("projected (%s) in %.1f s", self._projection(), self.timings_["project"])
+        log.info("projected (%s) in %.1f s", self.projection, self.timings_["project"])
         start = time.perf_counter()
         clustering = self._cluster(projected)
         result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
@@ -206,14 +201,6 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         with this estimator's settings: fit, place and loading an older bank all measure so."""
         return neighbourhood_likelihoods(space, density_k=self.density_k, seed=self.seed, backend=self.knn_backend, queries=queries)
 
-    def _projection(self) -> str:
-        """The projection to run: ``projection``, with "auto" resolved (see its help): t-SNE where
-        the clusters make the likelihood or a t-SNE option is set, else PCA's 3 components."""
-        if self.projection != "auto":
-            return self.projection
-        tuned = [name for name in TSNE_OPTIONS if getattr(self, name) != OPTIONS_BY_NAME[name].default]
-        return "tsne3d" if reads_clusters(self.likelihood) or tuned else "pca"
-
     def _max_samples(self) -> int:
         if self.tsne_max_samples != "auto":
             return self.tsne_max_samples
@@ -268,7 +255,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         same = placed.distances[:, 0] <= SAME_SAMPLE_TOLERANCE * placed.threshold
         for name in likelihoods:
             likelihoods[name] = np.where(same, self.likelihoods_[name][placed.nearest[:, 0]], likelihoods[name])
-        if self.params_.get("projection", self.projection) in ("pca", "none"):
+        if self.projection in ("pca", "none"):
             coords = space
         else:
             coords = np.median(self.coordinates_[placed.nearest], axis=1)

@@ -75,7 +75,6 @@ def project(
     tsne_dof: float | str = "auto",
     tsne_theta: float | None = None,
     normalize: bool = True,
-    space_components: int | None = None,
 ) -> Projection:
     """Project embeddings for clustering.
 
@@ -91,8 +90,10 @@ def project(
     perplexity : float, default=30.0
         Capped at ``(n_samples - 1) / 3``.
     seed : int, default=0
-    n_jobs : int, optional (t-SNE's threads; all cores by default)
-    tsne_backend : {"opentsne", "sklearn"}, default="opentsne" (Barnes-Hut; scikit-learn: the reference)
+    n_jobs : int, optional
+        Threads for t-SNE; all cores by default.
+    tsne_backend : {"opentsne", "sklearn"}, default="opentsne"
+        openTSNE Barnes-Hut; scikit-learn (reference).
     tsne_max_samples : int or None, default=5000
         Above this many samples t-SNE embeds a seeded random subset and places the rest
         at the median of their 5 nearest subset members' coordinates
@@ -110,9 +111,6 @@ def project(
         step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only. The
         default is :class:`DatasetEquity`'s (``normalize_embeddings``); False keeps
         magnitudes, as the paper did.
-    space_components : int, optional
-        ``"pca"``: fit this many components for ``space`` and take the first 3 as the points
-        (default 3: the points; ``projection="auto"`` without t-SNE keeps the t-SNE path's space).
 
     Returns
     -------
@@ -138,21 +136,19 @@ def project(
         points = unit_rows(embeddings) if normalize else embeddings.astype(np.float32, copy=False)
         return Projection(points, params, None, points)
     if method == "pca":
-        space = 3 if space_components is None else space_components
-        return _pca_projection(embeddings, seed, normalize, params, check_positive_int(space, "space_components"))
+        return _pca_projection(embeddings, seed, normalize, params)
     options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta}
     return _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params)
 
 
-def _pca_projection(embeddings, seed, normalize, params, space_components: int = 3) -> Projection:
-    """The first 3 of ``space_components`` principal components, copies of one image in one
-    place to the last bit."""
-    fit, reduced = fit_pca(embeddings, max(3, space_components), seed, normalize)
+def _pca_projection(embeddings, seed, normalize, params) -> Projection:
+    """The first 3 principal components, copies of one image in one place to the last bit."""
+    fit, reduced = fit_pca(embeddings, 3, seed, normalize)
     params["pca_components"] = reduced.shape[1]
     unique_index, inverse = _duplicate_rows(embeddings)
     if unique_index is not None:
         reduced = reduced[unique_index][inverse]
-    return Projection(np.ascontiguousarray(reduced[:, :3]), params, fit, reduced)
+    return Projection(reduced, params, fit, reduced)
 
 
 def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params) -> Projection:
