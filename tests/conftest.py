@@ -21,14 +21,53 @@ if "DATASETEQUITY_CACHE" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["DATASETEQUITY_CACHE"], True)
 
 
+# fast_hdbscan's numba functions compile when first imported and called (about a minute on one
+# core in a fresh environment) and cache what they compiled. Compile them once, here, before
+# pytest-xdist starts its workers: otherwise every worker that meets HDBSCAN first compiles them
+# too, at the same time (a fresh clone's suite spent 95 and 145 s in two such tests).
+_WARM_HDBSCAN = ("import numpy as np; from datasetequity.clustering import cluster_points; "
+                 "cluster_points(np.random.default_rng(0).normal(size=(600, 3)), method='hdbscan', hdbscan_backend='fast_hdbscan')")
+
+
+def pytest_configure(config):
+    import importlib.util
+    import subprocess
+    import sys
+
+    if hasattr(config, "workerinput") or importlib.util.find_spec("fast_hdbscan") is None:
+        return  # a worker (the controller warmed the cache), or nothing to compile
+    subprocess.run([sys.executable, "-c", _WARM_HDBSCAN], check=False, timeout=900, capture_output=True)
+
+
+# Shared fixtures are never changed by a test: the photos are read-only arrays (an in-place
+# change raises), and the shared folders are compared with their digest when the session ends.
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def _tree_digest(folder) -> dict:
+    """Each file's (or folder's) relative name and BLAKE2b of its bytes."""
+    import hashlib
+
+    return {str(path.relative_to(folder)): hashlib.blake2b(path.read_bytes() if path.is_file() else b"", digest_size=16).hexdigest()
+            for path in sorted(folder.rglob("*"))}
+
+
+def _unchanged(folder, before: dict, what: str) -> None:
+    after = _tree_digest(folder)
+    changed = sorted(name for name in before.keys() | after.keys() if before.get(name) != after.get(name))
+    assert not changed, f"a test changed {what} ({folder}): {changed[:5]}; copy it first (shutil.copytree)"
+
+
 @pytest.fixture(scope="session")
 def china() -> np.ndarray:
-    return load_sample_image("china.jpg")
+    return _read_only(load_sample_image("china.jpg"))
 
 
 @pytest.fixture(scope="session")
 def flower() -> np.ndarray:
-    return load_sample_image("flower.jpg")
+    return _read_only(load_sample_image("flower.jpg"))
 
 
 @pytest.fixture(scope="session")
@@ -40,7 +79,10 @@ def photos(china, flower):
 @pytest.fixture(scope="session")
 def sample_folder(tmp_path_factory):
     """The bundled demo sample: 30 day temple crops, 12 flower crops, 3 night crops."""
-    return make_sample_folder(tmp_path_factory.mktemp("sample"))
+    folder = make_sample_folder(tmp_path_factory.mktemp("sample"))
+    before = _tree_digest(folder)
+    yield folder
+    _unchanged(folder, before, "the shared sample folder")
 
 
 @pytest.fixture(scope="session")
@@ -50,7 +92,9 @@ def analyzed(sample_folder, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("run")
     result = analyze(sample_folder, out, progress=False, seed=0)
-    return result
+    before = _tree_digest(out)
+    yield result
+    _unchanged(out, before, "the shared analyze run")
 
 
 def write_photos(folder, image: np.ndarray, count: int, size=(160, 120), seed=0, fmt="jpg"):

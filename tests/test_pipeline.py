@@ -42,12 +42,13 @@ def test_planted_night_photos_are_found_rare(analyzed):
     assert roc_auc_score(night, 1 - table["likelihood"]) >= 0.75
 
 
-def test_rerun_on_unchanged_folder_does_no_embedding_work(analyzed, sample_folder, monkeypatch):
+def test_rerun_on_unchanged_folder_does_no_embedding_work(analyzed, sample_folder, monkeypatch, tmp_path):
     def refuse(*args, **kwargs):
         raise AssertionError("the network was built although every embedding is stored")
 
     monkeypatch.setattr(EfficientNetLite0, "_build", refuse)
-    again = analyze(sample_folder, analyzed.out, progress=False, seed=0)
+    run = shutil.copytree(analyzed.out, tmp_path / "run")  # the shared run stays as it is
+    again = analyze(sample_folder, run, progress=False, seed=0)
     assert again.embedded == 0 and again.reused == 45
     pd.testing.assert_frame_equal(again.bank.to_pandas(), analyzed.bank.to_pandas())
 
@@ -71,9 +72,8 @@ def test_grown_folder_embeds_only_new_images(sample_folder, tmp_path, china, flo
 def test_same_seed_same_bank_and_other_seed_differs(sample_folder, analyzed, tmp_path):
     again = analyze(sample_folder, tmp_path / "again", progress=False, seed=0)
     pd.testing.assert_frame_equal(again.bank.to_pandas(), analyzed.bank.to_pandas())
-    other = analyze(sample_folder, analyzed.out, progress=False, seed=1, projection="tsne3d")
+    other = analyze(sample_folder, shutil.copytree(analyzed.out, tmp_path / "other"), progress=False, seed=1, projection="tsne3d")
     assert not np.allclose(other.bank.to_pandas()["x"], analyzed.bank.to_pandas()["x"])
-    analyze(sample_folder, analyzed.out, progress=False, seed=0)  # leave the shared run as it was
 
 
 def test_bad_images_are_skipped_and_recorded(sample_folder, tmp_path):
