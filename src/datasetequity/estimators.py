@@ -13,6 +13,7 @@ of :mod:`.likelihood` (docs/method.md).
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,16 +81,16 @@ class NeighbourChunk:
     own: np.ndarray
 
 
-class NeighbourhoodEstimator(Estimator):
+class NeighbourhoodEstimator(Estimator, abc.ABC):
     """An estimator read from each sample's nearest reference samples."""
 
+    @abc.abstractmethod
     def neighbours(self, n_reference: int) -> int:
         """How many nearest reference samples it reads, among ``n_reference``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def prepare(self, reference: ReferenceNeighbours) -> "Measurement":
         """What it needs from the reference samples' own neighbours, and how it then measures."""
-        raise NotImplementedError
 
     def alone(self, count: int) -> dict:
         """Its arrays where there are too few samples to have neighbours: typical (1) for all."""

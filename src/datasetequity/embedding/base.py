@@ -163,7 +163,7 @@ class EmbeddingBackend(abc.ABC):
             raise ValueError(f"precision must be one of {['auto', *self.precisions]}, got {precision!r}")
         self.runtime = self._resolve_runtime("torch" if runtime == "auto" and precision == "fp16" else runtime)
         self._network = None
-        self._half_checked = False
+        self._half_agreement = None
         self.precision = self._resolve_precision(precision)
 
     def _resolve_runtime(self, runtime) -> str:
@@ -186,21 +186,15 @@ class EmbeddingBackend(abc.ABC):
         if self.runtime != "torch" or not str(self.device).startswith("cuda"):
             return "fp32"
         # Decided before the model id is needed: the id must say which precision made the numbers.
+        return "fp16" if self._half_precision_holds() else "fp32"
+
+    def _half_precision_holds(self) -> bool:
+        """Whether float16 autocast reproduces float32 on the probe batch (measured once)."""
         from .agreement import MIN_HALF_COSINE, half_precision_agreement
 
-        self._half_checked = True
-        return "fp16" if half_precision_agreement(self) >= MIN_HALF_COSINE else "fp32"
-
-    def _check_half_precision(self) -> None:
-        if self._half_checked:
-            return
-        from .agreement import MIN_HALF_COSINE, half_precision_agreement
-
-        agreement = half_precision_agreement(self)
-        if not agreement >= MIN_HALF_COSINE:
-            raise ValueError(f"{self.name} in half precision does not reproduce float32 on {self.device} (cosine "
-                             f"{agreement:.6f} < {MIN_HALF_COSINE} on a probe image); use --precision fp32")
-        self._half_checked = True
+        if self._half_agreement is None:
+            self._half_agreement = half_precision_agreement(self)
+        return self._half_agreement >= MIN_HALF_COSINE
 
     def _is_tag(self, text: str) -> bool:
         return text in self.checkpoint_tags
@@ -287,8 +281,11 @@ class EmbeddingBackend(abc.ABC):
 
         if not isinstance(batch, torch.Tensor):
             batch = torch.from_numpy(np.asarray(batch, dtype=np.float32))
-        if self.precision == "fp16":
-            self._check_half_precision()
+        if self.precision == "fp16" and not self._half_precision_holds():
+            from .agreement import MIN_HALF_COSINE
+
+            raise ValueError(f"{self.name} in half precision does not reproduce float32 on {self.device} (cosine "
+                             f"{self._half_agreement:.6f} < {MIN_HALF_COSINE} on a probe image); use --precision fp32")
         with torch.inference_mode(), autocast(self.device, self.precision):
             # From a pinned batch (the DataLoader's on CUDA) the copy overlaps the work queued before it.
             batch = batch.to(self.device, non_blocking=True).contiguous(memory_format=torch.channels_last)

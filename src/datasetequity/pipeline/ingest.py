@@ -103,7 +103,7 @@ def _resume_arithmetic(out: Path, config: EmbedConfig, backend):
         return config, backend
     flags = " ".join(f"--{name} {getattr(backend, name)}" for name in change)
     log.warning("%s holds this model's embeddings made with %s: resuming with %s (pass %s to embed again with it)", out,
-                _describe(earlier), ", ".join(f"{name} {value}" for name, value in change.items()), flags)
+                _describe(earlier), _describe(change), flags)
     return resumed, resumed.create_backend()
 
 
