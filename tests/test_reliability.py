@@ -431,7 +431,7 @@ def test_r3_1_ctrl_c_during_score_writes_nothing_and_exits_130(pca_run, tmp_path
     run = _copy_run(pca_run, tmp_path)
     write_photos(tmp_path / "new", china, 40, seed=7)  # images the store has not seen
     out = tmp_path / "scores.parquet"
-    code, text = _interrupt_after_first_shard(run, "score", run, tmp_path / "new", "--out", out, "--batch-size", "1", "--workers", "0", "--quiet")
+    code, text = _interrupt_after_first_shard(run, "score", run, tmp_path / "new", "--out", out, "--quiet", *_SLOW)
     assert code == 130 and "Traceback" not in text, text[-2000:]  # was 0, with 8 of 45 rows written
     assert not out.exists() and "nothing written" in text
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields
 
 from .engines import ENGINES
 
-__all__ = ["DEPRECATED_NAMES", "EmbedConfig", "VIEW_COMBINE"]
+__all__ = ["DEPRECATED_NAMES", "RUN_FIELDS", "EmbedConfig", "VIEW_COMBINE"]
 
 VIEW_COMBINE = ("mean", "concat")
 ENGINE_NAMES = tuple(ENGINES)
@@ -233,9 +233,12 @@ class EmbedConfig:
 
     # -- command line ---------------------------------------------------------------------
     @classmethod
-    def add_arguments(cls, group) -> None:
-        """Add one flag per field to an argparse group, with the fields' help text."""
+    def add_arguments(cls, group, only: tuple[str, ...] | None = None) -> None:
+        """Add one flag per field (or per field named in ``only``) to an argparse group, with
+        the fields' help text."""
         for spec in fields(cls):
+            if only is not None and spec.name not in only:
+                continue
             meta = spec.metadata
             flag = meta.get("flag") or "--" + spec.name.replace("_", "-")
             help_text = meta["help"].replace("{models}", ", ".join(_models()))
@@ -256,6 +259,8 @@ class EmbedConfig:
         return cls(**given)
 
 
+# Options that change how a pass runs but never an embedding's value: ``score`` takes these only.
+RUN_FIELDS = ("device", "batch_size", "workers", "max_pixels", "shard_size")
 _MODEL_FIELDS = ("model", "checkpoint", "runtime", "precision", "preset", "resize", "image_size", "draft")
 _DEFAULTS = {f.name: f.default for f in fields(EmbedConfig)}
 

@@ -40,7 +40,7 @@ def bank_embeddings(bank: LikelihoodBank, folder) -> np.ndarray:
 
 def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA,
           batch_size: int | None = None, workers=None, device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
-          model: str | None = None) -> pd.DataFrame:
+          model: str | None = None, max_pixels: int | None = None, shard_size: int = 1024) -> pd.DataFrame:
     """Embed ``source`` with the bank's own model and place every image in the bank.
 
     ``bank_folder`` is the run folder or its ``bank.parquet``. The new images' embeddings
@@ -48,8 +48,10 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     are listed in ``score_errors.csv`` there; when the bank's folder cannot be written (a
     shared, read-only bank) they go to ``<out stem>.score/`` beside ``out`` instead, with a
     warning. ``model``, if given, must be the bank's model:
-    a mismatch is refused. Returns the table also written to ``out`` (Parquet) when given,
-    with ``path`` and ``weight`` added.
+    a mismatch is refused. ``device``, ``batch_size``, ``workers``, ``max_pixels`` and
+    ``shard_size`` are :class:`~datasetequity.embed_config.EmbedConfig`'s, the options that
+    leave an embedding unchanged. Returns the table also written to ``out`` (Parquet) when
+    given, with ``path`` and ``weight`` added.
     """
     from .embed_config import EmbedConfig
     from .pipeline import DatasetEquity, embed_source
@@ -66,7 +68,8 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
         raise ValueError(f"{folder / 'bank.json'} records no embedding model; only banks made by analyze can score images")
     if model is not None and model != info.get("model"):
         raise ValueError(f"the bank was embedded with {info.get('model')!r}; scoring with {model!r} would compare different spaces")
-    config = EmbedConfig.from_record(info, device=device, batch_size=batch_size, workers=workers)
+    config = EmbedConfig.from_record(info, device=device, batch_size=batch_size, workers=workers, max_pixels=max_pixels,
+                                     shard_size=shard_size)
     fitted = DatasetEquity.load(folder)
     dataset_options = source_options_for_scoring(bank.meta.get("source") or {}, dataset_options)
     work = folder if _writable(folder) else _work_folder(folder, out)

@@ -289,13 +289,19 @@ def _run_explain(args) -> int:
     return 0
 
 
+def _run_options(args) -> dict:
+    """The run options (device, batch size, ...) given on the command line, by name."""
+    from ..embed_config import RUN_FIELDS
+
+    return {name: getattr(args, name) for name in RUN_FIELDS if getattr(args, name, None) is not None}
+
+
 def _run_score(args) -> int:
     from ..score import score
 
     options = _dataset_options(args, needs_dataset=False)
     table = score(args.bank, args.source, args.out, k=args.k, novelty_quantile=args.novelty_quantile, eta=args.eta, gamma=args.gamma,
-                  batch_size=args.batch_size, workers=args.workers, device=args.device, progress=not args.quiet,
-                  dataset_options=options, model=args.model)
+                  progress=not args.quiet, dataset_options=options, model=args.model, **_run_options(args))
     if not args.quiet:
         q = np.quantile(table["likelihood"], [0.0, 0.5, 1.0])
         print(f"scored {len(table)} images: {int(table['novel'].sum())} novel (nearest training distance > "

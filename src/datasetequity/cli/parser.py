@@ -270,10 +270,10 @@ def _add_scoring_commands(sub) -> None:
     _add_weight_flags(p, "the weight column")
     _add_preset_flag(p)
     p.add_argument("--model", default=None, help="refuse to run unless this is the bank's model")
-    p.add_argument("--batch-size", type=int, default=None, help="images per inference batch (default: 8 on CPU, 64 on CUDA)")
-    p.add_argument("--workers", type=int, default=None, help="DataLoader decode worker processes, inference in the main process "
-                   "(default on the CPU: none, one thread per core decodes and embeds its own batches)")
-    p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    from ..embed_config import RUN_FIELDS, EmbedConfig
+
+    # Only the embedding options that leave an embedding unchanged: the rest are the bank's own.
+    EmbedConfig.add_arguments(p.add_argument_group("embedding"), only=RUN_FIELDS)
     _add_source_flags(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
