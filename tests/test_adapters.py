@@ -225,7 +225,7 @@ def test_dataset_flags_need_dataset(tmp_path, capsys):
 
 
 def test_options_a_source_does_not_take_are_refused(kitti, tmp_path, capsys):
-    with pytest.raises(ValueError, match=r"--cameras does not apply to the kitti source \(it takes --split, --split-file\)"):
+    with pytest.raises(ValueError, match=r"--cameras does not apply to the kitti source \(it takes --split, --split-file, --unit, --context-margin, --min-box-size\)"):
         create_source("kitti", kitti, cameras="CAM_FRONT")
     assert main(["analyze", str(kitti), "--dataset", "kitti", "--cameras", "CAM_FRONT", "--out", str(tmp_path / "o")]) == 2
     assert "--cameras does not apply to the kitti source" in capsys.readouterr().err

@@ -94,13 +94,18 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
 # Options that choose the same thing together: one given means the other is not taken from the bank.
 _TOGETHER = ({"split", "split_file"}, {"annotations", "images"})
 # Options whose value decides which images make one sample's embedding: another value is another space.
-_VIEW_OPTIONS = ("cameras",)
+# An object's crop (unit, context margin) is part of what its embedding sees.
+_VIEW_OPTIONS = ("cameras", "unit", "context_margin")
 
 
 def _option_value(key: str, value):
     if key == "cameras":
         return tuple(c.strip() for c in value.split(",") if c.strip()) if isinstance(value, str) else tuple(value)
     return value
+
+
+def _shown(value) -> str:
+    return ", ".join(value) if isinstance(value, tuple) else str(value)
 
 
 def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
@@ -138,9 +143,9 @@ def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
     for key in _VIEW_OPTIONS:
         if key in recorded and recorded[key] is not None and key in given:
             if _option_value(key, given[key]) != _option_value(key, recorded[key]):
-                raise ValueError(f"the bank's samples combine {key} {', '.join(_option_value(key, recorded[key]))}; scoring "
-                                 f"with {key} {', '.join(_option_value(key, given[key]))} would put the images in another "
-                                 f"space. Score with the bank's --{key} (the default)")
+                bank_value, value = (_shown(_option_value(key, v)) for v in (recorded[key], given[key]))
+                raise ValueError(f"the bank's samples were read with {key} {bank_value}; scoring with {key} {value} would put "
+                                 f"the images in another space. Score with the bank's --{key.replace('_', '-')} (the default)")
     return given
 
 

@@ -14,7 +14,8 @@ __all__ = ["SOURCE_FLAGS", "build_parser"]
 # Dataset flags -> the source option each sets (``--version`` is the nuScenes table version).
 SOURCE_FLAGS = (("split", "split"), ("split_file", "split_file"), ("dataset_version", "version"), ("cameras", "cameras"),
                 ("allow_outside_root", "allow_outside_root"), ("annotations", "annotations"), ("images", "images"),
-                ("image_column", "image_column"), ("id_column", "id_column"), ("image_key", "image_key"))
+                ("image_column", "image_column"), ("id_column", "id_column"), ("image_key", "image_key"),
+                ("unit", "unit"), ("context_margin", "context_margin"), ("min_box_size", "min_box_size"))
 
 
 def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
@@ -68,6 +69,18 @@ def _add_source_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--image-key", default=None,
                    help="webdataset: the member suffix that is each sample's image when samples hold several (left.jpg, "
                         "rgb.png; 'jpg;png' takes the first present) (default: the sample's one image member)")
+    from ..sources.objects import DEFAULT_CONTEXT_MARGIN, DEFAULT_MIN_BOX_SIZE, UNITS
+
+    g.add_argument("--unit", choices=UNITS, default=None,
+                   help="what a sample is: a frame, or each annotated box of bdd100k, coco, kitti, nuscenes and waymo, cropped "
+                        "from its frame (ids say where: kitti <frame>:<line>, coco the annotation id, bdd100k <frame>:<label "
+                        "id>, nuscenes <annotation>:<camera>, waymo <frame>:<object id>) (default: frame)")
+    g.add_argument("--context-margin", type=float, default=None,
+                   help=f"--unit object: share of a box's width (height) added on each side before cropping "
+                        f"(default: {DEFAULT_CONTEXT_MARGIN:g})")
+    g.add_argument("--min-box-size", type=float, default=None,
+                   help=f"--unit object: boxes narrower or lower than this many pixels are recorded in errors.csv, not embedded "
+                        f"(default: {DEFAULT_MIN_BOX_SIZE:g})")
 
 
 def _add_embed_flags(parser: argparse.ArgumentParser) -> None:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from ..image_decode import DecodeError, decode_image
 from ..locations import StorageError, is_url, read_bytes, read_range
-from ..sources.base import TarMember
+from ..sources.base import Crop, TarMember
+from ..sources.objects import crop_window
 
 __all__ = ["DecodeItems"]
 
@@ -104,6 +105,7 @@ class DecodeItems:
         self.max_pixels = max_pixels
         self._parquet = _ParquetBytes()
         self._tar = _TarBytes(items, run_length)
+        self._frame_key, self._frame = None, None
 
     def __len__(self):
         return len(self.items)
@@ -111,13 +113,10 @@ class DecodeItems:
     def __getitem__(self, index):
         name, (path, member), _ = self.items[index]
         try:
-            if isinstance(member, TarMember):
-                source = self._tar.read(index, path, member)
-            elif member is not None:
-                source = self._parquet.read(path, member)
-            else:
-                source = read_bytes(path) if is_url(path) else path
-            image = decode_image(source, max_pixels=self.max_pixels, draft_size=self.preprocess.draft_size, name=name)
+            if isinstance(member, Crop):
+                return index, self.preprocess(self._crop(index, name, path, member)), None
+            image = decode_image(self._bytes(index, path, member), max_pixels=self.max_pixels,
+                                 draft_size=self.preprocess.draft_size, name=name)
             return index, self.preprocess(image), None
         except StorageError:
             raise  # the storage is out of reach: the run stops, keeps what it embedded, and resumes
@@ -125,3 +124,25 @@ class DecodeItems:
             return index, None, str(error)
         except Exception as error:  # any other failure of one file must not end the run
             return index, None, f"{path}: {type(error).__name__}: {error}"
+
+    def _bytes(self, index, path, member):
+        if isinstance(member, TarMember):
+            return self._tar.read(index, path, member)
+        if member is not None:
+            return self._parquet.read(path, member)
+        return read_bytes(path) if is_url(path) else path
+
+    def _crop(self, index, name, path, crop: Crop):
+        """The crop's window of its frame. The frame is decoded in full (a box needs its own
+        pixels, not a downscaled frame's) and kept for the next item: a frame's boxes are
+        consecutive items, so each frame is decoded once per reader."""
+        key = (str(path), crop.image.position() if crop.image is not None else "")
+        if key != self._frame_key:
+            self._frame_key, self._frame = None, None
+            self._frame = decode_image(self._bytes(index, path, crop.image), max_pixels=self.max_pixels, name=name)
+            self._frame_key = key
+        try:
+            window = crop_window(crop.box, crop.margin, *self._frame.size)
+        except ValueError as error:
+            raise DecodeError(f"{name}: {error}") from None
+        return self._frame.crop(window)

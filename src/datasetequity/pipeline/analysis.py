@@ -11,15 +11,21 @@ from pathlib import Path
 
 import pandas as pd
 
+import numpy as np
+
 from .. import __version__
 from ..bank import LikelihoodBank
+from ..objects import class_likelihoods, frame_summary, is_object_bank
 from ..embed_config import DEPRECATED_NAMES, EmbedConfig
 from .estimator import DatasetEquity
 from .ingest import AnalysisResult, embed_samples, write_errors
 
 log = logging.getLogger(__name__)
 
-__all__ = ["analyze", "embed_source", "fit_bank", "package_versions"]
+__all__ = ["FRAMES_FILE", "analyze", "embed_source", "fit_bank", "package_versions"]
+
+# An object bank's frames, each with its rarest object (objects.frame_summary), beside the bank.
+FRAMES_FILE = "frames.parquet"
 
 
 def package_versions() -> dict:
@@ -152,6 +158,16 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
     if timings is not None:
         timings.update(estimator.timings_)
     record = dict(meta or {})
+    objects = metadata is not None and is_object_bank(metadata)
+    if objects:  # an object bank: each object among its class's objects too
+        metadata = metadata.copy()
+        with warnings.catch_warnings(record=True) as caught_in_class:
+            warnings.simplefilter("always")
+            metadata["likelihood_in_class"], record["objects"] = class_likelihoods(
+                estimator, np.asarray(embeddings, dtype=np.float32), metadata["class"].to_numpy(), estimator.likelihood_)
+        caught += caught_in_class
+        for warning in caught_in_class:
+            warnings.warn(warning.message, warning.category, stacklevel=2)
     record.update(
         {
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -165,6 +181,12 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
     if not isinstance(errors, int):
         write_errors(Path(out) / "errors.csv", errors)
         companions["errors.csv"] = Path(out) / "errors.csv"
+    if objects:
+        from .._io import atomic_path
+
+        with atomic_path(Path(out) / FRAMES_FILE) as tmp:
+            frame_summary(bank.to_pandas()).to_parquet(tmp, index=False)
+        companions[FRAMES_FILE] = Path(out) / FRAMES_FILE
     bank.save(out, fitted=estimator.fitted_arrays(), companions=companions)
     log.info("bank of %d samples written to %s", len(bank), out)
     return bank

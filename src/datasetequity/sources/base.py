@@ -7,7 +7,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["IMAGE_EXTENSIONS", "ParquetImage", "Sample", "Source", "TarMember", "decode_member", "encode_member", "printable_name",
+__all__ = ["IMAGE_EXTENSIONS", "Crop", "ParquetImage", "Sample", "Source", "TarMember", "decode_member", "encode_member", "printable_name",
            "read_json_list", "read_split_file"]
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
@@ -97,23 +97,62 @@ class TarMember:
         return (self.offset, 0)
 
 
+@dataclass(frozen=True)
+class Crop:
+    """A box of an image, with a context margin: what an object sample's embedding sees.
+
+    ``box`` is ``(x1, y1, x2, y2)`` in the frame's pixels; ``image`` is where the frame
+    sits inside its file when it is not a file of its own (a Waymo Parquet row).
+    """
+
+    box: tuple
+    margin: float
+    image: object = None
+
+    def position(self) -> str:
+        x1, y1, x2, y2 = self.box
+        inner = f"|{self.image.position()}" if self.image is not None else ""
+        return f"crop:{x1:.3f},{y1:.3f},{x2:.3f},{y2:.3f}:m{self.margin:g}{inner}"
+
+    def describe(self) -> str:
+        x1, y1, x2, y2 = self.box
+        inner = f" of {self.image.describe()}" if self.image is not None else ""
+        return f"box {x1:.1f},{y1:.1f},{x2:.1f},{y2:.1f}{inner}"
+
+    def order(self) -> tuple:
+        return self.image.order() if self.image is not None else (0, 0)
+
+
 def encode_member(member) -> str:
     """A member as text (for engines that ship items as plain rows), ``""`` for none."""
     import json
 
+    return "" if member is None else json.dumps(_member_fields(member))
+
+
+def _member_fields(member):
     if member is None:
-        return ""
+        return None
+    if isinstance(member, Crop):
+        return ["crop", list(member.box), member.margin, _member_fields(member.image)]
     kind = "parquet" if isinstance(member, ParquetImage) else "tar"
-    return json.dumps([kind, *vars(member).values()])
+    return [kind, *vars(member).values()]
 
 
 def decode_member(text: str):
     import json
 
-    if not text:
+    return _member_from_fields(json.loads(text)) if text else None
+
+
+def _member_from_fields(fields):
+    if fields is None:
         return None
-    kind, *fields = json.loads(text)
-    return ParquetImage(*fields) if kind == "parquet" else TarMember(*fields)
+    kind, *rest = fields
+    if kind == "crop":
+        box, margin, image = rest
+        return Crop(tuple(box), margin, _member_from_fields(image))
+    return ParquetImage(*rest) if kind == "parquet" else TarMember(*rest)
 
 
 def read_split_file(path, what: str = "split") -> list[str]:

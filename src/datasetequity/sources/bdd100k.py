@@ -6,6 +6,7 @@ from collections import Counter
 from pathlib import Path
 
 from .base import Sample, Source, read_json_list
+from .objects import FrameObject
 from .registry import register_source
 
 __all__ = ["BDD100KSource"]
@@ -74,3 +75,32 @@ class BDD100KSource(Source):
             metadata = {"split": self.split, **attributes.get(path.stem, {})}
             samples.append(Sample(path.stem, path, self._relpath(path), metadata))
         return samples
+
+    def objects(self) -> list[FrameObject]:
+        """Every label with a ``box2d``; id ``<frame stem>:<label id>``. Flags: ``occluded``,
+        ``truncated`` and ``crowd`` from the label's attributes. Labels without a box (the
+        2018 files' lanes and drivable areas) are no objects and are recorded in ``skipped``,
+        as are labels of frames whose image is not in the split's folder."""
+        path = self.labels_file()
+        if path is None:
+            raise FileNotFoundError(f"--unit object needs BDD100K's boxes: expected {self.root / 'labels' / 'det_20' / f'det_{self.split}.json'}")
+        frames = {sample.sample_id: sample for sample in self.samples()}
+        objects = []
+        for frame_record in read_json_list(path, "frames"):
+            stem = Path(frame_record["name"]).stem
+            frame = frames.get(stem)
+            for position, label in enumerate(frame_record.get("labels") or []):
+                object_id = f"{stem}:{label.get('id', position)}"
+                where = frame.relpath if frame is not None else frame_record["name"]
+                box = label.get("box2d")
+                if frame is None:
+                    self.skipped.append((object_id, where, "objects", f"{path}: frame {frame_record['name']} is not in {self.images}"))
+                elif not isinstance(box, dict) or not all(isinstance(box.get(k), (int, float)) for k in ("x1", "y1", "x2", "y2")):
+                    self.skipped.append((object_id, where, "objects", f"{path}: label {label.get('id', position)} of "
+                                         f"{frame_record['name']} ({label.get('category')}) has no box2d"))
+                else:
+                    attributes = label.get("attributes") or {}
+                    flags = {name: bool(attributes.get(name, False)) for name in ("occluded", "truncated", "crowd")}
+                    category = _OLD_NAMES.get(label.get("category"), label.get("category"))
+                    objects.append(FrameObject(object_id, frame, str(category), (box["x1"], box["y1"], box["x2"], box["y2"]), flags))
+        return objects

@@ -9,6 +9,7 @@ from collections import Counter
 from pathlib import Path
 
 from .base import Sample, Source
+from .objects import FrameObject
 from .registry import register_source
 
 __all__ = ["CocoSource", "category_column", "category_columns", "read_coco"]
@@ -144,3 +145,31 @@ class CocoSource(Source):
             }
             samples.append(Sample(key, path, self._relpath(path), metadata))
         return samples
+
+    def objects(self) -> list[FrameObject]:
+        """Every annotation with a box; id = the annotation id. ``bbox`` is ``[x, y, width,
+        height]``; flags: ``crowd`` (``iscrowd``) and ``area``. An annotation without a
+        usable ``bbox``, or naming an image not in ``images``, is recorded in ``skipped``."""
+        frames = {sample.sample_id: sample for sample in self.samples()}
+        names = {c.get("id"): str(c.get("name", c.get("id"))) for c in self.data.get("categories", []) if isinstance(c, dict)}
+        objects = []
+        for position, annotation in enumerate(self.data.get("annotations", [])):
+            if not isinstance(annotation, dict) or "id" not in annotation:
+                self.skipped.append((f"annotations[{position}]", str(self.annotations), "objects", "annotation without an 'id'"))
+                continue
+            object_id = str(annotation["id"])
+            frame = frames.get(str(annotation.get("image_id")))
+            if frame is None:
+                self.skipped.append((object_id, str(self.annotations), "objects",
+                                     f"annotation {object_id} names image id {annotation.get('image_id')!r}, not in 'images'"))
+                continue
+            bbox = annotation.get("bbox")
+            if not (isinstance(bbox, list) and len(bbox) == 4 and all(isinstance(v, (int, float)) for v in bbox)):
+                self.skipped.append((object_id, frame.relpath, "objects", f"annotation {object_id} has no [x, y, w, h] bbox: {bbox!r}"))
+                continue
+            x, y, width, height = (float(v) for v in bbox)
+            category = annotation.get("category_id")
+            flags = {"crowd": bool(annotation.get("iscrowd", 0)), "area": float(annotation.get("area", width * height)),
+                     "category_id": category}
+            objects.append(FrameObject(object_id, frame, names.get(category, str(category)), (x, y, x + width, y + height), flags))
+        return objects

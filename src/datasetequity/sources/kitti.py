@@ -6,6 +6,7 @@ from collections import Counter
 from pathlib import Path
 
 from .base import Sample, Source, read_split_file
+from .objects import FrameObject
 from .registry import register_source
 
 __all__ = ["KITTI_CLASSES", "KittiSource"]
@@ -81,3 +82,34 @@ class KittiSource(Source):
                 metadata |= _label_counts(label_file)
             samples.append(Sample(frame, path, self._relpath(path), metadata))
         return samples
+
+    def objects(self) -> list[FrameObject]:
+        """Every box of ``label_2`` for the split's frames; id ``<frame>:<line>``, the line
+        0-based with every line counted. DontCare lines are no objects; a line that is not
+        15 (or 16, with a score) fields is recorded in ``skipped``."""
+        labels = self.images.parent / "label_2"
+        if not labels.is_dir():
+            raise FileNotFoundError(f"--unit object needs KITTI's boxes: expected the folder {labels}")
+        objects = []
+        for frame in self.samples():
+            label_file = labels / f"{frame.sample_id}.txt"
+            if not label_file.is_file():
+                self.skipped.append((frame.sample_id, frame.relpath, "objects", f"{label_file}: no label file for this frame"))
+                continue
+            for line_number, line in enumerate(label_file.read_text(encoding="utf-8").splitlines()):
+                fields = line.split()
+                object_id = f"{frame.sample_id}:{line_number}"
+                if not fields or fields[0] == "DontCare":
+                    continue
+                try:
+                    if len(fields) not in (15, 16):
+                        raise ValueError(f"{len(fields)} fields")
+                    truncated, occluded, alpha = float(fields[1]), int(float(fields[2])), float(fields[3])
+                    box = tuple(float(v) for v in fields[4:8])
+                except ValueError as error:
+                    self.skipped.append((object_id, frame.relpath, "objects", f"{label_file} line {line_number}: not a KITTI label "
+                                         f"line (type trunc occ alpha x1 y1 x2 y2 h w l x y z rot_y): {error}"))
+                    continue
+                flags = {"truncated": truncated, "occluded": occluded, "alpha": alpha}
+                objects.append(FrameObject(object_id, frame, fields[0], box, flags))
+        return objects

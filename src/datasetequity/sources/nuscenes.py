@@ -11,7 +11,10 @@ import ast
 import importlib.util
 from pathlib import Path
 
+import numpy as np
+
 from .base import Sample, Source, read_json_list, read_split_file
+from .objects import FrameObject
 from .registry import register_source
 
 __all__ = ["CAMERAS", "NuScenesSource", "devkit_splits"]
@@ -155,3 +158,86 @@ class NuScenesSource(Source):
             paths = [self.root / files[c] for c in self.cameras]
             samples.append(Sample(sample["token"], paths[0], files[self.cameras[0]], metadata, views=tuple(paths[1:])))
         return samples
+
+    def objects(self) -> list[FrameObject]:
+        """Every ``sample_annotation`` of the split's key frames, projected into each chosen
+        camera it is seen by; id ``<annotation token>:<camera>``.
+
+        The 3-D box (``translation``, ``size`` w, l, h, ``rotation``) goes from the global
+        frame into the camera through the image's ego pose and calibrated sensor, as the
+        devkit's ``export_2d_annotations_as_json`` does: the corners in front of the camera
+        are projected with ``camera_intrinsic`` and their extent, clipped to the image, is
+        the 2-D box. An annotation seen by none of the cameras is recorded in ``skipped``.
+        Flags: ``visibility`` (the devkit's 1-4 level token), ``num_lidar_pts``,
+        ``num_radar_pts``; the class is the category name (``vehicle.car``).
+        """
+        frames = {sample.sample_id: sample for sample in self.samples()}
+        sensors = {s["token"]: s for s in _table(self.tables, "sensor")}
+        calibrated = {c["token"]: c for c in _table(self.tables, "calibrated_sensor")}
+        poses = {p["token"]: p for p in _table(self.tables, "ego_pose")}
+        categories = {c["token"]: c["name"] for c in _table(self.tables, "category")}
+        instances = {i["token"]: categories.get(i["category_token"], "unknown") for i in _table(self.tables, "instance")}
+        views: dict[str, list] = {}
+        for record in _table(self.tables, "sample_data"):
+            if not record.get("is_key_frame") or record["sample_token"] not in frames:
+                continue
+            sensor = calibrated[record["calibrated_sensor_token"]]
+            channel = sensors[sensor["sensor_token"]]["channel"]
+            if channel in self.cameras:
+                views.setdefault(record["sample_token"], []).append((channel, record, sensor, poses[record["ego_pose_token"]]))
+        objects = []
+        for annotation in _table(self.tables, "sample_annotation"):
+            frame = frames.get(annotation["sample_token"])
+            if frame is None:
+                continue  # another split's key frame
+            corners = box_corners(annotation["translation"], annotation["size"], annotation["rotation"])
+            seen = False
+            for channel, record, sensor, pose in sorted(views.get(annotation["sample_token"], []), key=lambda v: self.cameras.index(v[0])):
+                box = project_box(corners, pose, sensor, record.get("width", 1600), record.get("height", 900))
+                if box is None:
+                    continue
+                seen = True
+                flags = {"camera": channel, "visibility": str(annotation.get("visibility_token", "")),
+                         "num_lidar_pts": int(annotation.get("num_lidar_pts", -1)), "num_radar_pts": int(annotation.get("num_radar_pts", -1))}
+                image = (self.root / record["filename"], None)
+                objects.append(FrameObject(f"{annotation['token']}:{channel}", frame, instances.get(annotation["instance_token"], "unknown"),
+                                           tuple(float(v) for v in np.round(box, 3)), flags, image=image))
+            if not seen:
+                self.skipped.append((annotation["token"], frame.relpath, "objects",
+                                     f"annotation {annotation['token']} is in view of none of the cameras {', '.join(self.cameras)}"))
+        return objects
+
+
+def quaternion_matrix(q) -> np.ndarray:
+    """The rotation matrix of a unit quaternion ``[w, x, y, z]`` (nuScenes' order)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def box_corners(center, size, rotation) -> np.ndarray:
+    """The 8 corners (3, 8) of a nuScenes box: ``size`` is width, length, height; the box's
+    x axis runs along its length (the devkit's ``Box.corners`` order)."""
+    width, length, height = size
+    x = length / 2 * np.array([1, 1, 1, 1, -1, -1, -1, -1])
+    y = width / 2 * np.array([1, -1, -1, 1, 1, -1, -1, 1])
+    z = height / 2 * np.array([1, 1, -1, -1, 1, 1, -1, -1])
+    return quaternion_matrix(rotation) @ np.vstack([x, y, z]) + np.asarray(center, dtype=np.float64).reshape(3, 1)
+
+
+def project_box(corners, pose: dict, sensor: dict, width: int, height: int):
+    """A box's corners (global frame) -> its 2-D extent ``(x1, y1, x2, y2)`` in the camera's
+    image, or None when no corner is in front of the camera or the extent misses the image."""
+    points = quaternion_matrix(pose["rotation"]).T @ (corners - np.reshape(pose["translation"], (3, 1)))
+    points = quaternion_matrix(sensor["rotation"]).T @ (points - np.reshape(sensor["translation"], (3, 1)))
+    points = points[:, points[2] > 0]
+    if points.shape[1] == 0:
+        return None
+    projected = np.asarray(sensor["camera_intrinsic"], dtype=np.float64) @ points
+    xs, ys = projected[0] / projected[2], projected[1] / projected[2]
+    x1, x2 = max(0.0, xs.min()), min(float(width), xs.max())
+    y1, y2 = max(0.0, ys.min()), min(float(height), ys.max())
+    if x2 <= x1 or y2 <= y1:
+        return None
+    return np.array([x1, y1, x2, y2])

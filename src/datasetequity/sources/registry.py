@@ -6,8 +6,12 @@ from pathlib import Path
 from typing import Callable
 
 from .base import Source
+from .objects import UNITS
 
-__all__ = ["available_sources", "create_source", "register_source", "resolve_source", "source_options"]
+# The options of ``--unit object`` beside the unit (see sources/objects.py), taken by every source with boxes.
+OBJECT_OPTIONS = ("context_margin", "min_box_size")
+
+__all__ = ["OBJECT_OPTIONS", "available_sources", "create_source", "register_source", "resolve_source", "source_options"]
 
 _REGISTRY: dict[str, Callable[..., Source]] = {}
 
@@ -38,6 +42,11 @@ def create_source(name: str, root, **options) -> Source:
         readers = ", ".join(n for n in available_sources() if getattr(_REGISTRY[n], "reads_urls", False))
         raise ValueError(f"{root}: the {name} source reads local files only (object storage: {readers}); copy the dataset "
                          "to a local disk first")
+    unit = options.pop("unit", None) or "frame"
+    if unit not in UNITS:
+        raise ValueError(f"unit must be one of {UNITS}, got {unit!r}")
+    if unit == "object" and not hasattr(factory, "objects"):
+        raise ValueError(f"--unit object reads the boxes of {', '.join(_with_boxes())}; the {name} source has none")
     accepted = source_options(name)
     unknown = [key for key in options if key not in accepted]
     if unknown:
@@ -45,16 +54,31 @@ def create_source(name: str, root, **options) -> Source:
         flags = ", ".join(_flag(key) for key in unknown)
         takes = ", ".join(_flag(key) for key in accepted) or "no options"
         raise ValueError(f"{flags} does not apply to the {name} source (it takes {takes})")
-    return factory(root, **options)
+    chosen = {key: options.pop(key) for key in OBJECT_OPTIONS if options.get(key) is not None}
+    for key in OBJECT_OPTIONS:
+        options.pop(key, None)
+    if unit == "frame":
+        if chosen:
+            raise ValueError(f"{', '.join(_flag(k) for k in chosen)} apply to objects only: add --unit object")
+        return factory(root, **options)
+    from .objects import ObjectSource
+
+    return ObjectSource(factory(root, **options), **chosen)
+
+
+def _with_boxes() -> list[str]:
+    return [name for name in available_sources() if hasattr(_REGISTRY[name], "objects")]
 
 
 def source_options(name: str) -> list[str]:
-    """The options (keyword arguments besides ``root``) the source ``name`` takes."""
+    """The options (keyword arguments besides ``root``) the source ``name`` takes; those
+    whose frames have boxes (an ``objects`` method) take the object options too."""
     import inspect
 
     kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
     parameters = inspect.signature(_REGISTRY[name]).parameters
-    return [key for key, p in list(parameters.items())[1:] if p.kind in kinds]
+    own = [key for key, p in list(parameters.items())[1:] if p.kind in kinds]
+    return own + ["unit", *OBJECT_OPTIONS] if hasattr(_REGISTRY[name], "objects") else own
 
 
 def _flag(option: str) -> str:

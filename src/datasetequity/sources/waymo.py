@@ -10,12 +10,18 @@ from __future__ import annotations
 
 
 from .base import ParquetImage, Sample, Source
+from .objects import FrameObject
 from .registry import register_source
 
-__all__ = ["WAYMO_CAMERAS", "WaymoSource"]
+__all__ = ["WAYMO_BOX_TYPES", "WAYMO_CAMERAS", "WaymoSource"]
 
 WAYMO_CAMERAS = {"FRONT": 1, "FRONT_LEFT": 2, "FRONT_RIGHT": 3, "SIDE_LEFT": 4, "SIDE_RIGHT": 5}
 _SPLITS = ("training", "validation", "testing")
+# label.proto's Type enum, as camera_box's ``[CameraBoxComponent].type`` holds it.
+WAYMO_BOX_TYPES = {0: "TYPE_UNKNOWN", 1: "TYPE_VEHICLE", 2: "TYPE_PEDESTRIAN", 3: "TYPE_SIGN", 4: "TYPE_CYCLIST"}
+_BOX = "[CameraBoxComponent]."
+_BOX_COLUMNS = ("key.camera_object_id", _BOX + "box.center.x", _BOX + "box.center.y", _BOX + "box.size.x", _BOX + "box.size.y",
+                _BOX + "type")
 _KEYS = ("key.segment_context_name", "key.frame_timestamp_micros", "key.camera_name")
 IMAGE_COLUMN = "[CameraImageComponent].image"
 _STATS = {"time_of_day": "[StatsComponent].time_of_day", "weather": "[StatsComponent].weather", "location": "[StatsComponent].location"}
@@ -105,6 +111,49 @@ class WaymoSource(Source):
                         member = ParquetImage(group, row, IMAGE_COLUMN)
                         samples.append(Sample(sample_id, path, self._relpath(path), metadata, member=member))
         return sorted(samples, key=lambda s: s.sample_id)
+
+    def objects(self) -> list[FrameObject]:
+        """Every box of ``<split>/camera_box/*.parquet`` in the chosen cameras' images; id
+        ``<frame id>:<camera object id>``. Boxes are ``center`` and ``size`` in pixels; flags:
+        ``type_id`` and, where present, the detection ``difficulty``. A box whose image is not
+        in ``camera_image`` is recorded in ``skipped``."""
+        return _objects(self)
+
+
+def _objects(source: WaymoSource) -> list[FrameObject]:
+    import pyarrow.parquet as pq
+
+    folder = source.root / source.split / "camera_box"
+    if not folder.is_dir():
+        raise FileNotFoundError(f"--unit object needs Waymo's camera boxes: expected the folder {folder}")
+    frames = {sample.sample_id: sample for sample in source.samples()}
+    wanted = {WAYMO_CAMERAS[c] for c in source.cameras}
+    objects = []
+    for path in sorted(folder.glob("*.parquet")):
+        names = pq.read_schema(path).names
+        missing = [c for c in (*_KEYS, *_BOX_COLUMNS) if c not in names]
+        if missing:
+            raise ValueError(f"{path}: not a Waymo v2 camera_box file, it lacks the column(s) {missing}")
+        difficulty = _BOX + "difficulty_level.detection"
+        columns = [*_KEYS, *_BOX_COLUMNS] + ([difficulty] if difficulty in names else [])
+        table = pq.read_table(path, columns=columns).to_pydict()
+        for row in range(len(table["key.camera_object_id"])):
+            camera = _camera_number(table["key.camera_name"][row], path)
+            if camera not in wanted:
+                continue
+            frame_id = f"{table['key.segment_context_name'][row]}_{int(table['key.frame_timestamp_micros'][row])}_{camera}"
+            object_id = f"{frame_id}:{table['key.camera_object_id'][row]}"
+            frame = frames.get(frame_id)
+            if frame is None:
+                source.skipped.append((object_id, source._relpath(path), "objects", f"{path} row {row}: no camera image "
+                                       f"{frame_id} in {source.folder} for this box"))
+                continue
+            cx, cy, width, height = (float(table[_BOX + k][row]) for k in ("box.center.x", "box.center.y", "box.size.x", "box.size.y"))
+            kind = table[_BOX + "type"][row]
+            flags = {"type_id": kind} | ({"difficulty": table[difficulty][row]} if difficulty in table else {})
+            objects.append(FrameObject(object_id, frame, WAYMO_BOX_TYPES.get(kind, str(kind)),
+                                       (cx - width / 2, cy - height / 2, cx + width / 2, cy + height / 2), flags))
+    return objects
 
 
 def _camera_number(value, path) -> int:

@@ -1,0 +1,330 @@
+"""Objects as samples (--unit object): one row per annotated box on every layout with boxes,
+counted against the annotation files read by their own readers, ids that say where the
+object is, crops that are the box's pixels, and likelihoods among each class's objects."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+from fakes import make_bdd100k, make_kitti, make_nuscenes, make_waymo
+from PIL import Image
+
+from datasetequity.cli import main
+from datasetequity.pipeline import analyze
+
+PCA = {"projection": "pca", "progress": False}
+
+
+def _errors(run) -> pd.DataFrame:
+    return pd.read_csv(run / "errors.csv", dtype=str, keep_default_na=False)
+
+
+def _kitti_lines(rng, count):
+    """KITTI label lines of ``count`` boxes of 40-120 px, Cars and Cyclists alternating."""
+    lines = []
+    for k in range(count):
+        x1, y1 = rng.uniform(0, 1000), rng.uniform(0, 250)
+        w, h = rng.uniform(40, 120), rng.uniform(40, 100)
+        kind = "Car" if k % 3 else "Cyclist"
+        lines.append(f"{kind} {rng.uniform(0, 0.5):.2f} {k % 3} -1.58 {x1:.2f} {y1:.2f} {x1 + w:.2f} {y1 + h:.2f} "
+                     "1.65 1.67 3.64 -0.65 1.71 46.70 -1.59")
+    return lines
+
+
+@pytest.fixture(scope="module")
+def kitti(tmp_path_factory, photos):
+    root = tmp_path_factory.mktemp("kitti_objects")
+    kitti = make_kitti(root, photos)
+    rng = np.random.default_rng(4)
+    for frame in ("000000", "000002", "000004", "000005"):
+        lines = _kitti_lines(rng, 9)
+        lines.insert(3, "DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10")
+        if frame == "000002":
+            lines.append("Pedestrian 0.00 0 0.21 423.17 173.67 426.17 224.03 1.60 0.38 0.30 -5.87 1.63 23.11 -0.03")  # 3 px wide
+            lines.append("Car 0.00 0 this is not a label line")
+            lines.append("")
+        (kitti / "training" / "label_2" / f"{frame}.txt").write_text("\n".join(lines) + "\n")
+    return kitti
+
+
+@pytest.fixture(scope="module")
+def kitti_run(kitti, tmp_path_factory):
+    out = tmp_path_factory.mktemp("kitti_object_run") / "run"
+    result = analyze(kitti, out, dataset_options={"dataset": "kitti", "unit": "object"}, **PCA)
+    return out, result
+
+
+def test_kitti_objects_one_row_per_box_counted_against_label_2(kitti, kitti_run):
+    out, result = kitti_run
+    bank = result.bank.to_pandas()
+    expected, refused = [], []
+    for frame in ("000000", "000002", "000004", "000005"):
+        for line_number, line in enumerate((kitti / "training" / "label_2" / f"{frame}.txt").read_text().splitlines()):
+            fields = line.split()
+            if not fields or fields[0] == "DontCare":
+                continue
+            usable = len(fields) == 15 and float(fields[6]) - float(fields[4]) >= 8
+            (expected if usable else refused).append(f"{frame}:{line_number}")
+    assert sorted(bank["sample_id"]) == sorted(expected)  # the DontCare at line 3 shifts nothing: every line is counted
+    errors = _errors(out)
+    assert sorted(errors["sample_id"]) == sorted(refused)
+    assert errors.set_index("sample_id").loc["000002:10", "reason"].startswith("box 3.0x50.4 px is under the minimum size")
+    assert "not a KITTI label line" in errors.set_index("sample_id").loc["000002:11", "reason"]
+    row = bank.set_index("sample_id").loc["000004:4"]
+    line = (kitti / "training" / "label_2" / "000004.txt").read_text().splitlines()[4].split()
+    assert (row["frame_id"], row["class"]) == ("000004", line[0])
+    np.testing.assert_allclose(row[["x1", "y1", "x2", "y2"]].to_numpy(dtype=float), [float(v) for v in line[4:8]])
+    assert row["truncated"] == float(line[1]) and row["occluded"] == int(line[2]) and row["frame_path"] == "training/image_2/000004.png"
+    assert "n_car" not in bank.columns  # the frame's counts describe the frame, not the object
+
+
+def test_a_rerun_embeds_nothing_and_a_moved_box_is_embedded_again(kitti, kitti_run, tmp_path):
+    data, out = tmp_path / "KITTI3D", tmp_path / "run"
+    shutil.copytree(kitti, data)
+    shutil.copytree(kitti_run[0], out)
+    again = analyze(data, out, dataset_options={"dataset": "kitti", "unit": "object"}, **PCA)
+    assert again.embedded == 0
+    label = data / "training" / "label_2" / "000005.txt"
+    lines = label.read_text().splitlines()
+    fields = lines[0].split()
+    fields[4] = f"{float(fields[4]) + 15:.2f}"  # the box moves: its crop is another image
+    label.write_text("\n".join([" ".join(fields), *lines[1:]]) + "\n")
+    moved = analyze(data, out, dataset_options={"dataset": "kitti", "unit": "object"}, **PCA)
+    assert moved.embedded == 1
+    wider = analyze(data, out, dataset_options={"dataset": "kitti", "unit": "object", "context_margin": 0.5}, **PCA)
+    assert wider.embedded == len(wider.bank)  # another margin: every crop is another image
+
+
+def test_the_crop_is_the_box_with_its_margin_of_the_frame(kitti):
+    from datasetequity.engines.decoding import DecodeItems
+    from datasetequity.sources import create_source
+    from datasetequity.sources.objects import crop_window
+
+    source = create_source("kitti", kitti, unit="object", context_margin=0.25)
+    samples = source.samples()
+    sample = next(s for s in samples if s.sample_id == "000004:5")
+
+    class Keep:  # the backend's preprocessing, here the cropped image as an array
+        draft_size = None
+
+        def __call__(self, image):
+            return np.asarray(image)
+
+    items = [(s.sample_id, (s.path, s.member), str(k)) for k, s in enumerate(samples)]
+    reader = DecodeItems(items, Keep(), max_pixels=10**9)
+    _, pixels, reason = reader[samples.index(sample)]
+    assert reason is None
+    frame = Image.open(sample.path).convert("RGB")
+    x1, y1, x2, y2 = (sample.metadata[k] for k in ("x1", "y1", "x2", "y2"))
+    left, top, right, bottom = crop_window((x1, y1, x2, y2), 0.25, *frame.size)
+    assert left == max(0, int(np.floor(x1 - 0.25 * (x2 - x1)))) and bottom == min(frame.size[1], int(np.ceil(y2 + 0.25 * (y2 - y1))))
+    np.testing.assert_array_equal(pixels, np.asarray(frame)[top:bottom, left:right])
+    with pytest.raises(ValueError, match="lies outside the 100x50 image"):
+        crop_window((120, 10, 150, 40), 0.1, 100, 50)
+
+
+def test_class_likelihoods_are_the_estimators_own_on_each_class(kitti_run):
+    from datasetequity import DatasetEquity
+    from datasetequity.score import bank_embeddings
+
+    out, result = kitti_run
+    bank = result.bank.to_pandas()
+    embeddings = bank_embeddings(result.bank, out)
+    record = json.loads((out / "bank.json").read_text())["objects"]
+    assert record["measured"] == {"Car": int((bank["class"] == "Car").sum()), "Cyclist": int((bank["class"] == "Cyclist").sum())}
+    for name in record["measured"]:
+        rows = (bank["class"] == name).to_numpy()
+        alone = DatasetEquity(projection="pca").fit(embeddings[rows]).likelihood_
+        np.testing.assert_allclose(bank.loc[rows, "likelihood_in_class"], alone)
+    assert not np.allclose(bank["likelihood_in_class"], bank["likelihood"])
+
+
+def test_the_frame_summary_holds_each_frames_rarest_object(kitti_run):
+    out, result = kitti_run
+    bank = result.bank.to_pandas()
+    frames = pd.read_parquet(out / "frames.parquet").set_index("frame_id")
+    assert sorted(frames.index) == sorted(bank["frame_id"].unique())
+    for frame, objects in bank.groupby("frame_id"):
+        rarest = objects.loc[objects["likelihood"].idxmin()]
+        assert frames.loc[frame, "n_objects"] == len(objects) and frames.loc[frame, "rarest_object"] == rarest["sample_id"]
+        assert frames.loc[frame, "likelihood"] == objects["likelihood"].min()
+        assert frames.loc[frame, "likelihood_in_class"] == objects["likelihood_in_class"].min()
+    assert "frames.parquet" in json.loads((out / "bank.json").read_text())["files"]
+
+
+def test_score_reads_objects_as_the_bank_did_and_places_each_on_itself(kitti, kitti_run, tmp_path):
+    from datasetequity.score import score
+
+    run = tmp_path / "run"
+    shutil.copytree(kitti_run[0], run)
+    table = score(run, kitti, progress=False).set_index("sample_id")
+    assert sorted(table.index) == sorted(kitti_run[1].bank.sample_ids)
+    assert (table["nearest_id"] == table.index).all()
+    with pytest.raises(ValueError, match="context_margin"):
+        score(run, kitti, progress=False, dataset_options={"context_margin": 0.5})
+
+
+def test_coco_objects_are_the_annotations_pycocotools_reads(tmp_path, photos):
+    from pycocotools.coco import COCO
+
+    rng = np.random.default_rng(1)
+    images_dir = tmp_path / "images"
+    images_dir.mkdir()
+    images, annotations = [], []
+    for k in range(4):
+        _photo(photos[k % len(photos)], (320, 240), rng).save(images_dir / f"{k:012d}.jpg", quality=90)
+        images.append({"id": 500 + k, "file_name": f"{k:012d}.jpg", "width": 320, "height": 240})
+        for j in range(3):
+            x, y = float(rng.uniform(0, 200)), float(rng.uniform(0, 140))
+            annotations.append({"id": 9000 + 10 * k + j, "image_id": 500 + k, "category_id": 1 + j % 2, "bbox": [x, y, 60.5, 45.0],
+                                "area": 60.5 * 45, "iscrowd": int(j == 2)})
+    annotations.append({"id": 9999, "image_id": 501, "category_id": 1, "bbox": [5, 5, 4, 4], "area": 16, "iscrowd": 0})
+    data = {"images": images, "annotations": annotations,
+            "categories": [{"id": 1, "name": "person"}, {"id": 2, "name": "traffic light"}]}
+    annotation_file = tmp_path / "instances.json"
+    annotation_file.write_text(json.dumps(data))
+    out = tmp_path / "run"
+    assert main(["analyze", str(images_dir), "--dataset", "coco", "--annotations", str(annotation_file), "--unit", "object",
+                 "--out", str(out), "--projection", "pca", "--quiet", "--no-report"]) == 0
+    coco = COCO(str(annotation_file))
+    bank = pd.read_parquet(out / "bank.parquet").set_index("sample_id")
+    refused = set(_errors(out)["sample_id"])
+    assert set(bank.index) | refused == {str(i) for i in coco.getAnnIds()} and refused == {"9999"}
+    for annotation in coco.loadAnns([int(i) for i in bank.index]):
+        row = bank.loc[str(annotation["id"])]
+        x, y, w, h = annotation["bbox"]
+        np.testing.assert_allclose(row[["x1", "y1", "x2", "y2"]].to_numpy(dtype=float), [x, y, x + w, y + h])
+        assert row["class"] == coco.loadCats(annotation["category_id"])[0]["name"]
+        assert row["crowd"] == bool(annotation["iscrowd"]) and row["frame_id"] == str(annotation["image_id"])
+
+
+def _photo(image, size, rng):
+    h, w = image.shape[:2]
+    top, left = rng.integers(0, h // 3), rng.integers(0, w // 3)
+    return Image.fromarray(image[top:top + 2 * h // 3, left:left + 2 * w // 3]).resize(size)
+
+
+def test_bdd100k_objects_are_the_labels_with_a_box2d(tmp_path, photos):
+    bdd, frames = make_bdd100k(tmp_path, photos)
+    labels_file = bdd / "labels" / "det_20" / "det_train.json"
+    rows = json.loads(labels_file.read_text())
+    rows[2]["labels"].append({"id": "77", "category": "lane", "poly2d": [{"vertices": [[0, 0], [5, 5]], "types": "LL"}]})
+    rows[3]["labels"][0]["box2d"] = {"x1": 100.5, "y1": 50.0, "x2": 180.0, "y2": 120.25}
+    rows[3]["labels"][0]["attributes"] = {"occluded": True, "truncated": False}
+    rows[4]["labels"][1]["category"] = "person"  # a 2018 name: read as the toolkit's pedestrian
+    labels_file.write_text(json.dumps(rows))
+    out = tmp_path / "run"
+    result = analyze(bdd, out, dataset_options={"dataset": "bdd100k", "unit": "object"}, **PCA)
+    bank = result.bank.to_pandas().set_index("sample_id")
+    every = {f"{row['name'][:-4]}:{label['id']}" for row in rows for label in row["labels"] or []}
+    assert set(bank.index) | set(_errors(out)["sample_id"]) == every
+    lane = f"{rows[2]['name'][:-4]}:77"
+    assert lane not in bank.index and "has no box2d" in _errors(out).set_index("sample_id").loc[lane, "reason"]
+    first = bank.loc[f"{rows[3]['name'][:-4]}:0"]
+    assert (first["x1"], first["y2"], first["occluded"], first["truncated"]) == (100.5, 120.25, True, False)
+    assert bank.loc[f"{rows[4]['name'][:-4]}:1", "class"] == "pedestrian"
+    assert set(bank["timeofday"]) <= {"daytime", "night"}  # the frame's attributes come with its objects
+
+
+def test_waymo_objects_are_the_camera_box_rows_of_the_chosen_cameras(tmp_path, photos):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    waymo = make_waymo(tmp_path, photos)
+    (waymo / "training" / "camera_box").mkdir()
+    expected = {}
+    for path in sorted((waymo / "training" / "camera_image").glob("*.parquet")):
+        keys = pq.read_table(path, columns=["key.segment_context_name", "key.frame_timestamp_micros", "key.camera_name"]).to_pylist()
+        rows = []
+        for k, key in enumerate(keys):
+            for j in range(2):
+                box = {"key.camera_object_id": f"obj-{k}-{j}", "[CameraBoxComponent].box.center.x": 300.0 + 200 * j,
+                       "[CameraBoxComponent].box.center.y": 400.0, "[CameraBoxComponent].box.size.x": 120.0,
+                       "[CameraBoxComponent].box.size.y": 80.0, "[CameraBoxComponent].type": 1 + j,
+                       "[CameraBoxComponent].difficulty_level.detection": 1}
+                rows.append({**key, **box})
+                if key["key.camera_name"] == 1:
+                    frame = f"{key['key.segment_context_name']}_{key['key.frame_timestamp_micros']}_1"
+                    expected[f"{frame}:obj-{k}-{j}"] = 1 + j
+        table = pa.Table.from_pylist(rows)
+        pq.write_table(table.set_column(2, "key.camera_name", table["key.camera_name"].cast(pa.int8())),
+                       waymo / "training" / "camera_box" / path.name)
+    out = tmp_path / "run"
+    result = analyze(waymo, out, dataset_options={"dataset": "waymo", "unit": "object"}, **PCA)
+    bank = result.bank.to_pandas().set_index("sample_id")
+    assert sorted(bank.index) == sorted(expected)  # FRONT only: the SIDE_LEFT boxes are another camera's
+    assert {i: bank.loc[i, "type_id"] for i in bank.index} == expected
+    row = bank.iloc[0]
+    assert (row["x1"], row["y1"], row["x2"], row["y2"]) == (240.0, 360.0, 360.0, 440.0)
+    assert set(bank["class"]) == {"TYPE_VEHICLE", "TYPE_PEDESTRIAN"}
+
+
+def _quaternion(matrix):
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(matrix).as_quat()
+    return [w, x, y, z]
+
+
+def test_nuscenes_boxes_are_projected_into_the_cameras_that_see_them(tmp_path, photos):
+    ns = make_nuscenes(tmp_path, photos)
+    tables = {name: json.loads((ns / "v1.0-mini" / f"{name}.json").read_text())
+              for name in ("sensor", "calibrated_sensor", "sample_data", "sample", "ego_pose")}
+    channel_of = {s["token"]: s["channel"] for s in tables["sensor"]}
+    # Camera axes (x right, y down, z forward) in the ego frame (x forward, y left, z up).
+    facing = {"CAM_FRONT": [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], "CAM_BACK": [[0, 0, -1], [1, 0, 0], [0, -1, 0]]}
+    for sensor in tables["calibrated_sensor"]:
+        channel = channel_of[sensor["sensor_token"]]
+        if channel in facing:
+            sensor.update({"translation": [0.0, 0.0, 1.5], "rotation": _quaternion(np.array(facing[channel])),
+                           "camera_intrinsic": [[1000.0, 0, 800.0], [0, 1000.0, 450.0], [0, 0, 1]]})
+    # Each sample's ego pose: at (100 + k, 50, 0), turned 90 degrees left (ego x = global y).
+    turn = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=float)
+    ego_position = {}
+    for k, record in enumerate(tables["sample_data"]):
+        position = ego_position.setdefault(record["sample_token"], [100.0 + len(ego_position), 50.0, 0.0])
+        tables["ego_pose"].append({"token": record["ego_pose_token"], "translation": position, "rotation": _quaternion(turn),
+                                   "timestamp": record["timestamp"]})
+    category = {"token": "c" * 32, "name": "vehicle.car"}
+    instances, annotations = [], []
+    for k, sample in enumerate(tables["sample"][:4]):
+        ex, ey, _ = ego_position[sample["token"]]
+        instance = {"token": f"{k:032x}", "category_token": category["token"], "nbr_annotations": 1}
+        instances.append(instance)
+        # 10 m ahead of the ego (global +y), 4 m long along ego x, 2 m wide: facing the front camera.
+        annotations.append({"token": f"a{k:031x}", "sample_token": sample["token"], "instance_token": instance["token"],
+                            "translation": [ex, ey + 10.0, 1.5], "size": [2.0, 4.0, 1.5], "rotation": _quaternion(turn),
+                            "visibility_token": "4", "attribute_tokens": [], "num_lidar_pts": 12, "num_radar_pts": 1})
+    annotations.append({**annotations[0], "token": "b" * 32, "translation": [ego_position[tables["sample"][0]["token"]][0] - 30.0,
+                                                                              ego_position[tables["sample"][0]["token"]][1], 1.5]})
+    for name, rows in (("calibrated_sensor", tables["calibrated_sensor"]), ("ego_pose", tables["ego_pose"]),
+                       ("category", [category]), ("instance", instances), ("sample_annotation", annotations)):
+        (ns / "v1.0-mini" / f"{name}.json").write_text(json.dumps(rows))
+    out = tmp_path / "run"
+    result = analyze(ns, out, dataset_options={"dataset": "nuscenes", "version": "v1.0-mini", "split": "all",
+                                               "cameras": ["CAM_FRONT", "CAM_BACK"], "unit": "object"}, **PCA)
+    bank = result.bank.to_pandas().set_index("sample_id")
+    assert sorted(bank.index) == sorted(f"{a['token']}:CAM_FRONT" for a in annotations[:4])
+    # The box's near face is 8 m ahead, its sides 1 m left and right, its top and bottom 0.75 m
+    # above and below the camera's height: x = 800 -+ 1000 * 1 / 8, y = 450 -+ 1000 * 0.75 / 8.
+    row = bank.iloc[0]
+    np.testing.assert_allclose(row[["x1", "y1", "x2", "y2"]].to_numpy(dtype=float), [675.0, 356.25, 925.0, 543.75], atol=1e-3)
+    assert row["class"] == "vehicle.car" and row["camera"] == "CAM_FRONT" and row["frame_path"].startswith("samples/CAM_FRONT/")
+    # 30 m to the ego's right (global -x) is in view of neither camera: recorded, not dropped.
+    assert "in view of none of the cameras" in _errors(out).set_index("sample_id").loc["b" * 32, "reason"]
+
+
+def test_object_options_are_refused_where_they_cannot_apply(sample_folder, tmp_path, capsys):
+    def refused(*args):
+        assert main(["analyze", *map(str, args), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+        return capsys.readouterr().err
+
+    assert "the folder source has none" in refused(sample_folder, "--dataset", "folder", "--unit", "object")
+    assert "--unit needs --dataset" in refused(sample_folder, "--unit", "object")
+    kitti = make_kitti(tmp_path, [np.zeros((400, 600, 3), np.uint8)])
+    assert "apply to objects only: add --unit object" in refused(kitti, "--dataset", "kitti", "--context-margin", "0.5")
+    assert "context_margin must be" in refused(kitti, "--dataset", "kitti", "--unit", "object", "--context-margin", "-1")
