@@ -200,6 +200,26 @@ def test_coco_objects_are_the_annotations_pycocotools_reads(tmp_path, photos):
         np.testing.assert_allclose(row[["x1", "y1", "x2", "y2"]].to_numpy(dtype=float), [x, y, x + w, y + h])
         assert row["class"] == coco.loadCats(annotation["category_id"])[0]["name"]
         assert row["crowd"] == bool(annotation["iscrowd"]) and row["frame_id"] == str(annotation["image_id"])
+    # The export: each annotation its own weight, each image its rarest object's; read back by pycocotools.
+    exported = tmp_path / "weighted.json"
+    export = ["export", str(out), "--format", "coco", "--annotations", str(annotation_file), "--out", str(exported)]
+    assert main(export) == 2 and not exported.exists()  # annotation 9999 (4 px) is not in the bank: named, not guessed
+    assert main([*export, "--fill-missing", "common"]) == 0
+    weighted = COCO(str(exported))
+    assert sorted(weighted.getAnnIds()) == sorted(coco.getAnnIds())
+    from datasetequity import LikelihoodBank, generalized_focal_weight
+
+    bank_obj = LikelihoodBank.load(out)
+    for annotation in weighted.loadAnns(weighted.getAnnIds()):
+        key = str(annotation["id"])
+        mine = annotation["datasetequity"]
+        expected = bank.loc[key, "likelihood"] if key in bank.index else 1.0
+        assert mine["likelihood"] == pytest.approx(expected) and mine["weight"] == pytest.approx(float(generalized_focal_weight(expected)))
+        assert key == "9999" or mine["weight_in_class"] == pytest.approx(float(bank_obj.weights([key], column="likelihood_in_class")[0]))
+    for image in weighted.loadImgs(weighted.getImgIds()):
+        objects = bank[bank["frame_id"] == str(image["id"])]
+        assert image["datasetequity"]["likelihood"] == pytest.approx(objects["likelihood"].min())
+        assert image["datasetequity"]["rarest_object"] == objects["likelihood"].idxmin()
 
 
 def _photo(image, size, rng):
@@ -328,3 +348,42 @@ def test_object_options_are_refused_where_they_cannot_apply(sample_folder, tmp_p
     kitti = make_kitti(tmp_path, [np.zeros((400, 600, 3), np.uint8)])
     assert "apply to objects only: add --unit object" in refused(kitti, "--dataset", "kitti", "--context-margin", "0.5")
     assert "context_margin must be" in refused(kitti, "--dataset", "kitti", "--unit", "object", "--context-margin", "-1")
+
+
+def test_the_report_shows_each_classs_rarest_objects_cropped_beside_their_frames(kitti_run, tmp_path):
+    import io
+    import re
+    import subprocess
+    from html import unescape
+
+    from datasetequity import LikelihoodBank
+    from datasetequity.report._data import report_data
+
+    out, result = kitti_run
+    bank = LikelihoodBank.load(out)
+    data = report_data(bank, folder=out)["objects"]
+    table = bank.to_pandas()
+    assert [c["class"] for c in data["classes"]] == list(table["class"].value_counts().index)
+    for entry in data["classes"]:
+        mine = table[table["class"] == entry["class"]].nsmallest(len(entry["objects"]), "likelihood_in_class")
+        assert [o["id"] for o in entry["objects"]] == mine["sample_id"].tolist()
+    first = data["classes"][0]["objects"][0]
+    row = table.set_index("sample_id").loc[first["id"]]
+    import base64
+
+    crop = Image.open(io.BytesIO(base64.b64decode(first["src"].split(",", 1)[1])))
+    frame = Image.open(io.BytesIO(base64.b64decode(first["frame_src"].split(",", 1)[1])))
+    width, height = (1 + 2 * 0.2) * (row["x2"] - row["x1"]), (1 + 2 * 0.2) * (row["y2"] - row["y1"])
+    assert abs(crop.size[0] / crop.size[1] - width / height) < 0.1  # the crop's shape, not the frame's
+    assert frame.size[0] / frame.size[1] > 3  # the whole KITTI frame (1242x375)
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        return  # CI installs chromium (.ci/run); the data above is checked everywhere
+    assert main(["report", str(out), "--out", str(tmp_path / "report.html")]) == 0
+    dom = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
+                          "--virtual-time-budget=5000", "--dump-dom", (tmp_path / "report.html").as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    attrs = dict(re.findall(r'([\w-]+)="([^"]*)"', re.search(r"<body([^>]*)>", dom.stdout).group(1)))
+    assert attrs.get("data-status") == "ok", attrs.get("data-error")
+    assert "objects" in attrs["data-drawn"].split(",")
+    assert f"frame {first['frame_id']}" in unescape(dom.stdout)

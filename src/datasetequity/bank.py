@@ -390,28 +390,34 @@ class LikelihoodBank:
             rows[k] = row
         return rows, scalar
 
-    def likelihood(self, ids, default=_MISSING):
+    def likelihood(self, ids, default=_MISSING, column: str = "likelihood"):
         """Likelihood in (0, 1] of each id (1 = most common appearance).
 
         ``ids`` may be one id (returns a float) or a sequence (returns an array). An
-        unknown id raises KeyError naming it, unless ``default`` is given.
+        unknown id raises KeyError naming it, unless ``default`` is given. ``column`` picks
+        another likelihood column of the bank (``likelihood_in_class`` of an object bank,
+        ``likelihood_<estimator>``).
         """
+        if column != "likelihood" and (not str(column).startswith("likelihood_") or column not in self._table.columns):
+            present = [c for c in self._table.columns if c == "likelihood" or str(c).startswith("likelihood_")]
+            raise KeyError(f"the bank has no likelihood column {column!r}; it has {present}")
         if default is not _MISSING:
             default = float(default)
             if not 0 <= default <= 1:
                 raise ValueError(f"default likelihood must be in [0, 1], got {default!r}")
         rows, scalar = self._rows(ids, default)
-        values = self._table["likelihood"].to_numpy(dtype=np.float64)
+        values = self._table[column].to_numpy(dtype=np.float64)
         out = np.where(rows >= 0, values[np.maximum(rows, 0)], default if default is not _MISSING else np.nan)
         return float(out[0]) if scalar else out
 
-    def weights(self, ids, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, default=_MISSING):
+    def weights(self, ids, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, default=_MISSING, column: str = "likelihood"):
         """Generalized Focal Loss weight (eq. 4) of each id; see :func:`generalized_focal_weight`.
 
         ``default`` is a default *likelihood* for unknown ids (1.0 gives the lowest
-        weight, as the authors' code did for samples outside the bank).
+        weight, as the authors' code did for samples outside the bank); ``column`` as in
+        :meth:`likelihood`.
         """
-        return generalized_focal_weight(self.likelihood(ids, default), eta=eta, gamma=gamma)
+        return generalized_focal_weight(self.likelihood(ids, default, column=column), eta=eta, gamma=gamma)
 
     def tail_share(self, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, below: float = TAIL_BELOW) -> float:
         """Share of the bank's total weight that its samples with likelihood below ``below`` hold

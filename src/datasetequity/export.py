@@ -15,6 +15,7 @@ import pandas as pd
 
 from ._io import atomic_path, write_json_atomic
 from .bank import LikelihoodBank
+from .objects import frame_summary, is_object_bank
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["EXPORT_FORMATS", "FILL_MISSING", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals"]
@@ -171,6 +172,10 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
         by image id, and the file a top-level ``"datasetequity"`` record of the estimator and
         the weight's parameters. An image of the file that is not in the bank is refused by
         name (``fill_missing="refuse"``) or gets likelihood 1, the lowest weight (``"common"``).
+        From an object bank (``--unit object``) every *annotation* carries its own
+        ``{"likelihood", "likelihood_in_class", "weight", "weight_in_class"}`` (matched by
+        annotation id; one refused as too small is named, or filled with likelihood 1), and
+        every image its rarest object's likelihood and weight and that object's id.
     csv, parquet
         The bank table.
     json
@@ -250,6 +255,8 @@ def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str
         raise ValueError(f"--out {str(out)!r} is the annotation file itself; the export writes a copy and never touches the "
                          "original: name another file")
     data = read_coco(annotations)
+    if is_object_bank(bank.to_pandas()):
+        return _export_coco_objects(bank, out, annotations, data, fill_missing, eta, gamma)
     likelihood = dict(zip(bank.sample_ids, bank.likelihood(bank.sample_ids).tolist()))
     missing = [str(image["id"]) for image in data["images"] if str(image["id"]) not in likelihood]
     if missing and fill_missing == "refuse":
@@ -263,6 +270,44 @@ def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str
                              "gamma": gamma, "weight": "(eta + (1 - likelihood) ** gamma) / (eta + 1)", "filled": len(missing)}
     _write_json_compact(out, data)
     return {"format": "coco", "images": len(data["images"]), "filled": len(missing), "out": str(out)}
+
+
+def _export_coco_objects(bank: LikelihoodBank, out: Path, annotations: Path, data: dict, fill_missing: str, eta: float,
+                         gamma: float) -> dict:
+    """An object bank's COCO export: every annotation carries its own likelihoods and weight,
+    every image its rarest object's (the frame summary); an annotation not in the bank (a box
+    refused as too small) is refused by id or, with ``fill_missing="common"``, gets likelihood 1."""
+    from .weights import generalized_focal_weight
+
+    table = bank.to_pandas().set_index("sample_id")
+    listed = [a for a in data.get("annotations", []) if isinstance(a, dict) and "id" in a]
+    missing = [str(a["id"]) for a in listed if str(a["id"]) not in table.index]
+    if missing and fill_missing == "refuse":
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise ValueError(f"{len(missing)} annotation(s) of {annotations} are not in the object bank (too small? see errors.csv): "
+                         f"{shown}. Pass --fill-missing common to give them likelihood 1 (the lowest weight).")
+    weigh = lambda value: float(generalized_focal_weight(value, eta=eta, gamma=gamma))  # noqa: E731
+    for annotation in listed:
+        key = str(annotation["id"])
+        overall = float(table.at[key, "likelihood"]) if key in table.index else 1.0
+        in_class = float(table.at[key, "likelihood_in_class"]) if key in table.index and "likelihood_in_class" in table else overall
+        annotation["datasetequity"] = {"likelihood": overall, "likelihood_in_class": in_class, "weight": weigh(overall),
+                                       "weight_in_class": weigh(in_class)}
+    frames = frame_summary(bank.to_pandas()).set_index("frame_id")
+    without = 0
+    for image in data["images"]:
+        key = str(image["id"])
+        without += key not in frames.index
+        value = float(frames.at[key, "likelihood"]) if key in frames.index else 1.0
+        image["datasetequity"] = {"likelihood": value, "weight": weigh(value), "rarest_object": frames.at[key, "rarest_object"]
+                                  if key in frames.index else None}
+    data["datasetequity"] = {"unit": "object", "estimator": (bank.meta.get("parameters") or {}).get("likelihood", "cluster"),
+                             "eta": eta, "gamma": gamma, "weight": "(eta + (1 - likelihood) ** gamma) / (eta + 1)",
+                             "image_likelihood": "the lowest likelihood of the image's objects (1 for an image without any)",
+                             "filled": len(missing), "images_without_objects": without}
+    _write_json_compact(out, data)
+    return {"format": "coco", "unit": "object", "annotations": len(listed), "images": len(data["images"]), "filled": len(missing),
+            "out": str(out)}
 
 
 def _write_json_compact(path: Path, data) -> None:

@@ -12,6 +12,7 @@ import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
 from ..estimators import ESTIMATOR_MEANINGS
+from ..objects import is_object_bank
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
@@ -43,11 +44,14 @@ def _image_root(bank: LikelihoodBank) -> Path | None:
     return Path(root) if root else None
 
 
-def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None = None):
+def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None = None, box: tuple | None = None,
+                   margin: float = 0.0):
     """A JPEG thumbnail (bytes) of the bank row's image, or None if it cannot be read.
 
     ``member`` is ``(row_group, row)`` for an image stored inside a Parquet file (Waymo);
     banks of format 1 wrote that as ``"file.parquet#row_group:row"``, still read here.
+    ``box`` (x1, y1, x2, y2) shows that box of the image, grown by ``margin`` as the object
+    sample's crop was.
     """
     from ..image_decode import DecodeError, decode_image
 
@@ -71,9 +75,13 @@ def load_thumbnail(root: Path | None, relpath, size: int, member: tuple | None =
             with pq.ParquetFile(path) as handle:
                 column = next(c for c in handle.schema_arrow.names if c.endswith("].image"))
                 data = handle.read_row_group(int(group), columns=[column]).column(0)[int(row)].as_py()
-            image = decode_image(data, draft_size=(size, size))
+            image = decode_image(data, draft_size=None if box else (size, size))
         else:
-            image = decode_image(path, draft_size=(size, size))
+            image = decode_image(path, draft_size=None if box else (size, size))
+        if box is not None:
+            from ..sources.objects import crop_window
+
+            image = image.crop(crop_window(box, margin, *image.size))
     except (DecodeError, OSError, ValueError, StopIteration, IndexError):
         return None
     image.thumbnail((size, size))
@@ -105,10 +113,38 @@ def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float 
             chosen = chosen[np.argsort(values[a][chosen], kind="stable")]
             images = [{"id": str(table["sample_id"].iloc[i]),
                        "values": {name: round(float(values[name][i]), 4) for name in names},
-                       "src": _data_uri(load_thumbnail(root, table["path"].iloc[i], 112, _member(table, i))) if per_group else None}
+                       "src": _data_uri(_row_thumbnail(root, table, i, 112)) if per_group else None}
                       for i in chosen[: max(per_group, 8)]]
             out["groups"].append({"rare_by": a, "common_by": b, "count": int(chosen.size), "images": images})
     return out
+
+
+def _row_thumbnail(root, table, i: int, size: int, whole_frame: bool = False):
+    """The thumbnail of row ``i``: its image, or for an object its crop (``whole_frame``: its frame)."""
+    box = None
+    if not whole_frame and is_object_bank(table):
+        box = tuple(float(table[k].iloc[i]) for k in ("x1", "y1", "x2", "y2"))
+    return load_thumbnail(root, table["path"].iloc[i], size, _member(table, i), box=box, margin=table.attrs.get("context_margin", 0.0))
+
+
+def _objects(table, root, limits: ReportLimits, thumbnails: bool) -> dict | None:
+    """An object bank's rarest objects per class (by likelihood within the class), each with its frame."""
+    if not is_object_bank(table):
+        return None
+    column = "likelihood_in_class" if "likelihood_in_class" in table else "likelihood"
+    classes = []
+    counts = table["class"].astype(str).value_counts()
+    for name in counts.index[:20]:
+        rows = table[table["class"].astype(str) == name].nsmallest(limits.gallery_images, column, keep="first")
+        objects = []
+        for i in (table.index.get_loc(k) for k in rows.index):
+            objects.append({"id": str(table["sample_id"].iloc[i]), "frame_id": str(table["frame_id"].iloc[i]),
+                            "likelihood": float(table["likelihood"].iloc[i]), "likelihood_in_class": float(table[column].iloc[i]),
+                            "src": _data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None,
+                            "frame_src": _data_uri(_row_thumbnail(root, table, i, 160, whole_frame=True)) if thumbnails else None})
+        classes.append({"class": str(name), "count": int(counts[name]), "objects": objects})
+    return {"column": column, "classes": classes, "frames": int(table["frame_id"].nunique()), "shown": len(classes),
+            "all_classes": int(len(counts))}
 
 
 def _member(table, i: int):
@@ -177,7 +213,7 @@ def _scatter(table, root, limits: ReportLimits, seed: int, thumbnails: bool) -> 
     for i in keep.tolist():
         thumb = -1
         if thumbnails and i in hover:
-            uri = _data_uri(load_thumbnail(root, table["path"].iloc[i], 64, _member(table, i)))
+            uri = _data_uri(_row_thumbnail(root, table, i, 64))
             if uri:
                 thumb = len(thumbs)
                 thumbs.append(uri)
@@ -198,7 +234,7 @@ def _galleries(bank: LikelihoodBank, table, root, limits: ReportLimits, thumbnai
             images = []
             for i in members.head(limits.gallery_images).index:
                 images.append({"id": str(table["sample_id"].iloc[i]), "likelihood": float(table["likelihood"].iloc[i]),
-                               "src": _data_uri(load_thumbnail(root, table["path"].iloc[i], 112, _member(table, i))) if thumbnails else None})
+                               "src": _data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None})
             out.append({"cluster": cluster_id, "size": int(size), "likelihood": float(likelihood), "label": label, "images": images})
         return out
     rare_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.head(limits.gallery_clusters).itertuples()]
@@ -208,7 +244,7 @@ def _galleries(bank: LikelihoodBank, table, root, limits: ReportLimits, thumbnai
     rarest = table.nsmallest(limits.gallery_images * 2, "likelihood", keep="first")
     galleries["rarest_samples"] = [{"id": str(table["sample_id"].iloc[i]), "likelihood": float(table["likelihood"].iloc[i]),
                                     "cluster": int(table["cluster_id"].iloc[i]),
-                                    "src": _data_uri(load_thumbnail(root, table["path"].iloc[i], 112, _member(table, i))) if thumbnails else None}
+                                    "src": _data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None}
                                    for i in (table.index.get_loc(k) for k in rarest.index)]
     if len(noise):
         galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
@@ -220,6 +256,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
     """Everything a report shows, as JSON-ready Python data."""
     limits = limits or ReportLimits()
     table = bank.to_pandas()
+    table.attrs["context_margin"] = float((bank.meta.get("source") or {}).get("context_margin") or 0.0)
     n = len(table)
     root = _image_root(bank)
     counts = bank.counts()
@@ -262,6 +299,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
         "weights": {"chosen": [eta, gamma], "tail": tail, "curves": [{"eta": e, "gamma": g, "p": p.round(3).tolist(),
                                                         "w": generalized_focal_weight(p, eta=e, gamma=g).round(5).tolist()} for e, g in curves]},
         "galleries": galleries,
+        "objects": _objects(table, root, limits, thumbnails),
         "estimators": estimators,
         "attributes": _attribute_tables(bank),
         "errors": {"total": len(errors), "rows": errors[:200]},

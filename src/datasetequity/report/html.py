@@ -28,6 +28,7 @@ _PAGE = """<!DOCTYPE html>
 <div><h3>Cluster sizes</h3><canvas class="plot" id="sizes" width="520" height="260"></canvas></div></div></section>
 <section><h2>Generalized Focal Loss weights</h2><canvas class="plot" id="weights" width="520" height="260"></canvas><p class="note" id="weights-legend"></p></section>
 <section><h2>Galleries</h2><div id="galleries"></div></section>
+<section id="objects-section"><h2>Rarest objects per class</h2><div id="objects"></div></section>
 <section><h2>Attributes by likelihood band</h2><div id="attributes"></div></section>
 <section><h2>Skipped inputs</h2><div id="skipped"></div></section>
 <p class="note">Made by datasetequity. This file is self-contained: it loads nothing from the network.</p>

@@ -4,7 +4,7 @@ Only this subpackage imports torch; it converts between the numpy core and tenso
 """
 
 from .data import EquityDataset, batch_weights, equity_collate
-from .detection import broadcast_to_instances, weight_instance_loss, weight_loss_dict
+from .detection import box_weights, broadcast_to_instances, weight_box_loss, weight_instance_loss, weight_loss_dict
 from .losses import EquityWeightedLoss, weighted_reduce
 from .samplers import DistributedEquitySampler, EquitySampler
 
@@ -14,8 +14,10 @@ __all__ = [
     "EquitySampler",
     "EquityWeightedLoss",
     "batch_weights",
+    "box_weights",
     "broadcast_to_instances",
     "equity_collate",
+    "weight_box_loss",
     "weight_instance_loss",
     "weight_loss_dict",
     "weighted_reduce",

@@ -1,12 +1,46 @@
-"""Detection helpers: per-image weights for per-box, per-anchor and per-query losses."""
+"""Detection helpers: per-image weights for per-box, per-anchor and per-query losses, and each
+box's own weight from an object bank (``analyze --unit object``)."""
 
 from __future__ import annotations
 
 import torch
 
+from ..weights import DEFAULT_ETA, DEFAULT_GAMMA
 from .losses import weighted_reduce
 
-__all__ = ["broadcast_to_instances", "weight_instance_loss", "weight_loss_dict"]
+__all__ = ["box_weights", "broadcast_to_instances", "weight_box_loss", "weight_instance_loss", "weight_loss_dict"]
+
+_MISSING = object()
+
+
+def box_weights(bank, box_ids, *, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, column: str = "likelihood",
+                default=_MISSING, device=None) -> torch.Tensor:
+    """Each box's own GFL weight, from an object bank, as a float32 tensor (M,).
+
+    ``box_ids`` are the object ids the bank is keyed by (KITTI ``"<frame>:<line>"``, the COCO
+    annotation id, ...), one per ground-truth box of the batch, in the order of the per-box
+    losses. ``column`` is ``"likelihood"`` (among all objects) or ``"likelihood_in_class"``
+    (among the box's class). An id not in the bank (a box refused as too small, see
+    ``errors.csv``) raises KeyError naming it, unless ``default`` (a likelihood; 1.0 gives the
+    lowest weight) is given.
+    """
+    ids = [str(i) for i in box_ids]
+    weights = bank.weights(ids, eta=eta, gamma=gamma, column=column) if default is _MISSING else \
+        bank.weights(ids, eta=eta, gamma=gamma, column=column, default=default)
+    return torch.as_tensor(weights, dtype=torch.float32, device=device)
+
+
+def weight_box_loss(loss: torch.Tensor, weights: torch.Tensor, reduction: str = "mean",
+                    normalizer: float | torch.Tensor | None = None) -> torch.Tensor:
+    """Weight a per-box loss (M,) or (M, ...) (a head's classification or box-regression term
+    on its matched ground-truth boxes) by each box's own weight (M,) and reduce.
+
+    ``normalizer`` replaces the element count of ``"mean"``, as in :func:`weight_instance_loss`
+    (a head that divides by its number of positive boxes keeps that divisor).
+    """
+    if normalizer is None:
+        return weighted_reduce(loss, weights, reduction)
+    return weighted_reduce(loss, weights, "sum") / normalizer
 
 
 def broadcast_to_instances(image_weights: torch.Tensor, batch_index: torch.Tensor) -> torch.Tensor:

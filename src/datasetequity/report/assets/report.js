@@ -190,6 +190,28 @@
     }
     done("galleries");
   }
+  function objects() {  // an object bank's rarest objects per class, each beside its frame
+    const root = document.getElementById("objects"), O = D.objects;
+    if (!O) { document.getElementById("objects-section").hidden = true; return; }
+    root.append(el("p", { class: "note" }, `${O.classes.reduce((n, c) => n + c.count, 0)} objects in ${O.frames} frames; ` +
+      `each class's rarest by ${O.column}` + (O.all_classes > O.shown ? ` (the ${O.shown} largest of ${O.all_classes} classes)` : "") +
+      "; under each object its frame."));
+    for (const c of O.classes) {
+      const box = el("div", { class: "gallery" });
+      box.append(el("div", { class: "note" }, `${c.class}: ${c.count} objects`));
+      const strip = el("div", { class: "strip" });
+      for (const o of c.objects) {
+        const fig = el("figure");
+        fig.append(o.src ? el("img", { src: o.src, alt: o.id, title: o.id }) : el("div", { class: "missing", title: o.id }));
+        if (o.frame_src) fig.append(el("img", { src: o.frame_src, alt: o.frame_id, title: "frame " + o.frame_id, class: "frame" }));
+        fig.append(el("figcaption", {}, `L=${fmt(o.likelihood)} in class ${fmt(o.likelihood_in_class)} · frame ${o.frame_id}`));
+        strip.append(fig);
+      }
+      box.append(strip);
+      root.append(box);
+    }
+    done("objects");
+  }
   function attributes() {
     const root = document.getElementById("attributes");
     if (!D.attributes.length) { root.append(el("p", { class: "note" }, "The bank has no metadata columns with 2 to 12 distinct values.")); done("attributes"); return; }
@@ -221,7 +243,7 @@
     done("skipped");
   }
 
-  for (const step of [summary, scatter, histogram, clusterSizes, weightCurves, galleries, attributes, skipped]) {
+  for (const step of [summary, scatter, histogram, clusterSizes, weightCurves, galleries, objects, attributes, skipped]) {
     try { step(); } catch (e) { status.errors.push(step.name + ": " + e.message); }
   }
   const rects = {};
