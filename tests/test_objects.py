@@ -336,6 +336,22 @@ def test_nuscenes_boxes_are_projected_into_the_cameras_that_see_them(tmp_path, p
     assert row["class"] == "vehicle.car" and row["camera"] == "CAM_FRONT" and row["frame_path"].startswith("samples/CAM_FRONT/")
     # 30 m to the ego's right (global -x) is in view of neither camera: recorded, not dropped.
     assert "in view of none of the cameras" in _errors(out).set_index("sample_id").loc["b" * 32, "reason"]
+    # The bevformer export: each info of a sample with objects gets the rarest one's entry (what the
+    # fork reads) and every object's beside it.
+    import pickle
+
+    infos = tmp_path / "infos.pkl"
+    entries = [{"token": sample["token"], "cams": {"CAM_FRONT": {"data_path": "x.jpg"}}} for sample in tables["sample"]]
+    infos.write_bytes(pickle.dumps({"infos": entries, "metadata": {"version": "v1.0-mini"}}))
+    assert main(["export", str(out), "--format", "bevformer", "--infos", str(infos), "--out", str(tmp_path / "e.pkl"),
+                 "--trust-pickle"]) == 0
+    annotated = {i["token"]: i for i in pickle.loads((tmp_path / "e.pkl").read_bytes())["infos"] if "cluster_info" in i}
+    assert sorted(annotated) == sorted(bank["frame_id"].unique())
+    for token, entry in annotated.items():
+        mine = bank[bank["frame_id"] == token]
+        ci = entry["cluster_info"]
+        assert ci["cluster_size"] / ci["largest_cluster_size"] == mine["likelihood"].min()
+        assert sorted(ci["objects"]) == sorted(mine.index)
 
 
 def test_object_options_are_refused_where_they_cannot_apply(sample_folder, tmp_path, capsys):
@@ -373,7 +389,8 @@ def test_the_report_shows_each_classs_rarest_objects_cropped_beside_their_frames
 
     crop = Image.open(io.BytesIO(base64.b64decode(first["src"].split(",", 1)[1])))
     frame = Image.open(io.BytesIO(base64.b64decode(first["frame_src"].split(",", 1)[1])))
-    width, height = (1 + 2 * 0.2) * (row["x2"] - row["x1"]), (1 + 2 * 0.2) * (row["y2"] - row["y1"])
+    margin = bank.meta["source"]["context_margin"]
+    width, height = (1 + 2 * margin) * (row["x2"] - row["x1"]), (1 + 2 * margin) * (row["y2"] - row["y1"])
     assert abs(crop.size[0] / crop.size[1] - width / height) < 0.1  # the crop's shape, not the frame's
     assert frame.size[0] / frame.size[1] > 3  # the whole KITTI frame (1242x375)
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -387,3 +404,34 @@ def test_the_report_shows_each_classs_rarest_objects_cropped_beside_their_frames
     assert attrs.get("data-status") == "ok", attrs.get("data-error")
     assert "objects" in attrs["data-drawn"].split(",")
     assert f"frame {first['frame_id']}" in unescape(dom.stdout)
+
+
+def test_the_dd3d_export_of_an_object_bank_keeps_the_forks_frame_entry_and_adds_each_object(kitti, kitti_run, tmp_path):
+    import pickle
+
+    from datasetequity.export import pickle_globals
+
+    out, result = kitti_run
+    bank = result.bank.to_pandas().set_index("sample_id")
+    target = tmp_path / "kitti_training_cluster_info.pkl"
+    assert main(["export", str(out), "--format", "dd3d", "--out", str(target)]) == 0
+    assert {module for module, _ in pickle_globals(target.read_bytes())} <= {"builtins"}  # plain dicts: any Python 3 reads it
+    with open(target, "rb") as handle:
+        info = pickle.load(handle)
+    assert sorted(info) == sorted(bank["frame_id"].unique())  # keyed by frame, as the fork looks frames up
+    for frame, entry in info.items():
+        objects = bank[bank["frame_id"] == frame]
+        # The fork's own expression reads the frame's rarest object.
+        assert entry["cluster_size"] / entry["largest_cluster_size"] == objects["likelihood"].min()
+        assert sorted(entry["objects"]) == sorted(objects.index)
+        for object_id, mine in entry["objects"].items():
+            assert mine["cluster_size"] / mine["largest_cluster_size"] == bank.loc[object_id, "likelihood"]
+            assert mine["class"] == bank.loc[object_id, "class"] and mine["likelihood_in_class"] == bank.loc[object_id, "likelihood_in_class"]
+
+
+def test_a_crop_travels_as_text_to_the_engines_that_ship_items_as_rows():
+    from datasetequity.sources.base import Crop, ParquetImage, decode_member, encode_member
+
+    for crop in (Crop((1.5, 2.0, 30.25, 40.0), 0.1), Crop((0.0, 0.0, 8.0, 8.0), 0.0, ParquetImage(3, 7, "[CameraImageComponent].image"))):
+        assert decode_member(encode_member(crop)) == crop
+        assert decode_member(encode_member(crop)).position() == crop.position()

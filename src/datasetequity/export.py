@@ -49,7 +49,9 @@ def cluster_info(bank: LikelihoodBank) -> dict:
     estimator that is the cluster's size over the largest's, the bank's likelihood; for any
     other estimator (``--likelihood density|multiscale|groups|multiscale_groups|combined``) the two integers are chosen so
     that the forks' expression gives the bank's likelihood exactly
-    (:func:`likelihood_fraction`).
+    (:func:`likelihood_fraction`). An object bank's entries are keyed by frame: a frame's own
+    entry is its rarest object's, and ``'objects'`` beside it holds ``{object_id: {...same
+    keys, 'class', 'box', 'likelihood_in_class'}}`` (see :func:`_per_frame`).
     """
     table = bank.to_pandas()
     if table["cluster_size"].isna().any():
@@ -58,9 +60,27 @@ def cluster_info(bank: LikelihoodBank) -> dict:
     info = {}
     for sid, cid, size, largest, likelihood in zip(table["sample_id"], table["cluster_id"], table["cluster_size"],
                                                    table["largest_cluster_size"], table["likelihood"]):
-        if estimator != "cluster" or int(size) / int(largest) != float(likelihood):
-            size, largest = likelihood_fraction(likelihood)
-        info[sid] = {"cluster_id": int(cid), "cluster_size": int(size), "largest_cluster_size": int(largest)}
+        info[sid] = _entry(estimator, cid, size, largest, likelihood)
+    return _per_frame(table, info) if is_object_bank(table) else info
+
+
+def _entry(estimator: str, cluster_id, size, largest, likelihood) -> dict:
+    if estimator != "cluster" or int(size) / int(largest) != float(likelihood):
+        size, largest = likelihood_fraction(likelihood)
+    return {"cluster_id": int(cluster_id), "cluster_size": int(size), "largest_cluster_size": int(largest)}
+
+
+def _per_frame(table: pd.DataFrame, objects: dict) -> dict:
+    """An object bank's entries regrouped by frame: each frame's own entry is its rarest
+    object's (what the forks read), and ``'objects'`` holds every object's entry by its id,
+    with its class, box and ``likelihood_in_class``."""
+    frames = frame_summary(table).set_index("frame_id")
+    info = {frame: {**objects[rarest], "objects": {}} for frame, rarest in frames["rarest_object"].items()}
+    in_class = table["likelihood_in_class"] if "likelihood_in_class" in table else table["likelihood"]
+    for sid, frame, name, x1, y1, x2, y2, value in zip(table["sample_id"], table["frame_id"], table["class"], table["x1"],
+                                                       table["y1"], table["x2"], table["y2"], in_class):
+        info[frame]["objects"][sid] = {**objects[sid], "class": str(name), "box": [float(x1), float(y1), float(x2), float(y2)],
+                                       "likelihood_in_class": float(value)}
     return info
 
 

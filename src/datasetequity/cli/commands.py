@@ -243,7 +243,12 @@ def _split_ids(split_file, folder: Path, bank) -> list[str]:
         return read_split_file(split_file)
     from ..bank import file_digest
 
-    ids = list(bank.sample_ids)
+    from ..objects import is_object_bank
+
+    table = bank.to_pandas()
+    objects = is_object_bank(table)
+    # An object bank's export is keyed by frame: its frames, and the frames of the boxes it skipped.
+    ids = list(dict.fromkeys(table["frame_id"].astype(str))) if objects else list(bank.sample_ids)
     errors = folder / "errors.csv"
     recorded = (bank.meta.get("files") or {}).get("errors.csv")
     if recorded is not None and (not errors.is_file() or file_digest(errors) != recorded):
@@ -251,8 +256,9 @@ def _split_ids(split_file, folder: Path, bank) -> list[str]:
                          "run): the ids it skipped cannot be known. Run analyze again, or pass --split-file")
     if errors.is_file():
         with open(errors, newline="", encoding="utf-8") as handle:
-            ids += [row["sample_id"] for row in csv.DictReader(handle)]
-    return ids
+            skipped = [row["sample_id"] for row in csv.DictReader(handle)]
+        ids += [sid.split(":", 1)[0] for sid in skipped] if objects else skipped
+    return list(dict.fromkeys(ids))
 
 
 def _run_import(args) -> int:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime as _dt
 import logging
 import platform
+import time
 import warnings
 from pathlib import Path
 
@@ -161,10 +162,13 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
     objects = metadata is not None and is_object_bank(metadata)
     if objects:  # an object bank: each object among its class's objects too
         metadata = metadata.copy()
+        start = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught_in_class:
             warnings.simplefilter("always")
             metadata["likelihood_in_class"], record["objects"] = class_likelihoods(
                 estimator, np.asarray(embeddings, dtype=np.float32), metadata["class"].to_numpy(), estimator.likelihood_)
+        if timings is not None:
+            timings["in_class"] = time.perf_counter() - start
         caught += caught_in_class
         for warning in caught_in_class:
             warnings.warn(warning.message, warning.category, stacklevel=2)

@@ -22,9 +22,12 @@ __all__ = ["DEFAULT_CONTEXT_MARGIN", "DEFAULT_MIN_BOX_SIZE", "OBJECT_COLUMNS", "
            "crop_window"]
 
 UNITS = ("frame", "object")
-# Each side of a box grows by this share of the box's width (height): a 100-pixel car gets 20
-# pixels of road around it on the left and on the right.
-DEFAULT_CONTEXT_MARGIN = 0.2
+# Each side of a box may grow by a share of the box's width (height) before cropping: 0.2 gives
+# a 100-pixel car 20 pixels of road on the left and on the right. The default is none: in
+# benchmarks/results/object_weights.md the rare objects' likelihood tells them from the common
+# ones at AUROC 0.99+ with the box alone and falls as the margin grows (0.05, 0.1, 0.2: the
+# context is scene, and the scene is common), so context is what a user asks for.
+DEFAULT_CONTEXT_MARGIN = 0.0
 # Boxes whose width or height is under this many pixels are recorded, not embedded: at 224
 # pixels a 4-pixel crop is one blurred colour.
 DEFAULT_MIN_BOX_SIZE = 8.0
@@ -65,8 +68,8 @@ class ObjectSource(Source):
     ----------
     frames : Source
         A source whose ``objects()`` lists its boxes.
-    context_margin : float, default=0.2
-        Share of the box's width (height) added on each side before cropping.
+    context_margin : float, default=0
+        Share of the box's width (height) added on each side before cropping (0: the box alone).
     min_box_size : float, default=8
         Boxes narrower or lower than this (pixels) are recorded in ``errors.csv`` with the
         reason, not embedded.
