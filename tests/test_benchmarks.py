@@ -112,3 +112,35 @@ def test_the_gpu_benchmark_runs_its_measurements_and_refuses_without_cuda(monkey
     assert "| EfficientNet-Lite0 | " in printed and "## End to end" in printed and not written
     row = [line for line in printed.splitlines() if line.startswith("| EfficientNet-Lite0 | ")][0].split(" | ")
     assert float(row[4]) >= 0.999  # fp16's cosine against fp32 on the real photos, here on the CPU
+
+
+def test_the_object_benchmark_pastes_each_digit_into_its_box_and_writes_a_coco_set(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    sys.path.insert(0, str(ROOT / "benchmarks" / "equity"))
+    import io
+
+    import numpy as np
+    from object_weights import _photos, box_pixels, compose, summarise, write_coco
+    from PIL import Image
+    from pycocotools.coco import COCO
+    from sklearn.datasets import load_digits
+
+    digits = load_digits()
+    inverted = np.arange(10) % 4 == 0
+    frames, boxes, frame_of, dark = compose(digits.images[:10], inverted, _photos(), np.random.default_rng(0), 0.5)
+    assert len(frames) == 3 and np.bincount(frame_of).tolist() == [4, 4, 2]
+    pixels = box_pixels(frames, boxes, frame_of).numpy()[:, 0]
+    for k in range(10):  # each box holds its digit (white on black, or inverted), whatever the photo around it
+        digit = digits.images[k] / 16.0
+        shown = 1.0 - pixels[k] if inverted[k] else pixels[k]
+        assert np.corrcoef(shown.ravel(), digit.ravel())[0, 1] > 0.8
+    write_coco(tmp_path, frames, boxes, frame_of, digits.target[:10])
+    coco = COCO(str(tmp_path / "instances.json"))
+    for annotation in coco.loadAnns(coco.getAnnIds()):
+        x, y, w, h = annotation["bbox"]
+        assert [x, y, x + w, y + h] == boxes[annotation["id"]].tolist() and annotation["category_id"] == digits.target[annotation["id"]]
+        assert Image.open(io.BytesIO(frames[annotation["image_id"]])).size == (256, 192)
+    rows = [{"method": m, "seed": 0, "common": c, "rare": r, "rare_weight": 0.1, "auroc": float("nan")}
+            for m, c, r in (("(a) no weights", 0.9, 0.1), ("(d) oracle", 0.8, 0.5), ("x", 0.89, 0.3))]
+    by = {r["method"]: r for r in summarise(rows)}
+    assert by["x"]["share_of_gain"] == pytest.approx(0.5) and by["x"]["common_delta"] == pytest.approx(-0.01)
