@@ -275,8 +275,9 @@ def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str
         raise ValueError(f"--out {str(out)!r} is the annotation file itself; the export writes a copy and never touches the "
                          "original: name another file")
     data = read_coco(annotations)
-    if is_object_bank(bank.to_pandas()):
-        return _export_coco_objects(bank, out, annotations, data, fill_missing, eta, gamma)
+    table = bank.to_pandas()
+    if is_object_bank(table):
+        return _export_coco_objects(table, bank.meta, out, annotations, data, fill_missing, eta, gamma)
     likelihood = dict(zip(bank.sample_ids, bank.likelihood(bank.sample_ids).tolist()))
     missing = [str(image["id"]) for image in data["images"] if str(image["id"]) not in likelihood]
     if missing and fill_missing == "refuse":
@@ -292,14 +293,14 @@ def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str
     return {"format": "coco", "images": len(data["images"]), "filled": len(missing), "out": str(out)}
 
 
-def _export_coco_objects(bank: LikelihoodBank, out: Path, annotations: Path, data: dict, fill_missing: str, eta: float,
-                         gamma: float) -> dict:
+def _export_coco_objects(bank_table: pd.DataFrame, meta, out: Path, annotations: Path, data: dict, fill_missing: str,
+                         eta: float, gamma: float) -> dict:
     """An object bank's COCO export: every annotation carries its own likelihoods and weight,
     every image its rarest object's (the frame summary); an annotation not in the bank (a box
     refused as too small) is refused by id or, with ``fill_missing="common"``, gets likelihood 1."""
     from .weights import generalized_focal_weight
 
-    table = bank.to_pandas().set_index("sample_id")
+    table = bank_table.set_index("sample_id")
     listed = [a for a in data.get("annotations", []) if isinstance(a, dict) and "id" in a]
     missing = [str(a["id"]) for a in listed if str(a["id"]) not in table.index]
     if missing and fill_missing == "refuse":
@@ -313,7 +314,7 @@ def _export_coco_objects(bank: LikelihoodBank, out: Path, annotations: Path, dat
         in_class = float(table.at[key, "likelihood_in_class"]) if key in table.index and "likelihood_in_class" in table else overall
         annotation["datasetequity"] = {"likelihood": overall, "likelihood_in_class": in_class, "weight": weigh(overall),
                                        "weight_in_class": weigh(in_class)}
-    frames = frame_summary(bank.to_pandas()).set_index("frame_id")
+    frames = frame_summary(bank_table).set_index("frame_id")
     without = 0
     for image in data["images"]:
         key = str(image["id"])
@@ -321,7 +322,7 @@ def _export_coco_objects(bank: LikelihoodBank, out: Path, annotations: Path, dat
         value = float(frames.at[key, "likelihood"]) if key in frames.index else 1.0
         image["datasetequity"] = {"likelihood": value, "weight": weigh(value), "rarest_object": frames.at[key, "rarest_object"]
                                   if key in frames.index else None}
-    data["datasetequity"] = {"unit": "object", "estimator": (bank.meta.get("parameters") or {}).get("likelihood", "cluster"),
+    data["datasetequity"] = {"unit": "object", "estimator": (meta.get("parameters") or {}).get("likelihood", "cluster"),
                              "eta": eta, "gamma": gamma, "weight": "(eta + (1 - likelihood) ** gamma) / (eta + 1)",
                              "image_likelihood": "the lowest likelihood of the image's objects (1 for an image without any)",
                              "filled": len(missing), "images_without_objects": without}

@@ -49,13 +49,16 @@ class BDD100KSource(Source):
         labels = self.labels_file()
         return super().describe() | {"split": self.split, "labels": str(labels) if labels else None}
 
+    def _label_frames(self, path) -> list:
+        parsed = getattr(self, "_parsed", None)
+        return parsed if parsed is not None else read_json_list(path, "frames")
+
     def _attributes(self) -> dict[str, dict]:
         path = self.labels_file()
         if path is None:
             return {}
-        frames = read_json_list(path, "frames")
         out = {}
-        for frame in frames:
+        for frame in self._label_frames(path):
             stem = Path(frame["name"]).stem
             attributes = frame.get("attributes") or {}
             categories = (label.get("category") for label in frame.get("labels") or [])
@@ -84,9 +87,14 @@ class BDD100KSource(Source):
         path = self.labels_file()
         if path is None:
             raise FileNotFoundError(f"--unit object needs BDD100K's boxes: expected {self.root / 'labels' / 'det_20' / f'det_{self.split}.json'}")
-        frames = {sample.sample_id: sample for sample in self.samples()}
+        self._parsed = read_json_list(path, "frames")  # parsed once for the frames' attributes and their boxes
+        try:
+            frames = {sample.sample_id: sample for sample in self.samples()}
+            records = self._parsed
+        finally:
+            del self._parsed
         objects = []
-        for frame_record in read_json_list(path, "frames"):
+        for frame_record in records:
             stem = Path(frame_record["name"]).stem
             frame = frames.get(stem)
             for position, label in enumerate(frame_record.get("labels") or []):

@@ -105,6 +105,16 @@ class NuScenesSource(Source):
         if not self.tables.is_dir():
             raise FileNotFoundError(f"nuScenes version {version!r} not found: expected the folder {self.tables}")
 
+    def _read(self, name: str) -> list:
+        """A table of the version; while ``objects`` runs, each is parsed once (it lists the
+        frames with ``samples`` and then reads sample_data, the largest table, again)."""
+        cache = getattr(self, "_tables_read", None)
+        if cache is None:
+            return _table(self.tables, name)
+        if name not in cache:
+            cache[name] = _table(self.tables, name)
+        return cache[name]
+
     def describe(self) -> dict:
         return super().describe() | {"version": self.version, "split": self.split, "cameras": list(self.cameras),
                                      "split_file": str(Path(self.split_file).resolve()) if self.split_file else None}
@@ -121,19 +131,19 @@ class NuScenesSource(Source):
         raise ValueError(f"unknown nuScenes split {self.split!r}; expected train, val, test, mini_train, mini_val or all")
 
     def samples(self) -> list[Sample]:
-        sensors = {s["token"]: s for s in _table(self.tables, "sensor")}
-        calibrated = {c["token"]: sensors[c["sensor_token"]]["channel"] for c in _table(self.tables, "calibrated_sensor")}
-        scenes = _table(self.tables, "scene")
-        logs = {log["token"]: log for log in _table(self.tables, "log")}
+        sensors = {s["token"]: s for s in self._read("sensor")}
+        calibrated = {c["token"]: sensors[c["sensor_token"]]["channel"] for c in self._read("calibrated_sensor")}
+        scenes = self._read("scene")
+        logs = {log["token"]: log for log in self._read("log")}
         wanted = self._scene_names(scenes)
         missing = wanted - {s["name"] for s in scenes}
         if missing and self.split_file is None and len(missing) == len(wanted):
             raise ValueError(f"none of the {len(wanted)} scenes of split {self.split!r} is in {self.tables / 'scene.json'}; wrong --version?")
         scene_of = {s["token"]: s for s in scenes if s["name"] in wanted}
-        keyframes = [s for s in _table(self.tables, "sample") if s["scene_token"] in scene_of]
+        keyframes = [s for s in self._read("sample") if s["scene_token"] in scene_of]
         images: dict[str, dict[str, str]] = {}
         keep = {s["token"] for s in keyframes}
-        for record in _table(self.tables, "sample_data"):
+        for record in self._read("sample_data"):
             if not record.get("is_key_frame") or record["sample_token"] not in keep:
                 continue
             channel = calibrated.get(record["calibrated_sensor_token"])
@@ -171,14 +181,21 @@ class NuScenesSource(Source):
         Flags: ``visibility`` (the devkit's 1-4 level token), ``num_lidar_pts``,
         ``num_radar_pts``; the class is the category name (``vehicle.car``).
         """
+        self._tables_read = {}
+        try:
+            return self._objects()
+        finally:
+            del self._tables_read
+
+    def _objects(self) -> list[FrameObject]:
         frames = {sample.sample_id: sample for sample in self.samples()}
-        sensors = {s["token"]: s for s in _table(self.tables, "sensor")}
-        calibrated = {c["token"]: c for c in _table(self.tables, "calibrated_sensor")}
-        poses = {p["token"]: p for p in _table(self.tables, "ego_pose")}
-        categories = {c["token"]: c["name"] for c in _table(self.tables, "category")}
-        instances = {i["token"]: categories.get(i["category_token"], "unknown") for i in _table(self.tables, "instance")}
+        sensors = {s["token"]: s for s in self._read("sensor")}
+        calibrated = {c["token"]: c for c in self._read("calibrated_sensor")}
+        poses = {p["token"]: p for p in self._read("ego_pose")}
+        categories = {c["token"]: c["name"] for c in self._read("category")}
+        instances = {i["token"]: categories.get(i["category_token"], "unknown") for i in self._read("instance")}
         views: dict[str, list] = {}
-        for record in _table(self.tables, "sample_data"):
+        for record in self._read("sample_data"):
             if not record.get("is_key_frame") or record["sample_token"] not in frames:
                 continue
             sensor = calibrated[record["calibrated_sensor_token"]]
@@ -186,7 +203,7 @@ class NuScenesSource(Source):
             if channel in self.cameras:
                 views.setdefault(record["sample_token"], []).append((channel, record, sensor, poses[record["ego_pose_token"]]))
         objects = []
-        for annotation in _table(self.tables, "sample_annotation"):
+        for annotation in self._read("sample_annotation"):
             frame = frames.get(annotation["sample_token"])
             if frame is None:
                 continue  # another split's key frame

@@ -54,9 +54,7 @@ def create_source(name: str, root, **options) -> Source:
         flags = ", ".join(_flag(key) for key in unknown)
         takes = ", ".join(_flag(key) for key in accepted) or "no options"
         raise ValueError(f"{flags} does not apply to the {name} source (it takes {takes})")
-    chosen = {key: options.pop(key) for key in OBJECT_OPTIONS if options.get(key) is not None}
-    for key in OBJECT_OPTIONS:
-        options.pop(key, None)
+    chosen = {key: value for key in OBJECT_OPTIONS if (value := options.pop(key, None)) is not None}
     if unit == "frame":
         if chosen:
             raise ValueError(f"{', '.join(_flag(k) for k in chosen)} apply to objects only: add --unit object")
