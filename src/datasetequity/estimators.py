@@ -324,6 +324,7 @@ def _chunks(space, reference, ref_distances, ref_indices, k_needed: int, backend
 
 def every_likelihood(cluster: np.ndarray, neighbourhood: NeighbourhoodLikelihoods) -> dict:
     """Every estimator's likelihood, in :data:`ESTIMATORS` order: the cluster sizes' and the
-    neighbourhood estimators', then each lower-of from its parts (docs/method.md)."""
-    parts = {"cluster": cluster, **{k: v for k, v in neighbourhood.values.items() if k in ESTIMATORS}}
+    neighbourhood estimators', then each lower-of from its parts (docs/method.md). ``cluster``
+    None (no clusters were fitted): those made from the clusters are left out."""
+    parts = {**({} if cluster is None else {"cluster": cluster}), **{k: v for k, v in neighbourhood.values.items() if k in ESTIMATORS}}
     return _lower_ofs(parts)

@@ -54,9 +54,12 @@ def cluster_info(bank: LikelihoodBank) -> dict:
     keys, 'class', 'box', 'likelihood_in_class'}}`` (see :func:`_per_frame`).
     """
     table = bank.to_pandas()
-    if table["cluster_size"].isna().any():
-        raise ValueError("this bank holds likelihoods without cluster sizes; the dd3d/bevformer formats need cluster sizes")
     estimator = (bank.meta.get("parameters") or {}).get("likelihood", "cluster")
+    if table["cluster_size"].isna().any():
+        if estimator == "cluster":
+            raise ValueError("this bank holds likelihoods without cluster sizes; the dd3d/bevformer formats need cluster sizes")
+        # Fitted without clusters (clusters skip): each entry's two integers give its likelihood, its cluster id -1.
+        table["cluster_size"] = table["largest_cluster_size"] = 1
     info = {}
     for sid, cid, size, largest, likelihood in zip(table["sample_id"], table["cluster_id"], table["cluster_size"],
                                                    table["largest_cluster_size"], table["likelihood"]):

@@ -22,13 +22,14 @@ import numpy as np
 
 from ._validation import check_positive_int
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
-from .estimators import LIKELIHOOD_ESTIMATORS
+from .estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from .knn import KNN_BACKENDS
 from .likelihood import NOISE_POLICIES
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, check_backend,
                          check_max_samples, check_theta, resolve_dof)
 
-__all__ = ["FIT_OPTIONS", "FitOption", "FitParams", "check_fit_options", "options_markdown", "parameters_doc", "write_options_markdown"]
+__all__ = ["CLUSTER_STAGES", "FIT_OPTIONS", "FitOption", "FitParams", "check_fit_options", "options_markdown", "parameters_doc",
+           "resolve_clusters", "write_options_markdown"]
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,26 @@ def _check_switch(value) -> None:
         raise TypeError(f"normalize_embeddings must be True or False, got {value!r}")
 
 
+# clusters: whether the t-SNE and the clustering run (auto: resolved by the caller, resolve_clusters).
+CLUSTER_STAGES = ("auto", "fit", "skip")
+
+
+def resolve_clusters(params: dict, *, report: bool | None = None) -> str:
+    """"fit" or "skip" for ``params["clusters"]``: "auto" skips them only when no report is to be
+    drawn (``report`` False: analyze --no-report) and the likelihood is not made from them.
+
+    >>> resolve_clusters({"clusters": "auto", "likelihood": "multiscale_groups"}, report=False)
+    'skip'
+    >>> resolve_clusters({"clusters": "auto", "likelihood": "cluster"}, report=False)
+    'fit'
+    >>> resolve_clusters({"clusters": "auto", "likelihood": "multiscale_groups"})
+    'fit'
+    """
+    if params["clusters"] != "auto":
+        return params["clusters"]
+    return "skip" if report is False and not reads_clusters(params["likelihood"]) else "fit"
+
+
 def _check_max_samples(value) -> None:
     if value != "auto":
         check_max_samples(value)
@@ -178,6 +199,11 @@ FIT_OPTIONS: tuple[FitOption, ...] = (
               "k-NN distance at several data-chosen scales; groups, the size of the sample's mutual-nearest-neighbour group; "
               "multiscale_groups, the lower of multiscale and groups; combined, the lower of cluster and multiscale "
               "(docs/method.md)", choices=LIKELIHOOD_ESTIMATORS),
+    FitOption("clusters", "auto", "str", "fit: run the t-SNE and the clustering (the cluster columns, the picture's "
+              "coordinates, the cluster and combined likelihoods, the report); skip: neither, the PCA space only, for a "
+              "likelihood not made from the clusters (faster; the bank's cluster columns are empty and the report refuses "
+              "it); auto: skipped by analyze --no-report when the likelihood is not made from the clusters, fitted "
+              "everywhere else", choices=CLUSTER_STAGES),
     FitOption("density_k", 10, "int", "k of the density likelihood", check=_positive_int("density_k"), parse=int),
     FitOption("knn_backend", "auto", "str", "nearest neighbours for density, multiscale and groups: auto is faiss when "
               "installed (pip install 'datasetequity[density]'), else scikit-learn", choices=KNN_BACKENDS),
@@ -211,6 +237,9 @@ def check_fit_options(params: dict) -> None:
         raise ValueError(f"pca_components (--pca-components) must be at least {dims} for projection {params['projection']!r}: "
                          f"t-SNE starts from the first {dims} of those components (PCA initialisation); got {params['pca_components']}")
     resolve_dof(params["tsne_dof"], dims or 2, params["tsne_backend"])
+    if params["clusters"] == "skip" and reads_clusters(params["likelihood"]):
+        raise ValueError(f"clusters='skip' (--clusters skip) leaves likelihood {params['likelihood']!r} without the clusters it is "
+                         "made from: choose another likelihood or clusters 'fit'")
 
 
 def parameters_doc(indent: str = "    ") -> str:

@@ -39,6 +39,10 @@ def class_likelihoods(estimator, embeddings: np.ndarray, classes, overall: np.nd
     """
     from sklearn.base import clone
 
+    from .estimators import reads_clusters
+
+    # Only each class's likelihood is kept: its t-SNE and clusters are fitted only where the likelihood is made from them.
+    per_class = clone(estimator) if reads_clusters(estimator.likelihood) else clone(estimator).set_params(clusters="skip")
     classes = np.asarray([str(c) for c in classes], dtype=object)
     values = np.asarray(overall, dtype=np.float64).copy()
     measured, too_small = {}, {}
@@ -49,7 +53,7 @@ def class_likelihoods(estimator, embeddings: np.ndarray, classes, overall: np.nd
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # the whole fit's warnings were said once already
-            values[rows] = clone(estimator).fit(embeddings[rows]).likelihood_
+            values[rows] = clone(per_class).fit(embeddings[rows]).likelihood_
         measured[name] = int(len(rows))
     if too_small:
         shown = ", ".join(f"{name} ({count})" for name, count in sorted(too_small.items()))

@@ -60,11 +60,18 @@ def _dataset_options(args, *, needs_dataset: bool = True) -> dict:
 
 
 def _run_analyze(args) -> int:
+    from ..fit_options import resolve_clusters
     from ..pipeline import analyze
 
     config = _embed_config(args)
+    fit_options = _fit_options(args)
+    if fit_options["clusters"] == "skip" and args.report:
+        raise ValueError("--clusters skip fits no clusters and no t-SNE, which the report draws: add --no-report, or leave "
+                         "--clusters at auto")
+    # auto: without a report, a likelihood not made from the clusters needs neither them nor the t-SNE
+    fit_options["clusters"] = resolve_clusters(fit_options, report=args.report)
     result = analyze(args.source, args.out, embed=config, dataset_options=_dataset_options(args), progress=not args.quiet,
-                     **_fit_options(args))
+                     **fit_options)
     if result.interrupted:  # nothing of the run's outputs is replaced: only the store holds the new work
         print(f"interrupted: {result.embedded} images embedded and kept under {args.out}; run the same command to resume", file=sys.stderr)
         return 130

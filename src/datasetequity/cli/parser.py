@@ -192,7 +192,9 @@ def _add_bank_commands(sub) -> None:
     _add_embed_flags(p)
     _add_fit_flags(p)
     _add_preset_flag(p)
-    p.add_argument("--no-report", dest="report", action="store_false", default=True, help="do not write report.html")
+    p.add_argument("--no-report", dest="report", action="store_false", default=True,
+                   help="do not write report.html; with --clusters auto and a likelihood not made from the clusters, the "
+                   "t-SNE and the clustering are skipped too")
     _add_report_flags(p)
 
     p = sub.add_parser("embed", help="only embed SOURCE into the store under --out",

@@ -21,8 +21,12 @@ def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused
     say(f"samples            {counts['samples']}" + (f"  ({errors} skipped, see errors.csv)" if errors else ""))
     if embedded is not None:
         say(f"embedded           {embedded} new, {reused} reused from the store")
-    say(f"clusters           {counts['clusters']}")
-    say(f"noise fraction     {counts['noise'] / max(counts['samples'], 1):.1%}  (policy: {params.get('noise_policy')})")
+    if params.get("clusters") == "skip":
+        say(f"clusters           not fitted, nor the t-SNE: the {params.get('likelihood')} likelihood does not read them "
+            "(--clusters fit, or a report, fits them)")
+    else:
+        say(f"clusters           {counts['clusters']}")
+        say(f"noise fraction     {counts['noise'] / max(counts['samples'], 1):.1%}  (policy: {params.get('noise_policy')})")
     if params.get("eps") is not None:
         say(f"eps                {params['eps']:.4g}  ({params.get('eps_source')})")
     q = np.quantile(table["likelihood"].to_numpy(), [0.0, 0.05, 0.25, 0.5, 0.75, 1.0])

@@ -15,7 +15,7 @@ from .._validation import check_embeddings, check_sample_ids
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
 from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters
-from ..fit_options import FitParams, check_fit_options, parameters_doc
+from ..fit_options import FitParams, check_fit_options, parameters_doc, resolve_clusters
 from ..likelihood import cluster_likelihood, place_samples
 from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
@@ -127,46 +127,42 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         if self.tsne_max_samples == "auto" or self.tsne_theta == "auto":
             log.info("chosen: tsne_max_samples %s, tsne_theta %s (%s)", self._max_samples(), self._theta() or "library default 0.5",
                      "the clusters make the likelihood" if reads_clusters(self.likelihood) else "t-SNE only draws the picture")
+        clusters = resolve_clusters(self.get_params())  # "auto" fits them here; analyze --no-report resolves it first
         start = time.perf_counter()
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
             n_jobs=self.n_jobs, tsne_backend=self.tsne_backend, tsne_max_samples=self._max_samples(), tsne_dof=self.tsne_dof,
-            tsne_theta=self._theta(),
-            normalize=bool(self.normalize_embeddings),
+            tsne_theta=self._theta(), normalize=bool(self.normalize_embeddings), tsne_points=clusters == "fit",
         )
         self.timings_["project"] = time.perf_counter() - start
-        log.info("projected (%s) in %.1f s", self.projection, self.timings_["project"])
-        start = time.perf_counter()
-        clustering = self._cluster(projected)
-        result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
-        self.timings_["cluster"] = time.perf_counter() - start
-        log.info("clustered with %s%s: %d clusters, %.1f%% noise, in %.1f s", clustering.params.get("cluster_used", self.cluster),
-                 f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "", clustering.n_clusters,
-                 100 * clustering.noise_fraction, self.timings_["cluster"])
+        log.info("projected (%s%s) in %.1f s", self.projection, "" if clusters == "fit" else ": PCA only, the t-SNE skipped",
+                 self.timings_["project"])
+        if clusters == "fit":
+            start = time.perf_counter()
+            clustering = self._cluster(projected)
+            result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
+            self.timings_["cluster"] = time.perf_counter() - start
+            log.info("clustered with %s%s: %d clusters, %.1f%% noise, in %.1f s", clustering.params.get("cluster_used", self.cluster),
+                     f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "",
+                     clustering.n_clusters, 100 * clustering.noise_fraction, self.timings_["cluster"])
+        else:
+            clustering, result = None, None
+            log.info("clustering skipped (clusters %s): the likelihood %s is not made from the clusters", self.clusters, self.likelihood)
         start = time.perf_counter()
         neighbourhood = self.neighbourhoods(projected.space)
         self.timings_["density"] = time.perf_counter() - start
         log.info("neighbourhood likelihoods in %.1f s", self.timings_["density"])
-        self.likelihoods_ = every_likelihood(result.likelihood, neighbourhood)
+        self.likelihoods_ = every_likelihood(None if result is None else result.likelihood, neighbourhood)
         self.sample_ids_ = ids
         self.coordinates_ = projected.points
         self.pca_ = projected.pca
         self.space_ = projected.space
-        self.labels_ = clustering.labels
-        self.cluster_id_ = result.cluster_id
-        self.is_noise_ = result.is_noise
-        self.cluster_size_ = result.cluster_size
-        self.largest_cluster_size_ = result.largest_cluster_size
         self.likelihood_ = self.likelihoods_[self.likelihood]
-        self.probability_ = result.probability
-        self.eps_ = clustering.params.get("eps")
-        self.n_clusters_ = clustering.n_clusters
-        self.noise_fraction_ = clustering.noise_fraction
+        self._keep_clusters(clustering, result, X.shape[0])
         self.params_ = {
             **projected.params,
-            "cluster": self.cluster,
-            **clustering.params,
-            "noise_policy": self.noise_policy,
+            "clusters": clusters,
+            **({"cluster": self.cluster, **clustering.params, "noise_policy": self.noise_policy} if clustering is not None else {}),
             "likelihood": self.likelihood,
             "likelihood_estimators": {"density": {"k": neighbourhood.params.get("density_k")}, **{
                 k: v for k, v in neighbourhood.params.items() if k != "density_k"}},
@@ -175,6 +171,30 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             "seed": self.seed,
         }
         return self
+
+    def _keep_clusters(self, clustering, result, count: int) -> None:
+        """The clustering's attributes; without clusters (``clusters="skip"``) the ids are -1 and
+        the sizes, probabilities and raw labels None, as in a bank of given likelihoods."""
+        if clustering is None:
+            self.labels_ = self.cluster_size_ = self.largest_cluster_size_ = self.probability_ = self.is_noise_ = None
+            self.cluster_id_ = np.full(count, -1, dtype=np.int64)
+            self.eps_, self.n_clusters_, self.noise_fraction_ = None, None, None
+            return
+        self.labels_ = clustering.labels
+        self.cluster_id_ = result.cluster_id
+        self.is_noise_ = result.is_noise
+        self.cluster_size_ = result.cluster_size
+        self.largest_cluster_size_ = result.largest_cluster_size
+        self.probability_ = result.probability
+        self.eps_ = clustering.params.get("eps")
+        self.n_clusters_ = clustering.n_clusters
+        self.noise_fraction_ = clustering.noise_fraction
+
+    def fit_predict(self, X, y=None, **kwargs):
+        """Fit and return the cluster labels (``labels_``); refused with ``clusters="skip"``."""
+        if self.clusters == "skip":
+            raise ValueError("fit_predict returns cluster labels, and clusters='skip' fits none: use clusters 'fit'")
+        return super().fit_predict(X, y, **kwargs)
 
     def _cluster(self, projected):
         """Cluster the projected points; with landmarks, the embedded points only, and the others vote:
@@ -246,9 +266,11 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             space = self.pca_.transform(X_new)
         else:
             space = unit_rows(X_new) if self.params_.get("normalize_embeddings", False) else X_new.astype(np.float32)
-        placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"], space, k=k, novelty_quantile=novelty_quantile)
+        clustered = "cluster" in self.likelihoods_  # not with clusters="skip": no cluster to vote for, no cluster likelihood
+        placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"] if clustered else np.ones(len(self.space_)),
+                               space, k=k, novelty_quantile=novelty_quantile)
         neighbourhood = self.neighbourhoods(self.space_, queries=space)
-        likelihoods = every_likelihood(placed.likelihood, neighbourhood)
+        likelihoods = every_likelihood(placed.likelihood if clustered else None, neighbourhood)
         # A fitted image scored again (its nearest fitted sample within float round-off of PCA's
         # transform) is that sample: it keeps its fitted likelihoods. Measured as new, it would
         # find itself among its own neighbours, which fitting left out.
@@ -257,6 +279,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             likelihoods[name] = np.where(same, self.likelihoods_[name][placed.nearest[:, 0]], likelihoods[name])
         if self.projection in ("pca", "none"):
             coords = space
+        elif self.coordinates_ is None:  # the t-SNE was skipped (clusters="skip"): no place to take
+            coords = np.empty((len(space), 0))
         else:
             coords = np.median(self.coordinates_[placed.nearest], axis=1)
         fitted_ids = np.asarray(self.sample_ids_ if self.sample_ids_ is not None else [str(i) for i in range(len(self.likelihood_))], dtype=object)
@@ -270,9 +294,12 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             **{f"likelihood_{name}": values for name, values in likelihoods.items()},
         })
         for axis, name in enumerate("xyz"):
-            table[name] = coords[:, axis].astype(np.float64) if coords.shape[1] > axis and self.coordinates_.shape[1] > axis else np.nan
+            table[name] = coords[:, axis].astype(np.float64) if coords.shape[1] > axis and self._dims() > axis else np.nan
         table.attrs["novelty_threshold"] = placed.threshold
         return table
+
+    def _dims(self) -> int:
+        return 0 if self.coordinates_ is None else self.coordinates_.shape[1]
 
     def weights(self, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
         """Generalized Focal Loss weight (eq. 4) of every fitted sample."""

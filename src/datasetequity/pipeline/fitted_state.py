@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
-from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood
+from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
 from ..projection import PCAFit
 
 __all__ = ["fitted_arrays", "load_estimator"]
@@ -58,33 +58,40 @@ def load_estimator(cls, folder):
     model.sample_ids_ = table["sample_id"].tolist()
     model.n_features_in_ = int(arrays["pca_mean"].shape[0] if "pca_mean" in arrays else arrays["space"].shape[1])
     dims = 3 if params.get("projection") in ("tsne3d", "pca") else 2 if params.get("projection") == "tsne2d" else 0
-    model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
+    clustered = params.get("clusters", "fit") == "fit"  # banks before the option always had their clusters
+    if clustered or params.get("projection") in ("pca", "none"):
+        model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
+    else:
+        model.coordinates_ = None  # the t-SNE was skipped
     model.space_ = arrays["space"]
     # Banks made before normalisation existed recorded no "normalize_embeddings": they were not normalised.
     normalized = bool(params.get("normalize_embeddings", False))
     model.pca_ = PCAFit(arrays["pca_mean"], arrays["pca_components"], normalized) if "pca_mean" in arrays else None
     model.cluster_id_ = table["cluster_id"].to_numpy(dtype=np.int64)
-    model.labels_ = np.where(table["is_noise"].to_numpy(dtype=bool), -1, model.cluster_id_)
-    model.is_noise_ = table["is_noise"].to_numpy(dtype=bool)
-    model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
-    model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
+    if clustered:
+        model.labels_ = np.where(table["is_noise"].to_numpy(dtype=bool), -1, model.cluster_id_)
+        model.is_noise_ = table["is_noise"].to_numpy(dtype=bool)
+        model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
+        model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
+        model.probability_ = table["probability"].to_numpy(dtype=np.float64)
+    else:
+        model.labels_ = model.is_noise_ = model.cluster_size_ = model.largest_cluster_size_ = model.probability_ = None
     model.likelihood_ = table["likelihood"].to_numpy(dtype=np.float64)
     model.normalize_embeddings = normalized
     model.likelihoods_ = {name: table[f"likelihood_{name}"].to_numpy(dtype=np.float64) for name in LIKELIHOOD_ESTIMATORS
                           if f"likelihood_{name}" in table}
-    if "likelihood_cluster" not in table:  # banks of format 1: the cluster likelihood only
+    if clustered and "likelihood_cluster" not in table:  # banks of format 1: the cluster likelihood only
         model.likelihoods_["cluster"] = (model.cluster_size_ / model.largest_cluster_size_).astype(np.float64)
-    missing = [name for name in LIKELIHOOD_ESTIMATORS if name not in model.likelihoods_]
+    missing = [name for name in LIKELIHOOD_ESTIMATORS if name not in model.likelihoods_ and (clustered or not reads_clusters(name))]
     if missing:  # a bank older than some estimator: compute it from the fitted space, as fit() would have
         neighbourhood = model.neighbourhoods(model.space_)
-        every = every_likelihood(model.likelihoods_["cluster"], neighbourhood)
+        every = every_likelihood(model.likelihoods_.get("cluster"), neighbourhood)
         model.likelihoods_.update({name: every[name] for name in missing})
-    model.probability_ = table["probability"].to_numpy(dtype=np.float64)
     model.eps_ = params.get("eps")
     model.params_ = dict(params)
     counts = bank.meta.get("counts", {})
-    model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"])
-    model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()))
+    model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"] if clustered else None)
+    model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()) if clustered else None)
     return model
 
 

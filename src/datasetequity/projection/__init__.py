@@ -27,8 +27,9 @@ class Projection:
 
     Attributes
     ----------
-    points : ndarray of float32 (n_samples, n_dims)
-        The projected points, what clustering runs on.
+    points : ndarray of float32 (n_samples, n_dims) or None
+        The projected points, what clustering runs on; None where the t-SNE was not run
+        (``tsne_points=False``).
     params : dict
         What was used, for the bank's record.
     pca : PCAFit or None
@@ -75,6 +76,7 @@ def project(
     tsne_dof: float | str = "auto",
     tsne_theta: float | None = None,
     normalize: bool = True,
+    tsne_points: bool = True,
 ) -> Projection:
     """Project embeddings for clustering.
 
@@ -111,6 +113,8 @@ def project(
         step, PCA, t-SNE and the neighbourhoods in ``space``, sees directions only. The
         default is :class:`DatasetEquity`'s (``normalize_embeddings``); False keeps
         magnitudes, as the paper did.
+    tsne_points : bool, default=True
+        False: the PCA ``space`` only, no t-SNE (``points`` None), for a fit that neither clusters nor draws.
 
     Returns
     -------
@@ -137,7 +141,7 @@ def project(
         return Projection(points, params, None, points)
     if method == "pca":
         return _pca_projection(embeddings, seed, normalize, params)
-    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta}
+    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta} if tsne_points else None
     return _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params)
 
 
@@ -152,7 +156,8 @@ def _pca_projection(embeddings, seed, normalize, params) -> Projection:
 
 
 def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params) -> Projection:
-    """PCA to ``pca_components``, then t-SNE of the distinct rows (of landmarks above ``max_samples``)."""
+    """PCA to ``pca_components``, then t-SNE of the distinct rows (of landmarks above ``max_samples``);
+    ``options`` None: the PCA space only, no t-SNE."""
     fit, reduced = fit_pca(embeddings, pca_components, seed, normalize)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = max_samples
@@ -163,6 +168,9 @@ def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_sa
     if unique_index is not None:
         params["duplicates_merged"] = int(reduced.shape[0] - distinct.shape[0])
         reduced = distinct[inverse]  # copies in one place in the PCA space too, to the last bit
+    if options is None:
+        params["tsne"] = "not run: nothing reads its points"
+        return Projection(None, params, fit, reduced, None, unique_index, inverse)
     if max_samples and distinct.shape[0] > max_samples:
         coords, used, layout = landmark_tsne(distinct, TSNE_DIMS[method], max_samples, seed=seed, n_jobs=n_jobs, **options)
     else:
