@@ -22,11 +22,16 @@ if "DATASETEQUITY_CACHE" not in os.environ:
 
 
 # fast_hdbscan's numba functions compile when first imported and called (about a minute on one
-# core in a fresh environment) and cache what they compiled. Compile them once, here, before
-# pytest-xdist starts its workers: otherwise every worker that meets HDBSCAN first compiles them
-# too, at the same time (a fresh clone's suite spent 95 and 145 s in two such tests).
-_WARM_HDBSCAN = ("import numpy as np; from datasetequity.clustering import cluster_points; "
-                 "cluster_points(np.random.default_rng(0).normal(size=(600, 3)), method='hdbscan', hdbscan_backend='fast_hdbscan')")
+# core in a fresh environment) and cache what they compiled. The controller compiles them once, in
+# a process of its own started before pytest-xdist starts its workers; the workers run their tests
+# meanwhile, and one about to cluster with HDBSCAN waits for that compile instead of compiling too
+# (a fresh clone's suite spent 95 and 145 s in two tests whose workers compiled at the same time;
+# compiling before the workers started kept a core idle for most of a minute).
+_WARM_HDBSCAN = ("import sys, numpy as np\ntry:\n    from datasetequity.clustering import cluster_points\n"
+                 "    cluster_points(np.random.default_rng(0).normal(size=(600, 3)), method='hdbscan', hdbscan_backend='fast_hdbscan')\n"
+                 "finally:\n    open(sys.argv[1], 'w').close()\n")
+_WARM_DONE = "DATASETEQUITY_TEST_HDBSCAN_COMPILED"
+_warming = []
 
 
 def pytest_configure(config):
@@ -34,9 +39,39 @@ def pytest_configure(config):
     import subprocess
     import sys
 
-    if hasattr(config, "workerinput") or importlib.util.find_spec("fast_hdbscan") is None:
-        return  # a worker (the controller warmed the cache), or nothing to compile
-    subprocess.run([sys.executable, "-c", _WARM_HDBSCAN], check=False, timeout=900, capture_output=True)
+    if hasattr(config, "workerinput"):
+        _wait_for_the_compile_before_hdbscan()
+        return
+    if importlib.util.find_spec("fast_hdbscan") is None:
+        return  # nothing to compile
+    done = os.path.join(tempfile.mkdtemp(prefix="datasetequity-warm-"), "compiled")
+    os.environ[_WARM_DONE] = done  # the workers inherit it
+    _warming.append(subprocess.Popen([sys.executable, "-c", _WARM_HDBSCAN, done], stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL))
+    _wait_for_the_compile_before_hdbscan()  # without workers this process runs the tests
+
+
+def pytest_unconfigure(config):
+    for process in _warming:
+        process.wait(timeout=900)
+
+
+def _wait_for_the_compile_before_hdbscan() -> None:
+    import time
+
+    import datasetequity.clustering as clustering
+
+    done, compute = os.environ.get(_WARM_DONE), clustering._hdbscan_labels
+    if not done:
+        return
+
+    def after_the_compile(*args, **kwargs):
+        deadline = time.monotonic() + 900
+        while not os.path.exists(done) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        return compute(*args, **kwargs)
+
+    clustering._hdbscan_labels = after_the_compile
 
 
 # Shared fixtures are never changed by a test: the photos are read-only arrays (an in-place

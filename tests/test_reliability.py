@@ -110,16 +110,17 @@ def _peak_rss_mb(folder, out) -> float:
 
 
 @pytest.mark.subprocess
-def test_a_multi_gigabyte_non_image_file_costs_no_memory(sample_folder, tmp_path):
+def test_a_large_non_image_file_costs_no_memory(sample_folder, tmp_path):
     import shutil
 
     plain, big = tmp_path / "plain", tmp_path / "big"
     shutil.copytree(sample_folder / "night", plain)
     shutil.copytree(sample_folder / "night", big)
-    with open(big / "huge.jpg", "wb") as handle:  # 3 GB of zeros named .jpg (sparse on disk)
-        handle.truncate(3 * 1024**3)
+    # 768 MB of zeros named .jpg, sparse on disk; it is read (hashed) once, 10-30 s a GB on this machine (3 GB took 57 s)
+    with open(big / "huge.jpg", "wb") as handle:
+        handle.truncate(768 * 1024**2)
     without, with_big = _peak_rss_mb(plain, tmp_path / "r1"), _peak_rss_mb(big, tmp_path / "r2")
-    assert with_big <= 1.2 * without, (with_big, without)  # was without + 3 GB
+    assert with_big <= 1.2 * without, (with_big, without)  # was without + the file (about 0.7 GB without it)
     reasons = pd.read_csv(tmp_path / "r2" / "errors.csv").set_index("sample_id")["reason"]
     assert reasons["huge"].endswith("not a recognised image format")
 
