@@ -7,6 +7,8 @@ Data:
   equity benchmark's), 3% darkened to night (rare).
 Methods, each in a fresh process (its peak RSS is its own), wall time of DatasetEquity.fit:
 - default: ``DatasetEquity()`` as shipped;
+- no report: the default with ``clusters="skip"``, what ``analyze --no-report`` fits (the default
+  likelihood reads neither the t-SNE nor the clusters, so neither runs; no ARI);
 - theta 0.5: the default with the picture's t-SNE at Barnes-Hut's usual angle (the previous
   default; the shipped 0.8 is coarser and faster);
 - scikit-learn: the authors' stack, PCA 50 -> scikit-learn 3-D t-SNE (PCA init) of every point ->
@@ -47,9 +49,11 @@ METHODS = {
     "openTSNE 3-D t-SNE of every point + DBSCAN": {"likelihood": "cluster", "tsne_max_samples": 0, "normalize_embeddings": False},
     # the default before the picture's t-SNE took a coarser Barnes-Hut angle
     "default with Barnes-Hut theta 0.5 (the previous default)": {"tsne_theta": 0.5},
+    # what analyze --no-report fits: the default likelihood reads neither the t-SNE nor the clusters
+    "default without a report (clusters skip: no t-SNE, no clustering)": {"clusters": "skip"},
 }
-DEFAULT, SKLEARN, ALL_POINTS, THETA_HALF = list(METHODS)
-SHORT = {"default": DEFAULT, "sklearn": SKLEARN, "every-point": ALL_POINTS, "theta-0.5": THETA_HALF}
+DEFAULT, SKLEARN, ALL_POINTS, THETA_HALF, NO_REPORT = list(METHODS)
+SHORT = {"default": DEFAULT, "sklearn": SKLEARN, "every-point": ALL_POINTS, "theta-0.5": THETA_HALF, "no-report": NO_REPORT}
 CACHE = Path(tempfile.gettempdir()) / "datasetequity-bench"
 
 
@@ -128,7 +132,7 @@ def one_run(kind: str, method: str, n: int, seed: int) -> dict:
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "rss_before_fit_gb": rss_before,
         "auroc": float(roc_auc_score(rare, 1 - model.likelihood_)),
         "auroc_per_estimator": {k: float(roc_auc_score(rare, 1 - v)) for k, v in model.likelihoods_.items()},
-        "ari": None if labels is None else float(adjusted_rand_score(labels, model.cluster_id_)),
+        "ari": None if labels is None or model.labels_ is None else float(adjusted_rand_score(labels, model.cluster_id_)),
         "likelihood": model.likelihood,
     }
 
@@ -167,6 +171,12 @@ WHY_MISSED = {
                      "on seed 1 'rare' is 10 of those 22 equal clusters, so no size-based likelihood reaches 1)",
     "auroc photos": "on some seeds the night crops form no mutual-neighbour group of their own (the `groups` column in the "
                     "per-run table), which leaves the multiscale term; every-point t-SNE + DBSCAN isolates them",
+    "speed": "measured on 2026-12-18's machine, slower than 2026-12-15's, where the same rows gave 6.2x (planted) and 5.7x "
+             "(photos; the notes keep them): the code of 2026-12-15, run side by side with the current on this machine "
+             "(a scratch run, not in a results file), took as long (31.9-41.3 s against 36.5-38.8 s at 50,000). Most of the default's time is the t-SNE of 1,000 landmarks "
+             "that draws the report's picture, and its neighbourhood stage took 4.0-5.1 s here against 0.7-0.9 s then, while "
+             "scikit-learn's stack slowed 1.5x. Without a report (the no-report row: no t-SNE, no clustering, the same "
+             "likelihood) the build is far above 5x",
     "ari planted": "the default's cluster ids come from the t-SNE of 1,000 landmarks (each other sample takes the majority "
                    "label of its 5 nearest landmarks), so a few samples at cluster edges land in a neighbouring cluster",
 }
@@ -183,7 +193,8 @@ def _target_rows(groups: dict) -> list[list]:
         mine, theirs = runs_of(kind, n, DEFAULT), runs_of(kind, n, SKLEARN)
         if mine and theirs:
             ratio = _median(theirs, "seconds") / _median(mine, "seconds")
-            rows.append([f">= 5x scikit-learn's stack at 5,000 ({kind})", f"{ratio:.1f}x", "met" if ratio >= 5 else f"missed by {5 - ratio:.1f}x", ""])
+            rows.append([f">= 5x scikit-learn's stack at 5,000 ({kind})", f"{ratio:.1f}x",
+                         "met" if ratio >= 5 else f"missed by {5 - ratio:.1f}x", "" if ratio >= 5 else WHY_MISSED["speed"]])
     mine, theirs, stopped = runs_of("planted", 50_000, DEFAULT), runs_of("planted", 50_000, SKLEARN), groups.get(("planted", 50_000, SKLEARN), [])
     if mine and theirs:
         ratio = _median(theirs, "seconds") / _median(mine, "seconds")
@@ -271,9 +282,15 @@ def main() -> None:
                         help="which methods to run at the compared sizes (default: all)")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from the stored JSON")
     parser.add_argument("--child", help=argparse.SUPPRESS)
+    # Linux keeps a parent's peak RSS in a child it starts (getrusage's maxrss survives fork and exec), so the parent
+    # never loads the embedding model: the photo crops are embedded in a process of their own.
+    parser.add_argument("--cache-photos", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(one_run(*json.loads(args.child))))
+        return
+    if args.cache_photos:
+        photos(*json.loads(args.cache_photos))
         return
     plan = [("planted", n) for n in args.sizes] + ([("photos", args.photos)] if args.photos else [])
     results = Path(__file__).resolve().parent / "results" / "bank_speed.json"
@@ -297,6 +314,8 @@ def main() -> None:
                 continue
             repeats = args.runs if method == DEFAULT or n <= 5000 else args.slow_runs
             for seed in range(repeats):
+                if kind == "photos":  # embedded (and cached) first, in a process of its own: a child's peak RSS is the fit's
+                    subprocess.run([sys.executable, __file__, "--cache-photos", json.dumps([n, seed])], check=True)
                 runs.append(child(kind, method, n, seed, args.budget))
                 print({k: runs[-1].get(k) for k in ("kind", "method", "n", "seconds", "peak_rss_gb", "auroc", "ari", "error")},
                       flush=True)
