@@ -76,9 +76,11 @@ def knn(points: np.ndarray, k: int, *, backend: str = "auto", queries: np.ndarra
     return distances, indices, used
 
 
-def _exact_distances(queries: np.ndarray, points: np.ndarray, indices: np.ndarray, rows: int = 1024):
+def _exact_distances(queries: np.ndarray, points: np.ndarray, indices: np.ndarray, rows: int = 128):
     """Euclidean distances from each query to its found neighbours, from the differences
-    (exactly 0 for equal rows), each row re-sorted nearest first. In blocks of ``rows`` queries."""
+    (exactly 0 for equal rows), each row re-sorted nearest first. In blocks of ``rows`` queries:
+    blocks of 1,024 made temporaries of tens of MB, and on a VM slow to fault in fresh pages the
+    first pass over 5,000 samples took 4.2 s instead of 0.45 s (the same values to the bit)."""
     distances = np.empty(indices.shape, np.float32)
     for start in range(0, len(indices), rows):
         block = indices[start:start + rows]
