@@ -171,12 +171,9 @@ WHY_MISSED = {
                      "on seed 1 'rare' is 10 of those 22 equal clusters, so no size-based likelihood reaches 1)",
     "auroc photos": "on some seeds the night crops form no mutual-neighbour group of their own (the `groups` column in the "
                     "per-run table), which leaves the multiscale term; every-point t-SNE + DBSCAN isolates them",
-    "speed": "measured on 2026-12-18's machine, slower than 2026-12-15's, where the same rows gave 6.2x (planted) and 5.7x "
-             "(photos; the notes keep them): the code of 2026-12-15, run side by side with the current on this machine "
-             "(a scratch run, not in a results file), took as long (31.9-41.3 s against 36.5-38.8 s at 50,000). Most of the default's time is the t-SNE of 1,000 landmarks "
-             "that draws the report's picture, and its neighbourhood stage took 4.0-5.1 s here against 0.7-0.9 s then, while "
-             "scikit-learn's stack slowed 1.5x. Without a report (the no-report row: no t-SNE, no clustering, the same "
-             "likelihood) the build is far above 5x",
+    "speed": "the default at 5,000 is mostly the t-SNE of 1,000 landmarks that draws the report's picture; on a slow or busy "
+             "machine compare with the no-report row (no t-SNE, no clustering, the same likelihood) and with the notes' earlier "
+             "runs (2026-12-18's neighbourhood stage lost 4 s to page faults before its distances went to smaller blocks)",
     "ari planted": "the default's cluster ids come from the t-SNE of 1,000 landmarks (each other sample takes the majority "
                    "label of its 5 nearest landmarks), so a few samples at cluster edges land in a neighbouring cluster",
 }
