@@ -444,6 +444,12 @@ class LikelihoodBank:
 
         return pa.Table.from_pandas(self._table, preserve_index=False)
 
+    @property
+    def has_clusters(self) -> bool:
+        """Whether the fit that made this bank clustered it (False after ``clusters="skip"``: empty
+        cluster columns); banks from before the option always were."""
+        return (self.meta.get("parameters") or {}).get("clusters", "fit") != "skip"
+
     def counts(self) -> dict:
         t = self._table
         clustered = t.loc[t["cluster_id"] >= 0, "cluster_id"]

@@ -21,7 +21,7 @@ def print_summary(bank, timings: dict, *, errors: int = 0, embedded=None, reused
     say(f"samples            {counts['samples']}" + (f"  ({errors} skipped, see errors.csv)" if errors else ""))
     if embedded is not None:
         say(f"embedded           {embedded} new, {reused} reused from the store")
-    if params.get("clusters") == "skip":
+    if not bank.has_clusters:
         say(f"clusters           not fitted, nor the t-SNE: the {params.get('likelihood')} likelihood does not read them "
             "(--clusters fit, or a report, fits them)")
     else:

@@ -58,7 +58,7 @@ def load_estimator(cls, folder):
     model.sample_ids_ = table["sample_id"].tolist()
     model.n_features_in_ = int(arrays["pca_mean"].shape[0] if "pca_mean" in arrays else arrays["space"].shape[1])
     dims = 3 if params.get("projection") in ("tsne3d", "pca") else 2 if params.get("projection") == "tsne2d" else 0
-    clustered = params.get("clusters", "fit") == "fit"  # banks before the option always had their clusters
+    clustered = bank.has_clusters
     if clustered or params.get("projection") in ("pca", "none"):
         model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
     else:

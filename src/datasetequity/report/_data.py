@@ -254,7 +254,7 @@ def _galleries(bank: LikelihoodBank, table, root, limits: ReportLimits, thumbnai
 def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: ReportLimits | None = None,
                 eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA, seed: int = 0, thumbnails: bool = True) -> dict:
     """Everything a report shows, as JSON-ready Python data; a bank fitted without its clusters is refused."""
-    if (bank.meta.get("parameters") or {}).get("clusters") == "skip":
+    if not bank.has_clusters:
         raise ValueError("this bank was fitted without the t-SNE and the clusters (clusters 'skip': analyze --no-report chooses it "
                          "when the likelihood is not made from the clusters), and the report draws both: run analyze again "
                          "with --clusters fit, or without --no-report (the stored embeddings are reused, nothing is embedded again)")
