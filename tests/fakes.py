@@ -109,6 +109,64 @@ def make_nuscenes(root: Path, photos, version="v1.0-mini", seed=0) -> Path:
     return ns
 
 
+def _quaternion(matrix) -> list:
+    """``[w, x, y, z]`` of a rotation matrix (nuScenes' order)."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(matrix).as_quat()
+    return [float(w), float(x), float(y), float(z)]
+
+
+# Camera axes (x right, y down, z forward) in the ego frame (x forward, y left, z up).
+_FACING = {"CAM_FRONT": [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], "CAM_BACK": [[0, 0, -1], [1, 0, 0], [0, -1, 0]]}
+# Each sample's ego is turned 90 degrees left of the global axes (ego x = global y).
+EGO_TURN = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=float)
+
+
+def calibrate_nuscenes(ns: Path, version="v1.0-mini") -> tuple[dict, dict]:
+    """Give :func:`make_nuscenes`' cameras real geometry: 1.5 m up, focal length 1000 px, the
+    principal point at the image centre; each sample's ego at (100 + k, 50, 0) facing global +y.
+    Adds the tables nuscenes-devkit's ``NuScenes`` needs to load (a map, the visibility levels,
+    a category). Returns the tables as written and each sample token's ego position."""
+    tables = {name: json.loads((ns / version / f"{name}.json").read_text()) for name in NUSCENES_TABLES}
+    channel_of = {s["token"]: s["channel"] for s in tables["sensor"]}
+    for sensor in tables["calibrated_sensor"]:
+        channel = channel_of[sensor["sensor_token"]]
+        if channel in _FACING:
+            sensor.update({"translation": [0.0, 0.0, 1.5], "rotation": _quaternion(np.array(_FACING[channel])),
+                           "camera_intrinsic": [[1000.0, 0, 800.0], [0, 1000.0, 450.0], [0, 0, 1]]})
+    ego_position: dict = {}
+    tables["ego_pose"] = []
+    for record in tables["sample_data"]:
+        position = ego_position.setdefault(record["sample_token"], [100.0 + len(ego_position), 50.0, 0.0])
+        tables["ego_pose"].append({"token": record["ego_pose_token"], "translation": position, "rotation": _quaternion(EGO_TURN),
+                                   "timestamp": record["timestamp"]})
+    tables["category"] = [{"token": "c" * 32, "name": "vehicle.car", "description": "a car"}]
+    tables["visibility"] = [{"token": str(k), "level": level, "description": level}
+                            for k, level in enumerate(("v0-40", "v40-60", "v60-80", "v80-100"), start=1)]
+    tables["map"] = [{"token": "m" * 32, "category": "semantic_prior", "filename": "maps/m.png",
+                      "log_tokens": [log["token"] for log in tables["log"]]}]
+    (ns / "maps").mkdir(exist_ok=True)
+    Image.new("L", (8, 8)).save(ns / "maps" / "m.png")
+    write_nuscenes_tables(ns, tables, version)
+    return tables, ego_position
+
+
+def nuscenes_annotation(token: str, sample_token: str, instance_token: str, center, size=(2.0, 4.0, 1.5), yaw=0.0) -> dict:
+    """A ``sample_annotation`` record: ``size`` is width, length, height; ``yaw`` turns the box
+    about the vertical from facing along the ego's x axis (global +y)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ EGO_TURN
+    return {"token": token, "sample_token": sample_token, "instance_token": instance_token, "translation": [float(v) for v in center],
+            "size": [float(v) for v in size], "rotation": _quaternion(rotation), "visibility_token": "4", "attribute_tokens": [],
+            "num_lidar_pts": 12, "num_radar_pts": 1, "prev": "", "next": ""}
+
+
+def write_nuscenes_tables(ns: Path, tables: dict, version="v1.0-mini") -> None:
+    for name, rows in tables.items():
+        (ns / version / f"{name}.json").write_text(json.dumps(rows))
+
+
 def make_waymo(root: Path, photos, seed=0) -> Path:
     """Two segments, 3 frames x cameras FRONT(1) and SIDE_LEFT(4), row groups of 2 rows."""
     import pyarrow as pa

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
-from fakes import make_bdd100k, make_kitti, make_nuscenes, make_waymo
+from fakes import calibrate_nuscenes, make_bdd100k, make_kitti, make_nuscenes, make_waymo, nuscenes_annotation, write_nuscenes_tables
 from PIL import Image
 
 from datasetequity.cli import main
@@ -283,47 +283,18 @@ def test_waymo_objects_are_the_camera_box_rows_of_the_chosen_cameras(tmp_path, p
     assert set(bank["class"]) == {"TYPE_VEHICLE", "TYPE_PEDESTRIAN"}
 
 
-def _quaternion(matrix):
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(matrix).as_quat()
-    return [w, x, y, z]
-
-
 def test_nuscenes_boxes_are_projected_into_the_cameras_that_see_them(tmp_path, photos):
     ns = make_nuscenes(tmp_path, photos)
-    tables = {name: json.loads((ns / "v1.0-mini" / f"{name}.json").read_text())
-              for name in ("sensor", "calibrated_sensor", "sample_data", "sample", "ego_pose")}
-    channel_of = {s["token"]: s["channel"] for s in tables["sensor"]}
-    # Camera axes (x right, y down, z forward) in the ego frame (x forward, y left, z up).
-    facing = {"CAM_FRONT": [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], "CAM_BACK": [[0, 0, -1], [1, 0, 0], [0, -1, 0]]}
-    for sensor in tables["calibrated_sensor"]:
-        channel = channel_of[sensor["sensor_token"]]
-        if channel in facing:
-            sensor.update({"translation": [0.0, 0.0, 1.5], "rotation": _quaternion(np.array(facing[channel])),
-                           "camera_intrinsic": [[1000.0, 0, 800.0], [0, 1000.0, 450.0], [0, 0, 1]]})
-    # Each sample's ego pose: at (100 + k, 50, 0), turned 90 degrees left (ego x = global y).
-    turn = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=float)
-    ego_position = {}
-    for k, record in enumerate(tables["sample_data"]):
-        position = ego_position.setdefault(record["sample_token"], [100.0 + len(ego_position), 50.0, 0.0])
-        tables["ego_pose"].append({"token": record["ego_pose_token"], "translation": position, "rotation": _quaternion(turn),
-                                   "timestamp": record["timestamp"]})
-    category = {"token": "c" * 32, "name": "vehicle.car"}
+    tables, ego_position = calibrate_nuscenes(ns)
     instances, annotations = [], []
     for k, sample in enumerate(tables["sample"][:4]):
         ex, ey, _ = ego_position[sample["token"]]
-        instance = {"token": f"{k:032x}", "category_token": category["token"], "nbr_annotations": 1}
-        instances.append(instance)
+        instances.append({"token": f"{k:032x}", "category_token": "c" * 32, "nbr_annotations": 1})
         # 10 m ahead of the ego (global +y), 4 m long along ego x, 2 m wide: facing the front camera.
-        annotations.append({"token": f"a{k:031x}", "sample_token": sample["token"], "instance_token": instance["token"],
-                            "translation": [ex, ey + 10.0, 1.5], "size": [2.0, 4.0, 1.5], "rotation": _quaternion(turn),
-                            "visibility_token": "4", "attribute_tokens": [], "num_lidar_pts": 12, "num_radar_pts": 1})
-    annotations.append({**annotations[0], "token": "b" * 32, "translation": [ego_position[tables["sample"][0]["token"]][0] - 30.0,
-                                                                              ego_position[tables["sample"][0]["token"]][1], 1.5]})
-    for name, rows in (("calibrated_sensor", tables["calibrated_sensor"]), ("ego_pose", tables["ego_pose"]),
-                       ("category", [category]), ("instance", instances), ("sample_annotation", annotations)):
-        (ns / "v1.0-mini" / f"{name}.json").write_text(json.dumps(rows))
+        annotations.append(nuscenes_annotation(f"a{k:031x}", sample["token"], instances[-1]["token"], [ex, ey + 10.0, 1.5]))
+    first = ego_position[tables["sample"][0]["token"]]
+    annotations.append({**annotations[0], "token": "b" * 32, "translation": [first[0] - 30.0, first[1], 1.5]})
+    write_nuscenes_tables(ns, {"instance": instances, "sample_annotation": annotations})
     out = tmp_path / "run"
     result = analyze(ns, out, dataset_options={"dataset": "nuscenes", "version": "v1.0-mini", "split": "all",
                                                "cameras": ["CAM_FRONT", "CAM_BACK"], "unit": "object"}, **PCA)

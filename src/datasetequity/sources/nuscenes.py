@@ -176,8 +176,12 @@ class NuScenesSource(Source):
         The 3-D box (``translation``, ``size`` w, l, h, ``rotation``) goes from the global
         frame into the camera through the image's ego pose and calibrated sensor, as the
         devkit's ``export_2d_annotations_as_json`` does: the corners in front of the camera
-        are projected with ``camera_intrinsic`` and their extent, clipped to the image, is
-        the 2-D box. An annotation seen by none of the cameras is recorded in ``skipped``.
+        are projected with ``camera_intrinsic``, and the bounds of their convex hull
+        intersected with the image are the 2-D box (:func:`project_box`). Recorded in
+        ``skipped``, with the reason: an annotation seen by none of the cameras, one whose
+        sample token is not in ``sample.json``, one whose translation, size or rotation is not
+        finite (or its size not > 0), and a box partly in a camera's view with fewer than 3
+        corners in front of it (no area to crop; the devkit's function raises on it).
         Flags: ``visibility`` (the devkit's 1-4 level token), ``num_lidar_pts``,
         ``num_radar_pts``; the class is the category name (``vehicle.car``).
         """
@@ -202,15 +206,31 @@ class NuScenesSource(Source):
             channel = sensors[sensor["sensor_token"]]["channel"]
             if channel in self.cameras:
                 views.setdefault(record["sample_token"], []).append((channel, record, sensor, poses[record["ego_pose_token"]]))
+        every_sample = {s["token"] for s in self._read("sample")}
+        table = self.tables / "sample_annotation.json"
         objects = []
         for annotation in self._read("sample_annotation"):
-            frame = frames.get(annotation["sample_token"])
+            frame = frames.get(annotation.get("sample_token"))
             if frame is None:
-                continue  # another split's key frame
+                if annotation.get("sample_token") not in every_sample:
+                    self.skipped.append((str(annotation.get("token")), str(table), "objects",
+                                         f"annotation {annotation.get('token')} names sample token {annotation.get('sample_token')!r}, "
+                                         f"which is not in {self.tables / 'sample.json'}"))
+                continue  # else another split's key frame
+            problem = _box_problem(annotation)
+            if problem:
+                self.skipped.append((str(annotation.get("token")), frame.relpath, "objects", f"annotation {annotation.get('token')} {problem}"))
+                continue
             corners = box_corners(annotation["translation"], annotation["size"], annotation["rotation"])
             seen = False
             for channel, record, sensor, pose in sorted(views.get(annotation["sample_token"], []), key=lambda v: self.cameras.index(v[0])):
-                box = project_box(corners, pose, sensor, record.get("width", 1600), record.get("height", 900))
+                try:
+                    box = project_box(corners, pose, sensor, record.get("width", 1600), record.get("height", 900))
+                except UnboxableError as error:
+                    seen = True  # in view, and recorded as such
+                    self.skipped.append((f"{annotation['token']}:{channel}", record["filename"], "objects",
+                                         f"annotation {annotation['token']} in {channel}: {error}; not boxed"))
+                    continue
                 if box is None:
                     continue
                 seen = True
@@ -223,6 +243,24 @@ class NuScenesSource(Source):
                 self.skipped.append((annotation["token"], frame.relpath, "objects",
                                      f"annotation {annotation['token']} is in view of none of the cameras {', '.join(self.cameras)}"))
         return objects
+
+
+def _box_problem(annotation: dict) -> str | None:
+    """Why an annotation's 3-D box cannot be placed (a missing, non-finite or empty translation,
+    size or rotation), or None."""
+    for key, length in (("translation", 3), ("size", 3), ("rotation", 4)):
+        value = annotation.get(key)
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return f"has a {key} that is not {length} numbers: {value!r}"
+        if array.shape != (length,) or not np.isfinite(array).all():
+            return f"has a {key} that is not {length} finite numbers: {value!r}"
+    if not (np.asarray(annotation["size"], dtype=np.float64) > 0).all():
+        return f"has a size (width, length, height) that is not > 0: {annotation['size']!r}"
+    if not np.linalg.norm(annotation["rotation"]) > 0:
+        return f"has a zero rotation quaternion: {annotation['rotation']!r}"
+    return None
 
 
 def quaternion_matrix(q) -> np.ndarray:
@@ -243,18 +281,74 @@ def box_corners(center, size, rotation) -> np.ndarray:
     return quaternion_matrix(rotation) @ np.vstack([x, y, z]) + np.asarray(center, dtype=np.float64).reshape(3, 1)
 
 
+class UnboxableError(ValueError):
+    """A box partly in a camera's view that has no 2-D box: fewer than 3 of its corners are in
+    front of the camera, so their projections span no area (nuscenes-devkit's
+    ``export_2d_annotations_as_json`` raises on such a box)."""
+
+
 def project_box(corners, pose: dict, sensor: dict, width: int, height: int):
-    """A box's corners (global frame) -> its 2-D extent ``(x1, y1, x2, y2)`` in the camera's
-    image, or None when no corner is in front of the camera or the extent misses the image."""
+    """A box's corners (global frame) -> its 2-D box ``(x1, y1, x2, y2)`` in the camera's image, as
+    nuscenes-devkit's ``export_2d_annotations_as_json`` computes it: the corners in front of the
+    camera are projected, and the bounds of their convex hull intersected with the image
+    rectangle are the box. None when the hull misses the image (or meets it in no area).
+    Raises :class:`UnboxableError` for a box of which fewer than 3 corners are in front of the
+    camera and whose projection still reaches the image."""
     points = quaternion_matrix(pose["rotation"]).T @ (corners - np.reshape(pose["translation"], (3, 1)))
     points = quaternion_matrix(sensor["rotation"]).T @ (points - np.reshape(sensor["translation"], (3, 1)))
     points = points[:, points[2] > 0]
     if points.shape[1] == 0:
         return None
     projected = np.asarray(sensor["camera_intrinsic"], dtype=np.float64) @ points
-    xs, ys = projected[0] / projected[2], projected[1] / projected[2]
-    x1, x2 = max(0.0, xs.min()), min(float(width), xs.max())
-    y1, y2 = max(0.0, ys.min()), min(float(height), ys.max())
+    corners_2d = np.stack([projected[0] / projected[2], projected[1] / projected[2]], axis=1)
+    clipped = clip_to_rectangle(convex_hull(corners_2d), float(width), float(height))
+    if len(clipped) == 0:
+        return None
+    if points.shape[1] < 3:
+        raise UnboxableError(f"only {points.shape[1]} of its 8 corners are in front of the camera, so its projection "
+                             "spans no area (the box is mostly behind the camera)")
+    x1, y1 = clipped.min(axis=0)
+    x2, y2 = clipped.max(axis=0)
     if x2 <= x1 or y2 <= y1:
         return None
     return np.array([x1, y1, x2, y2])
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """The convex hull (k, 2) of 2-D points, counter-clockwise (Andrew's monotone chain)."""
+    unique = np.unique(np.asarray(points, dtype=np.float64), axis=0)  # sorted by x, then y
+    if len(unique) < 3:
+        return unique
+
+    def turns_left(a, b, c) -> bool:
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]) > 0
+
+    def half(ordered):
+        chain: list = []
+        for point in ordered:
+            while len(chain) >= 2 and not turns_left(chain[-2], chain[-1], point):
+                chain.pop()
+            chain.append(point)
+        return chain[:-1]
+
+    return np.array(half(unique) + half(unique[::-1]))
+
+
+def clip_to_rectangle(polygon: np.ndarray, width: float, height: float) -> np.ndarray:
+    """The part (k, 2) of a convex polygon (or a segment, or a point) inside the rectangle
+    [0, width] x [0, height], by Sutherland-Hodgman clipping against each edge in turn."""
+    vertices = [np.asarray(v, dtype=np.float64) for v in polygon]
+    for axis, bound, keep_below in ((0, 0.0, False), (0, width, True), (1, 0.0, False), (1, height, True)):
+        inside = (lambda v: v[axis] <= bound) if keep_below else (lambda v: v[axis] >= bound)
+        clipped = []
+        for k, current in enumerate(vertices):
+            previous = vertices[k - 1]
+            if inside(current) != inside(previous) and len(vertices) > 1:
+                t = (bound - previous[axis]) / (current[axis] - previous[axis])
+                clipped.append(previous + t * (current - previous))
+            if inside(current):
+                clipped.append(current)
+        vertices = clipped
+        if not vertices:
+            break
+    return np.array(vertices).reshape(-1, 2)
