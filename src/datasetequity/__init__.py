@@ -20,27 +20,36 @@ import logging as _logging
 # "datasetequity"), silent unless the caller configures logging; the CLI's -v shows them.
 _logging.getLogger(__name__).addHandler(_logging.NullHandler())
 
-from .bank import LikelihoodBank
-from .embed_config import EmbedConfig
-from .clustering import auto_eps, cluster_points
-from .likelihood import NOISE_POLICIES, cluster_likelihood
-from .pipeline import AnalysisResult, DatasetEquity, analyze, embed_source, fit_bank
-from .projection import project
-from .weights import generalized_focal_weight
+# The public names load on first use (PEP 562), so that ``import datasetequity`` and the command
+# line's start cost nothing until something is asked for (the CLI holds Ctrl-C while it imports).
+_EXPORTS = {
+    "NOISE_POLICIES": ".likelihood",
+    "AnalysisResult": ".pipeline",
+    "DatasetEquity": ".pipeline",
+    "EmbedConfig": ".embed_config",
+    "LikelihoodBank": ".bank",
+    "analyze": ".pipeline",
+    "auto_eps": ".clustering",
+    "cluster_likelihood": ".likelihood",
+    "cluster_points": ".clustering",
+    "embed_source": ".pipeline",
+    "fit_bank": ".pipeline",
+    "generalized_focal_weight": ".weights",
+    "project": ".projection",
+}
 
-__all__ = [
-    "NOISE_POLICIES",
-    "AnalysisResult",
-    "DatasetEquity",
-    "EmbedConfig",
-    "LikelihoodBank",
-    "__version__",
-    "analyze",
-    "auto_eps",
-    "cluster_likelihood",
-    "cluster_points",
-    "embed_source",
-    "fit_bank",
-    "generalized_focal_weight",
-    "project",
-]
+__all__ = sorted([*_EXPORTS, "__version__"])
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        import importlib
+
+        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -8,12 +8,82 @@ from __future__ import annotations
 import contextlib
 import sys
 
-from .commands import COMMANDS
-from .config import load_config, subparser
-from .parser import build_parser
-from .text import printable
-
+# Nothing heavy at import: ``datasetequity`` (the console script) imports this module and calls
+# :func:`main`, which holds Ctrl-C back while it imports numpy, scikit-learn and torch (an
+# interrupt inside those imports left a traceback, or half-initialised C extensions).
 __all__ = ["build_parser", "main"]
+
+
+def build_parser():
+    """The argument parser of every command (:func:`.parser.build_parser`)."""
+    from .parser import build_parser as build
+
+    return build()
+
+
+@contextlib.contextmanager
+def _interrupts_held_while_starting():
+    """While the command's modules load, a first Ctrl-C is held until they have (then the command
+    exits 130 having done nothing) and a second ends the process at once, also with 130. Only in
+    the main thread and only over Python's own handler: a caller's handler is left alone."""
+    import os
+    import signal
+    import threading
+    import types
+
+    state = types.SimpleNamespace(interrupted=False)
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield state
+        return
+
+    def hold(signum, frame):
+        if state.interrupted:
+            os.write(2, b"datasetequity: interrupted while starting; nothing was done\n")
+            os._exit(130)
+        state.interrupted = True
+
+    signal.signal(signal.SIGINT, hold)
+    try:
+        yield state
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+# The large libraries a command imports on its way (an interrupt that lands inside an import can
+# be swallowed by importlib's own callbacks), loaded while Ctrl-C is held.
+_EMBEDDING_COMMANDS = ("analyze", "embed", "score")
+
+
+def _load_what_the_command_needs(command: str) -> None:
+    import importlib
+
+    names = ["datasetequity.pipeline", "pyarrow.parquet"]
+    if command in _EMBEDDING_COMMANDS:
+        names += ["torch", "onnxruntime"]
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass  # the command itself says what is missing
+
+
+@contextlib.contextmanager
+def _plain_warnings():
+    """Warnings as one line each, ``datasetequity: warning: ...``, not Python's file, line and
+    source line of wherever inside the library they were raised."""
+    import warnings
+
+    from .text import printable
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"datasetequity: warning: {printable(str(message))}", file=sys.stderr if file is None else file)
+
+    previous = warnings.showwarning
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
 
 
 @contextlib.contextmanager
@@ -37,19 +107,30 @@ def _shown_logs(verbose: int, quiet: bool):
 
 
 def main(argv=None) -> int:
-    from .._threads import prefer_passive_omp_wait
+    with _interrupts_held_while_starting() as starting:
+        from .._threads import prefer_passive_omp_wait
 
-    prefer_passive_omp_wait()  # before torch loads: a busy machine must not lose its cores to spinning threads
+        prefer_passive_omp_wait()  # before torch loads: a busy machine must not lose its cores to spinning threads
+        from . import commands  # noqa: F401  (the modules every command needs, loaded while Ctrl-C is held)
+        from .parser import build_parser as build
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    with _shown_logs(args.verbose, getattr(args, "quiet", False)):
+        parser = build()
+        args = parser.parse_args(argv)
+        _load_what_the_command_needs(args.command)
+    if starting.interrupted:
+        print("datasetequity: interrupted while starting; nothing was done", file=sys.stderr)
+        return 130
+    with _shown_logs(args.verbose, getattr(args, "quiet", False)), _plain_warnings():
         return _run_command(parser, args, argv)
 
 
 def _run_command(parser, args, argv) -> int:
     from .._lock import RunLockedError
+    from ..embedding.onnx_runtime import GraphCacheError
     from ..locations import StorageError
+    from .commands import COMMANDS
+    from .config import load_config, subparser
+    from .text import printable
 
     config = load_config(args.config, subparser(parser, args.command)) if getattr(args, "config", None) else {}
     preset = args.defaults if getattr(args, "defaults", None) is not None else config.get("defaults")
@@ -69,6 +150,9 @@ def _run_command(parser, args, argv) -> int:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"datasetequity: error: {printable(message)}", file=sys.stderr)
         return 2
+    except GraphCacheError as error:
+        print(f"datasetequity: error: {printable(error.strerror)}", file=sys.stderr)
+        return 3
     except StorageError as error:
         out = getattr(args, "out", None)
         kept = f"; what was embedded is kept in {printable(out)}: run the same command again to resume" if out else ""

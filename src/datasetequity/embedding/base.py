@@ -213,6 +213,11 @@ class EmbeddingBackend(abc.ABC):
             raise ValueError(f"checkpoint {text!r} is not a file")
         return None
 
+    def weights_file(self) -> Path | None:
+        """The file the network's weights are loaded from (a checkpoint, or weights a package
+        bundles), or None where none is (random weights, a library's own download cache)."""
+        return self.checkpoint_file()
+
     def _checkpoint_record(self) -> dict:
         path = self.checkpoint_file()
         if path is not None:

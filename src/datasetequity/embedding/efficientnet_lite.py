@@ -142,6 +142,9 @@ class EfficientNetLite0(EmbeddingBackend):
         """The file the network loads: the given checkpoint, else the bundled one."""
         return self.checkpoint_file() or efficientnet_lite0_weights()
 
+    def weights_file(self) -> Path:
+        return self.checkpoint_path()
+
     def _checkpoint_record(self) -> dict:
         # The bundled weights keep the id they always had, whichever path names them.
         from .base import checkpoint_digest

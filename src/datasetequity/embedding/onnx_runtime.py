@@ -2,8 +2,10 @@
 
 The graph is exported with PyTorch's TorchScript exporter and cached under
 ``$DATASETEQUITY_CACHE`` (default ``~/.cache/datasetequity``), keyed by everything that changes it:
-the backend's config (model, preprocessing, the checkpoint's content), the opset, and the torch and
-onnxruntime versions. A fresh export is kept only when ONNX Runtime reproduces eager PyTorch on a
+the backend's config (model, preprocessing, the checkpoint's content), the digest of the weights
+file it is built from, the opset, and the torch (exporter) and onnxruntime versions. A record
+beside the graph (``<graph>.json``) holds those inputs and the graph's own BLAKE2b; a graph whose
+record is missing or differs, or whose bytes changed, is exported again, with a warning. A fresh export is kept only when ONNX Runtime reproduces eager PyTorch on a
 probe batch (cosine >= :data:`MIN_COSINE` per image): a graph that computes something else is
 refused with a message, never used.
 
@@ -21,8 +23,9 @@ import threading
 from pathlib import Path
 
 from .agreement import cosines, probe_batch
+from .base import checkpoint_digest
 
-__all__ = ["MIN_COSINE", "OPSET", "cache_folder", "onnx_session", "onnxruntime_available"]
+__all__ = ["MIN_COSINE", "OPSET", "GraphCacheError", "cache_folder", "onnx_session", "onnxruntime_available"]
 
 OPSET = 17
 # What "the same embeddings" means for a runtime: per image, against eager PyTorch.
@@ -43,16 +46,30 @@ def cache_folder() -> Path:
     return Path(os.environ.get("DATASETEQUITY_CACHE") or Path.home() / ".cache" / "datasetequity")
 
 
-def _graph_key(backend) -> str:
+class GraphCacheError(OSError):
+    """The graph cache's folder cannot be written (read-only, a file where the folder should be,
+    a full disk): an environment problem, named with the folder and how to choose another."""
+
+
+def _graph_record(backend) -> dict:
+    """Everything the cached graph is a function of: the backend's config (model, preprocessing,
+    the checkpoint's content), the BLAKE2b of the weights file the network is built from (a
+    package's bundled weights too), the opset and the exporter's and runtime's versions."""
     import onnxruntime
     import torch
 
-    key = {"config": backend.config(), "opset": OPSET, "torch": torch.__version__, "onnxruntime": onnxruntime.__version__}
-    return hashlib.blake2b(json.dumps(key, sort_keys=True).encode(), digest_size=8).hexdigest()
+    weights = backend.weights_file()
+    return {"config": backend.config(), "weights_blake2b": checkpoint_digest(weights) if weights is not None else None,
+            "opset": OPSET, "exporter": f"torch {torch.__version__} (TorchScript exporter)", "torch": torch.__version__,
+            "onnxruntime": onnxruntime.__version__}
+
+
+def _graph_key(backend) -> str:
+    return hashlib.blake2b(json.dumps(_graph_record(backend), sort_keys=True).encode(), digest_size=8).hexdigest()
 
 
 def graph_path(backend) -> Path:
-    """Where ``backend``'s exported graph is cached."""
+    """Where ``backend``'s exported graph is cached (its record beside it, ``.json``)."""
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in backend.name)
     return cache_folder() / f"{safe}-{backend.preprocess.size}-{_graph_key(backend)}.onnx"
 
@@ -127,9 +144,55 @@ def _open(path, threads: int):
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
+def _record_path(path: Path) -> Path:
+    return path.with_suffix(".json")
+
+
+def _verified(backend, path: Path) -> bool:
+    """Whether the cached graph at ``path`` is the one exported for ``backend``: its record beside it
+    names the same inputs and the graph's bytes have the digest recorded at export. A missing,
+    foreign, edited or truncated graph (or record) is not, and is exported again, with a warning."""
+    import warnings
+
+    from .._io import file_blake2b
+
+    if not path.exists():
+        return False
+    why = None
+    try:
+        record = json.loads(_record_path(path).read_text(encoding="utf-8"))
+        if record.get("inputs") != json.loads(json.dumps(_graph_record(backend))):
+            why = "it was exported from other weights, preprocessing or versions"
+        elif record.get("graph_blake2b") != file_blake2b(path):
+            why = "its bytes are not those exported (changed or truncated)"
+    except FileNotFoundError:
+        why = f"it has no record {_record_path(path).name} of what it was exported from"
+    except (OSError, ValueError, AttributeError) as error:
+        why = f"its record {_record_path(path).name} cannot be read ({type(error).__name__}: {error})"
+    if why is None:
+        return True
+    warnings.warn(f"the cached ONNX graph {path} is not {backend.name}'s: {why}; exporting it again", UserWarning, stacklevel=4)
+    return False
+
+
+def _export_into_cache(backend, path: Path) -> None:
+    from .._io import file_blake2b, write_json_atomic
+
+    try:
+        _export(backend, path)
+        write_json_atomic(_record_path(path), {"inputs": _graph_record(backend), "graph_blake2b": file_blake2b(path)})
+    except (GraphCacheError, ValueError, ImportError):
+        raise
+    except OSError as error:
+        raise GraphCacheError(error.errno, f"cannot write the ONNX graph cache {cache_folder()} ({error.strerror or error}"
+                              f"{': ' + str(error.filename) if error.filename else ''}); set DATASETEQUITY_CACHE to a folder "
+                              "you may write to, or use --runtime torch") from None
+
+
 def onnx_session(backend, threads: int):
     """An ONNX Runtime session of ``backend``'s network with ``threads`` intra-op threads, exported
-    and checked on first use. Sessions are shared within the process (``run`` is thread-safe)."""
+    and checked on first use, and verified against its record on every later first use
+    (:func:`_verified`). Sessions are shared within the process (``run`` is thread-safe)."""
     from .._optional import require
 
     require("onnxruntime", "onnx")  # a core dependency; missing only where a platform has no wheel
@@ -137,7 +200,7 @@ def onnx_session(backend, threads: int):
     with _LOCK:
         key = (str(path), int(threads))
         if key not in _SESSIONS:
-            if not path.is_file():
-                _export(backend, path)
+            if not _verified(backend, path):
+                _export_into_cache(backend, path)
             _SESSIONS[key] = _open(path, threads)
         return _SESSIONS[key]

@@ -114,6 +114,7 @@ class CocoSource(Source):
         crowd: Counter = Counter()
         known = {str(image["id"]) for image in self.data["images"]}
         unknown: Counter = Counter()
+        stray: Counter = Counter()
         for annotation in self.data.get("annotations", []):
             if not isinstance(annotation, dict) or "image_id" not in annotation:
                 continue
@@ -123,12 +124,11 @@ class CocoSource(Source):
                 continue
             counts.setdefault(key, Counter())[annotation.get("category_id")] += 1
             crowd[key] += int(bool(annotation.get("iscrowd", 0)))
-        if unknown:
-            import warnings
-
-            shown = ", ".join(list(unknown)[:5]) + (f" and {len(unknown) - 5} more" if len(unknown) > 5 else "")
-            warnings.warn(f"{self.annotations}: {sum(unknown.values())} annotation(s) name image ids that are not in 'images' "
-                          f"({shown}); they are counted for no image", UserWarning, stacklevel=2)
+            if annotation.get("category_id") not in columns:
+                stray[str(annotation.get("category_id"))] += 1
+        self._warn_of(unknown, "name image ids that are not in 'images'", "they are counted for no image")
+        self._warn_of(stray, "have a category_id that is not among the 'categories'",
+                      "they count in n_objects and in no category's column")
         samples = []
         folder = self.images.resolve()
         for image in self.data["images"]:
@@ -146,10 +146,19 @@ class CocoSource(Source):
             samples.append(Sample(key, path, self._relpath(path), metadata))
         return samples
 
+    def _warn_of(self, counts: Counter, what: str, consequence: str) -> None:
+        if counts:
+            import warnings
+
+            shown = ", ".join(list(counts)[:5]) + (f" and {len(counts) - 5} more" if len(counts) > 5 else "")
+            warnings.warn(f"{self.annotations}: {sum(counts.values())} annotation(s) {what} ({shown}); {consequence}",
+                          UserWarning, stacklevel=3)
+
     def objects(self) -> list[FrameObject]:
         """Every annotation with a box; id = the annotation id. ``bbox`` is ``[x, y, width,
         height]``; flags: ``crowd`` (``iscrowd``) and ``area``. An annotation without a
-        usable ``bbox``, or naming an image not in ``images``, is recorded in ``skipped``."""
+        usable ``bbox``, naming an image not in ``images`` or a ``category_id`` not in
+        ``categories``, is recorded in ``skipped``."""
         frames = {sample.sample_id: sample for sample in self.samples()}
         names = {c.get("id"): str(c.get("name", c.get("id"))) for c in self.data.get("categories", []) if isinstance(c, dict)}
         objects = []
@@ -169,6 +178,10 @@ class CocoSource(Source):
                 continue
             x, y, width, height = (float(v) for v in bbox)
             category = annotation.get("category_id")
+            if category not in names:
+                self.skipped.append((object_id, frame.relpath, "objects", f"{self.annotations}: annotation {object_id} has category_id "
+                                     f"{category!r}, which is not among the file's categories {sorted(names, key=str)[:20]}"))
+                continue
             flags = {"crowd": bool(annotation.get("iscrowd", 0)), "area": float(annotation.get("area", width * height)),
                      "category_id": category}
             objects.append(FrameObject(object_id, frame, names.get(category, str(category)), (x, y, x + width, y + height), flags))
