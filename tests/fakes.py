@@ -206,6 +206,33 @@ def make_waymo(root: Path, photos, seed=0) -> Path:
     return waymo
 
 
+def add_waymo_camera_boxes(waymo: Path) -> dict:
+    """A ``camera_box`` file beside each ``camera_image`` file: two boxes (types 1 and 2) per
+    camera image. Returns the FRONT camera's object ids with their type."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (waymo / "training" / "camera_box").mkdir()
+    expected = {}
+    for path in sorted((waymo / "training" / "camera_image").glob("*.parquet")):
+        keys = pq.read_table(path, columns=["key.segment_context_name", "key.frame_timestamp_micros", "key.camera_name"]).to_pylist()
+        rows = []
+        for k, key in enumerate(keys):
+            for j in range(2):
+                box = {"key.camera_object_id": f"obj-{k}-{j}", "[CameraBoxComponent].box.center.x": 300.0 + 200 * j,
+                       "[CameraBoxComponent].box.center.y": 400.0, "[CameraBoxComponent].box.size.x": 120.0,
+                       "[CameraBoxComponent].box.size.y": 80.0, "[CameraBoxComponent].type": 1 + j,
+                       "[CameraBoxComponent].difficulty_level.detection": 1}
+                rows.append({**key, **box})
+                if key["key.camera_name"] == 1:
+                    frame = f"{key['key.segment_context_name']}_{key['key.frame_timestamp_micros']}_1"
+                    expected[f"{frame}:obj-{k}-{j}"] = 1 + j
+        table = pa.Table.from_pylist(rows)
+        pq.write_table(table.set_column(2, "key.camera_name", table["key.camera_name"].cast(pa.int8())),
+                       waymo / "training" / "camera_box" / path.name)
+    return expected
+
+
 def make_bdd100k(root: Path, photos, seed=0) -> Path:
     rng = np.random.default_rng(seed)
     bdd = root / "bdd100k"

@@ -183,6 +183,14 @@ def test_waymo_analyze_reads_row_groups(waymo, tmp_path, monkeypatch):
     assert len(bank) == 12 and set(bank.to_pandas()["time_of_day"]) == {"Day", "Night"}
     image_reads = [r for r in reads if "[CameraImageComponent].image" in r[1]]
     assert len(image_reads) == 6  # each of the 2 x 3 row groups once, never a whole file
+    # row_group/row say where each image sits (the report finds its thumbnails by them): they were
+    # renamed source_row_group/source_row, with a warning, and the report's galleries lost the images.
+    table = bank.to_pandas()
+    assert not [c for c in table.columns if c.startswith("source_")]
+    for _, entry in table.iterrows():
+        keys = real(pq.ParquetFile(waymo / entry["path"]), int(entry["row_group"]),
+                    columns=["key.segment_context_name", "key.frame_timestamp_micros", "key.camera_name"]).to_pylist()[int(entry["row"])]
+        assert "_".join(str(v) for v in keys.values()) == entry["sample_id"]
     assert main(["explain", str(out), "--by", "time_of_day"]) == 0
     assert main(["embed", str(waymo), "--dataset", "waymo", "--out", str(tmp_path / "emb"), "--quiet"]) == 0
     assert main(["cluster", str(tmp_path / "emb"), "--out", str(tmp_path / "emb"), "--quiet"]) == 0

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
-from fakes import calibrate_nuscenes, make_bdd100k, make_kitti, make_nuscenes, make_waymo, nuscenes_annotation, write_nuscenes_tables
+from fakes import add_waymo_camera_boxes, calibrate_nuscenes, make_bdd100k, make_kitti, make_nuscenes, make_waymo, nuscenes_annotation, write_nuscenes_tables
 from PIL import Image
 
 from datasetequity.cli import main
@@ -251,28 +251,8 @@ def test_bdd100k_objects_are_the_labels_with_a_box2d(tmp_path, photos):
 
 
 def test_waymo_objects_are_the_camera_box_rows_of_the_chosen_cameras(tmp_path, photos):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     waymo = make_waymo(tmp_path, photos)
-    (waymo / "training" / "camera_box").mkdir()
-    expected = {}
-    for path in sorted((waymo / "training" / "camera_image").glob("*.parquet")):
-        keys = pq.read_table(path, columns=["key.segment_context_name", "key.frame_timestamp_micros", "key.camera_name"]).to_pylist()
-        rows = []
-        for k, key in enumerate(keys):
-            for j in range(2):
-                box = {"key.camera_object_id": f"obj-{k}-{j}", "[CameraBoxComponent].box.center.x": 300.0 + 200 * j,
-                       "[CameraBoxComponent].box.center.y": 400.0, "[CameraBoxComponent].box.size.x": 120.0,
-                       "[CameraBoxComponent].box.size.y": 80.0, "[CameraBoxComponent].type": 1 + j,
-                       "[CameraBoxComponent].difficulty_level.detection": 1}
-                rows.append({**key, **box})
-                if key["key.camera_name"] == 1:
-                    frame = f"{key['key.segment_context_name']}_{key['key.frame_timestamp_micros']}_1"
-                    expected[f"{frame}:obj-{k}-{j}"] = 1 + j
-        table = pa.Table.from_pylist(rows)
-        pq.write_table(table.set_column(2, "key.camera_name", table["key.camera_name"].cast(pa.int8())),
-                       waymo / "training" / "camera_box" / path.name)
+    expected = add_waymo_camera_boxes(waymo)
     out = tmp_path / "run"
     result = analyze(waymo, out, dataset_options={"dataset": "waymo", "unit": "object"}, **PCA)
     bank = result.bank.to_pandas().set_index("sample_id")
@@ -281,6 +261,28 @@ def test_waymo_objects_are_the_camera_box_rows_of_the_chosen_cameras(tmp_path, p
     row = bank.iloc[0]
     assert (row["x1"], row["y1"], row["x2"], row["y2"]) == (240.0, 360.0, 360.0, 440.0)
     assert set(bank["class"]) == {"TYPE_VEHICLE", "TYPE_PEDESTRIAN"}
+
+
+def test_a_waymo_segment_without_its_camera_box_file_is_recorded_not_dropped(tmp_path, photos):
+    waymo = make_waymo(tmp_path, photos)
+    expected = add_waymo_camera_boxes(waymo)
+    lost = sorted((waymo / "training" / "camera_box").glob("*.parquet"))[0]
+    lost.unlink()
+    out = tmp_path / "run"
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = analyze(waymo, out, dataset_options={"dataset": "waymo", "unit": "object"}, **PCA)
+    # The frames' row_group/row say where each image sits: the bank's own columns, not renamed.
+    assert not [w for w in caught if "bank's own columns" in str(w.message)], [str(w.message) for w in caught]
+    bank = result.bank.to_pandas()
+    assert {"row_group", "row"} <= set(bank.columns) and not any(c.startswith("source_") for c in bank.columns)
+    kept = {i for i in expected if not i.startswith(lost.stem)}
+    assert set(result.bank.sample_ids) == kept and len(kept) < len(expected)
+    row = _errors(out).set_index("sample_id").loc[lost.stem]
+    assert row["stage"] == "objects" and f"no camera_box file {lost}" in row["reason"] and "3 camera image(s)" in row["reason"]
+    assert not [w for w in result.bank.meta["warnings"] if "column" in w], result.bank.meta["warnings"]
 
 
 def test_nuscenes_boxes_are_projected_into_the_cameras_that_see_them(tmp_path, photos):

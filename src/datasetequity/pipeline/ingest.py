@@ -251,6 +251,11 @@ def _check_metadata(samples) -> None:
 
     names = {key for sample in samples for key in sample.metadata}
     reserved = set(CORE_COLUMNS) | {"fingerprint"}
+    # row_group/row are the bank's columns of where an image sits in a Parquet file (Waymo): a
+    # source that fills them with exactly that is not colliding with them (renaming them hid the
+    # images of every Waymo bank from its report).
+    reserved -= {name for name in ("row_group", "row")
+                 if all(name not in sample.metadata or _locates_its_image(sample, name) for sample in samples)}
     for name in sorted(names & reserved):
         new = f"source_{name}"
         while new in names:
@@ -272,6 +277,13 @@ def _check_metadata(samples) -> None:
         for sample in samples:
             if sample.metadata.get(key) is not None:
                 sample.metadata[key] = str(sample.metadata[key])
+
+
+def _locates_its_image(sample, name: str) -> bool:
+    from ..sources.base import Crop, ParquetImage
+
+    member = sample.member.image if isinstance(sample.member, Crop) else sample.member
+    return isinstance(member, ParquetImage) and sample.metadata[name] == getattr(member, name)
 
 
 class _ReadError(OSError):

@@ -116,7 +116,8 @@ class WaymoSource(Source):
         """Every box of ``<split>/camera_box/*.parquet`` in the chosen cameras' images; id
         ``<frame id>:<camera object id>``. Boxes are ``center`` and ``size`` in pixels; flags:
         ``type_id`` and, where present, the detection ``difficulty``. A box whose image is not
-        in ``camera_image`` is recorded in ``skipped``."""
+        in ``camera_image``, and a segment of ``camera_image`` with no ``camera_box`` file, are
+        recorded in ``skipped``."""
         return _objects(self)
 
 
@@ -129,6 +130,12 @@ def _objects(source: WaymoSource) -> list[FrameObject]:
     frames = {sample.sample_id: sample for sample in source.samples()}
     wanted = {WAYMO_CAMERAS[c] for c in source.cameras}
     objects = []
+    boxed = {path.name for path in folder.glob("*.parquet")}
+    for path in sorted(source.folder.glob("*.parquet")):
+        if path.name not in boxed:
+            count = sum(1 for frame in frames.values() if frame.path == path)
+            source.skipped.append((path.stem, source._relpath(path), "objects", f"no camera_box file {folder / path.name} for this "
+                                   f"segment: the boxes of its {count} camera image(s) are not in the bank"))
     for path in sorted(folder.glob("*.parquet")):
         names = pq.read_schema(path).names
         missing = [c for c in (*_KEYS, *_BOX_COLUMNS) if c not in names]
