@@ -31,7 +31,15 @@ class RunLock:
     def __enter__(self) -> "RunLock":
         import fcntl
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        folder = self.path.parent
+        if folder.exists() and not folder.is_dir():
+            raise NotADirectoryError(f"the output folder {str(folder)!r} (--out) is a file; expected a folder to write the run into")
+        for parent in folder.parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise NotADirectoryError(f"the output folder {str(folder)!r} (--out) is inside {str(parent)!r}, which is a file")
+                break
+        folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

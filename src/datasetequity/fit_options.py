@@ -91,7 +91,24 @@ def _dof_text(text: str):
 
 
 def _gigabytes(text: str) -> int:
-    return int(float(text) * 1e9)
+    """--max-dbscan-gb: a finite number of GB > 0, as bytes."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number of GB > 0, got {text!r}")
+    return max(1, int(value * 1e9))
+
+
+# numpy's and scikit-learn's seeds are 32-bit: a larger one fails only when the first random step runs.
+MAX_SEED = 2**32 - 1
+
+
+def _check_seed(value) -> None:
+    check_positive_int(value, "seed", minimum=0)
+    if value > MAX_SEED:
+        raise ValueError(f"seed must be at most {MAX_SEED} (2**32 - 1, numpy's seeds are 32-bit), got {value}")
 
 
 def _is_real(value) -> bool:
@@ -208,7 +225,7 @@ FIT_OPTIONS: tuple[FitOption, ...] = (
     FitOption("knn_backend", "auto", "str", "nearest neighbours for density, multiscale and groups: auto is faiss when "
               "installed (pip install 'datasetequity[density]'), else scikit-learn", choices=KNN_BACKENDS),
     FitOption("seed", 0, "int", "seed for every random step: the same inputs and seed give the same result",
-              check=_positive_int("seed", minimum=0), parse=int),
+              check=_check_seed, parse=int),
     FitOption("n_jobs", None, "int or None", "threads for t-SNE", check=_positive_int("n_jobs", optional=True), parse=int,
               flag="--jobs", default_text="all cores"),
     FitOption("max_dbscan_bytes", None, "int or None", "refuse a DBSCAN whose neighbourhoods are estimated to need more "

@@ -67,6 +67,24 @@ def _load_what_the_command_needs(command: str) -> None:
             pass  # the command itself says what is missing
 
 
+def _given_on_the_command_line(parser, argv, command: str) -> frozenset:
+    """The options of ``command`` given on the command line (not defaults, presets or config keys):
+    the arguments parsed again with every default suppressed."""
+    import argparse
+
+    from .config import subparser
+
+    actions = subparser(parser, command).options.values()
+    saved = [(action, action.default) for action in actions]
+    try:
+        for action in actions:
+            action.default = argparse.SUPPRESS
+        return frozenset(vars(parser.parse_args(argv)))
+    finally:
+        for action, default in saved:
+            action.default = default
+
+
 @contextlib.contextmanager
 def _plain_warnings():
     """Warnings as one line each, ``datasetequity: warning: ...``, not Python's file, line and
@@ -132,6 +150,7 @@ def _run_command(parser, args, argv) -> int:
     from .config import load_config, subparser
     from .text import printable
 
+    args.given = _given_on_the_command_line(parser, argv, args.command)
     config = load_config(args.config, subparser(parser, args.command)) if getattr(args, "config", None) else {}
     preset = args.defaults if getattr(args, "defaults", None) is not None else config.get("defaults")
     if config or preset is not None:
@@ -142,7 +161,8 @@ def _run_command(parser, args, argv) -> int:
         dests = set(sub.options)
         defaults = {k: v for k, v in preset_options(preset).items() if k in dests} if preset is not None else {}
         sub.set_defaults(**{**defaults, **config})
-        args = parser.parse_args(argv)
+        given, args = args.given, parser.parse_args(argv)
+        args.given = given
     runner = COMMANDS[args.command]
     try:
         return runner(args)

@@ -148,7 +148,7 @@ def _embeddings_from_run(folder: Path):
 
     info_path, list_path = folder / "embedding.json", folder / "samples.parquet"
     if not (info_path.is_file() and list_path.is_file()):
-        raise SystemExit(f"datasetequity: error: {folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
+        raise ValueError(f"{folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
     info = json.loads(info_path.read_text(encoding="utf-8"))
     table = pq.read_table(list_path).to_pydict()
     model = {"id": info["model_id"], **info["model"]}
@@ -233,6 +233,13 @@ def _run_export(args) -> int:
         raise ValueError("--fill-missing applies to --format dd3d and coco only")
     if args.annotations is not None and args.fmt != "coco":
         raise ValueError("--annotations applies to --format coco only")
+    unused = {"eta": "coco", "gamma": "coco", "infos": "bevformer", "trust_pickle": "bevformer"}
+    given = [name for name, fmt in unused.items() if name in getattr(args, "given", ()) and args.fmt != fmt]
+    if given:
+        flags = ", ".join("--" + name.replace("_", "-") for name in given)
+        raise ValueError(f"{flags} {'does' if len(given) == 1 else 'do'} not apply to --format {args.fmt} (--eta and --gamma make the weight of --format coco; "
+                         "--infos and --trust-pickle read the info pkl of --format bevformer); "
+                         f"{'the weights command writes weights for any bank' if 'eta' in given or 'gamma' in given else 'drop them'}")
     summary = export_bank(bank, args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle, split_ids=split_ids,
                           fill_missing=args.fill_missing, annotations=args.annotations, eta=args.eta, gamma=args.gamma)
     details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))

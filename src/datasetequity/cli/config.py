@@ -18,38 +18,38 @@ def load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
     if not path.is_file():
-        raise SystemExit(f"datasetequity: error: config file {str(path)!r} does not exist")
+        _refuse(f"config file {str(path)!r} does not exist")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as error:
-        raise SystemExit(f"datasetequity: error: {path} is not valid TOML: {error}")
+        _refuse(f"{path} is not valid TOML: {error}")
     except UnicodeDecodeError as error:
-        raise SystemExit(f"datasetequity: error: {path} is not UTF-8 text (TOML files are): {error}")
+        _refuse(f"{path} is not UTF-8 text (TOML files are): {error}")
     if "datasetequity" in data:
         outside = sorted(k for k in data if k != "datasetequity")
         if outside:
-            raise SystemExit(f"datasetequity: error: {path}: settings both at the top level ({', '.join(outside)}) and in a "
+            _refuse(f"{path}: settings both at the top level ({', '.join(outside)}) and in a "
                              "[datasetequity] table; put them all in one place")
         data = data["datasetequity"]
     if not isinstance(data, dict):
-        raise SystemExit(f"datasetequity: error: {path}: [datasetequity] must be a table of settings")
+        _refuse(f"{path}: [datasetequity] must be a table of settings")
     actions = {dest: a for dest, a in parser.options.items() if dest not in ("help", "config", "out")}
     config = {}
     spelled: dict = {}
     for key, value in data.items():
         dest = key.replace("-", "_")
         if dest in spelled:
-            raise SystemExit(f"datasetequity: error: {path}: {spelled[dest]!r} and {key!r} are the same setting; give it once")
+            _refuse(f"{path}: {spelled[dest]!r} and {key!r} are the same setting; give it once")
         spelled[dest] = key
         if dest not in actions:
-            raise SystemExit(f"datasetequity: error: {path}: unknown key {key!r}; expected one of {sorted(actions)}")
+            _refuse(f"{path}: unknown key {key!r}; expected one of {sorted(actions)}")
         action = actions[dest]
         if _is_switch(action) and not isinstance(value, bool):
-            raise SystemExit(f"datasetequity: error: {path}: {key} must be true or false, got {value!r}")
+            _refuse(f"{path}: {key} must be true or false, got {value!r}")
         if action.choices is not None and value not in action.choices:
-            raise SystemExit(f"datasetequity: error: {path}: {key} must be one of {list(action.choices)}, got {value!r}")
+            _refuse(f"{path}: {key} must be one of {list(action.choices)}, got {value!r}")
         if isinstance(value, (dict, list)):
-            raise SystemExit(f"datasetequity: error: {path}: {key} must be a single value, got {value!r}")
+            _refuse(f"{path}: {key} must be a single value, got {value!r}")
         convert = action.type if callable(action.type) and action.type is not str else None
         if convert is not None and isinstance(value, str):
             # argparse would convert a text default itself, and blame the flag: name the file and key.
@@ -58,9 +58,28 @@ def load_config(path: Path, parser: argparse.ArgumentParser) -> dict:
             except (ValueError, TypeError, argparse.ArgumentTypeError) as error:
                 expected = {int: "an integer", float: "a number"}.get(convert)
                 what = f"is not {expected}" if expected else f"is refused: {error}"
-                raise SystemExit(f"datasetequity: error: {path}: {key} = {value!r} {what}") from None
+                _refuse(f"{path}: {key} = {value!r} {what}")
         config[dest] = value
     return config
+
+
+class ConfigError(SystemExit):
+    """A refused config file: exit status 2, as the same value given as a flag gets from argparse
+    (it was 1), its message printed once on stderr."""
+
+    def __init__(self, message: str):
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _refuse(message: str):
+    import sys
+
+    print(f"datasetequity: error: {message}", file=sys.stderr)
+    raise ConfigError(message)
 
 
 def _is_switch(action: argparse.Action) -> bool:

@@ -77,6 +77,8 @@ def write_figures(bank: LikelihoodBank, out, *, folder=None, eta: float = DEFAUL
 
     data = report_data(bank, folder=Path(folder) if folder else None, limits=limits, eta=eta, gamma=gamma)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"the figures folder {str(out)!r} (--out) is a file; expected a folder to write the figures into")
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
 

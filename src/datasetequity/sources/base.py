@@ -155,12 +155,21 @@ def _member_from_fields(fields):
     return ParquetImage(*rest) if kind == "parquet" else TarMember(*rest)
 
 
+def read_text(path, what: str = "text file") -> str:
+    """A UTF-8 text file's text; a file that is not UTF-8 is a ValueError naming it and the byte."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{what} {path} is not UTF-8 text (byte {error.start}: {error.reason})") from None
+
+
 def read_split_file(path, what: str = "split") -> list[str]:
     """Ids (or names) from a text file, one per line; blank lines and ``#`` comments skipped."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} file {str(path)!r} does not exist")
-    lines = (line.split("#", 1)[0].strip() for line in path.read_text(encoding="utf-8").splitlines())
+    lines = (line.split("#", 1)[0].strip() for line in read_text(path, f"{what} file").splitlines())
     return [line for line in lines if line]
 
 
@@ -173,6 +182,8 @@ def read_json_list(path, what: str = "records") -> list:
         rows = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as error:
         raise ValueError(f"{path} is not valid JSON: {error}") from None
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path} is not UTF-8 text (byte {error.start}: {error.reason}); JSON files are UTF-8") from None
     if not isinstance(rows, list):
         raise ValueError(f"{path}: expected a list of {what}, got {type(rows).__name__}")
     return rows

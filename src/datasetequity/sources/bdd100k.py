@@ -51,17 +51,23 @@ class BDD100KSource(Source):
 
     def _label_frames(self, path) -> list:
         parsed = getattr(self, "_parsed", None)
-        return parsed if parsed is not None else read_json_list(path, "frames")
+        frames = parsed if parsed is not None else read_json_list(path, "frames")
+        for position, frame in enumerate(frames):
+            if not isinstance(frame, dict) or not isinstance(frame.get("name"), str):
+                raise ValueError(f"{path}: frame {position} is not an object with a 'name' (got {str(frame)[:80]!r})")
+        return frames
+
 
     def _attributes(self) -> dict[str, dict]:
         path = self.labels_file()
         if path is None:
             return {}
         out = {}
+        unread: list = []  # the labels that are not a list of objects, counted for no class
         for frame in self._label_frames(path):
             stem = Path(frame["name"]).stem
-            attributes = frame.get("attributes") or {}
-            categories = (label.get("category") for label in frame.get("labels") or [])
+            attributes = frame.get("attributes") if isinstance(frame.get("attributes"), dict) else {}
+            categories = (label.get("category") for _, label in _labels(frame, path, unread))
             counts = Counter(_OLD_NAMES.get(c, c) for c in categories)
             out[stem] = {
                 "weather": attributes.get("weather"),
@@ -69,6 +75,11 @@ class BDD100KSource(Source):
                 "timeofday": attributes.get("timeofday"),
                 **{f"n_{c.replace(' ', '_')}": counts.get(c, 0) for c in _CATEGORIES},
             }
+        if unread and getattr(self, "_parsed", None) is None:  # listing objects records each one instead
+            import warnings
+
+            warnings.warn(f"{len(unread)} label entries of {path} are not a list of label objects (the first: {unread[0][3]}); "
+                          "they are counted for no class", UserWarning, stacklevel=3)
         return out
 
     def samples(self) -> list[Sample]:
@@ -97,7 +108,7 @@ class BDD100KSource(Source):
         for frame_record in records:
             stem = Path(frame_record["name"]).stem
             frame = frames.get(stem)
-            for position, label in enumerate(frame_record.get("labels") or []):
+            for position, label in _labels(frame_record, path, self.skipped):
                 object_id = f"{stem}:{label.get('id', position)}"
                 where = frame.relpath if frame is not None else frame_record["name"]
                 box = label.get("box2d")
@@ -107,8 +118,31 @@ class BDD100KSource(Source):
                     self.skipped.append((object_id, where, "objects", f"{path}: label {label.get('id', position)} of "
                                          f"{frame_record['name']} ({label.get('category')}) has no box2d"))
                 else:
-                    attributes = label.get("attributes") or {}
+                    attributes = label.get("attributes") if isinstance(label.get("attributes"), dict) else {}
                     flags = {name: bool(attributes.get(name, False)) for name in ("occluded", "truncated", "crowd")}
                     category = _OLD_NAMES.get(label.get("category"), label.get("category"))
                     objects.append(FrameObject(object_id, frame, str(category), (box["x1"], box["y1"], box["x2"], box["y2"]), flags))
         return objects
+
+
+def _labels(frame: dict, path, skipped=None) -> list[tuple[int, dict]]:
+    """A frame's labels as ``(position, label)``: ``labels`` must be a list (or null, no labels);
+    a ``labels`` of another kind, and entries that are not objects, are no labels and, while
+    objects are listed, are recorded in ``skipped``."""
+    labels = frame.get("labels")
+    if labels is None:
+        return []
+    stem = Path(frame["name"]).stem
+    if not isinstance(labels, list):
+        if skipped is not None:
+            skipped.append((stem, frame["name"], "objects", f"{path}: the labels of {frame['name']} are a {type(labels).__name__}, "
+                            "expected a list of labels; none of them read"))
+        return []
+    kept = []
+    for position, label in enumerate(labels):
+        if isinstance(label, dict):
+            kept.append((position, label))
+        elif skipped is not None:
+            skipped.append((f"{stem}:{position}", frame["name"], "objects", f"{path}: label {position} of {frame['name']} is "
+                            f"{'null' if label is None else 'a ' + type(label).__name__}, expected an object"))
+    return kept

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
-from .base import Sample, Source, read_split_file
+from .base import Sample, Source, read_split_file, read_text
 from .objects import FrameObject
 from .registry import register_source
 
@@ -17,7 +17,7 @@ _SPLITS = ("train", "val", "trainval", "test")
 
 def _label_counts(label_file: Path) -> dict:
     counts: Counter = Counter()
-    for line in label_file.read_text(encoding="utf-8").splitlines():
+    for line in read_text(label_file, "KITTI label file").splitlines():
         fields = line.split()
         if len(fields) >= 15 and fields[0] != "DontCare":
             counts[fields[0]] += 1
@@ -70,7 +70,7 @@ class KittiSource(Source):
     def samples(self) -> list[Sample]:
         ids = read_split_file(self._split_path(), "KITTI split")
         labels = self.images.parent / "label_2"
-        samples = []
+        samples, unreadable = [], []
         for frame in ids:
             if not frame.isdigit():
                 raise ValueError(f"{self._split_path()}: expected 6-digit frame ids, got {frame!r}")
@@ -79,8 +79,16 @@ class KittiSource(Source):
             metadata = {"split": self.split}
             label_file = labels / f"{frame}.txt"
             if label_file.is_file():
-                metadata |= _label_counts(label_file)
+                try:
+                    metadata |= _label_counts(label_file)
+                except ValueError as error:
+                    unreadable.append(str(error))
             samples.append(Sample(frame, path, self._relpath(path), metadata))
+        if unreadable:
+            import warnings
+
+            warnings.warn(f"{len(unreadable)} KITTI label file(s) could not be read, their frames have no object counts: "
+                          f"{unreadable[0]}", UserWarning, stacklevel=2)
         return samples
 
     def objects(self) -> list[FrameObject]:
@@ -96,7 +104,12 @@ class KittiSource(Source):
             if not label_file.is_file():
                 self.skipped.append((frame.sample_id, frame.relpath, "objects", f"{label_file}: no label file for this frame"))
                 continue
-            for line_number, line in enumerate(label_file.read_text(encoding="utf-8").splitlines()):
+            try:
+                text = read_text(label_file, "KITTI label file")
+            except ValueError as error:
+                self.skipped.append((frame.sample_id, frame.relpath, "objects", f"{error}; none of its boxes read"))
+                continue
+            for line_number, line in enumerate(text.splitlines()):
                 fields = line.split()
                 object_id = f"{frame.sample_id}:{line_number}"
                 if not fields or fields[0] == "DontCare":

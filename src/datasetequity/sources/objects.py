@@ -85,11 +85,22 @@ class ObjectSource(Source):
                              "bdd100k, coco, kitti, nuscenes and waymo")
         if not (isinstance(context_margin, (int, float)) and 0 <= context_margin <= 4):
             raise ValueError(f"context_margin must be a share of the box in [0, 4], got {context_margin!r}")
-        if not (isinstance(min_box_size, (int, float)) and min_box_size >= 0):
-            raise ValueError(f"min_box_size must be a number of pixels >= 0, got {min_box_size!r}")
+        if isinstance(min_box_size, bool) or not (isinstance(min_box_size, (int, float)) and math.isfinite(min_box_size)
+                                                   and min_box_size >= 0):
+            raise ValueError(f"min_box_size must be a finite number of pixels >= 0, got {min_box_size!r}")
         super().__init__(frames.root)
         self.frames, self.context_margin, self.min_box_size = frames, float(context_margin), float(min_box_size)
         self.name = frames.name
+
+    def nothing_listed(self, errors_path) -> str:
+        """Why there is no object to embed, for the error that says so."""
+        refused = [row for row in self.skipped if row[2] == "objects"]
+        if not refused:
+            return f"the {self.name} annotations of {self.root} hold no boxes to embed as objects (--unit object)"
+        small = sum("(--min-box-size)" in row[3] for row in refused)
+        why = f"{small} under --min-box-size {self.min_box_size:g} px; " if small else ""
+        return (f"no object of {self.root} can be embedded: {len(refused)} box(es) or label(s) were refused ({why}the first: "
+                f"{refused[0][3]}), each with its reason in {errors_path}")
 
     def describe(self) -> dict:
         return self.frames.describe() | {"unit": "object", "context_margin": self.context_margin, "min_box_size": self.min_box_size}
