@@ -13,6 +13,7 @@ __all__ = [
     "check_positive_int",
     "check_probability_array",
     "check_sample_ids",
+    "sample_id_list",
 ]
 
 
@@ -78,9 +79,19 @@ def id_text(value, where: str) -> str:
     return str(value)
 
 
+def sample_id_list(sample_ids, name: str = "sample_ids") -> list[str]:
+    """The ids as text; a null id (None, NaN) is refused by its position, never turned into 'None'."""
+    ids = []
+    for position, value in enumerate(sample_ids):
+        if value is None or (isinstance(value, (float, np.floating)) and value != value):
+            raise ValueError(f"{name}[{position}] is {value!r}; every sample needs an id")
+        ids.append(str(value))
+    return ids
+
+
 def check_sample_ids(sample_ids, n: int) -> list[str]:
-    """Return the ids as a list of str, or raise on a wrong count or a duplicate."""
-    ids = [str(s) for s in sample_ids]
+    """Return the ids as a list of str, or raise on a null id, a wrong count or a duplicate."""
+    ids = sample_id_list(sample_ids)
     if len(ids) != n:
         raise ValueError(f"Expected {n} sample ids (one per embedding row), got {len(ids)}")
     if len(set(ids)) != len(ids):

@@ -126,6 +126,15 @@ def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
     if "dataset" not in given and bank_dataset not in (None, "folder", "manifest"):
         given["dataset"] = bank_dataset
     dataset = given.get("dataset")
+    bank_unit = recorded.get("unit") or "frame"
+    if given.get("unit") is not None and given["unit"] != bank_unit:
+        raise ValueError(f"the bank's samples are {'objects (boxes)' if bank_unit == 'object' else 'whole frames'}; scoring with "
+                         f"--unit {given['unit']} would compare {'crops' if given['unit'] == 'object' else 'whole frames'} with "
+                         f"them, another space. Score with the bank's --unit {bank_unit} (the default)")
+    if bank_unit == "object" and dataset != bank_dataset:
+        raise ValueError(f"the bank's samples are objects, the boxes of a {bank_dataset} set cropped; images read as "
+                         f"{dataset or 'a folder or manifest'} would be whole frames, another space. Score a {bank_dataset} "
+                         f"set (--dataset {bank_dataset}, the default), whose boxes are cropped as the bank's were")
     if dataset is None or dataset != bank_dataset:
         views = recorded.get("cameras")
         if views is not None and len(views) > 1:

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from sklearn.base import BaseEstimator, ClusterMixin
 
-from .._validation import check_embeddings, check_sample_ids
+from .._validation import check_embeddings, check_sample_ids, sample_id_list
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
 from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters
@@ -110,7 +110,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         ``sample_ids`` and are kept for :meth:`to_bank`.
         """
         self.validate()
-        ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        ids = None if sample_ids is None else sample_id_list(sample_ids)
         # scikit-learn's own input checks (sparse, complex, object and empty input refused in its
         # words; n_features_in_ set), then ours (non-finite rows named by their sample id).
         X = _validate_data(self, X)
@@ -255,7 +255,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         each estimator, ``x, y, z``; the threshold is in ``attrs["novelty_threshold"]``.
         """
         self._check_fitted()
-        ids = None if sample_ids is None else [str(s) for s in sample_ids]
+        ids = None if sample_ids is None else sample_id_list(sample_ids)
         if ids is not None and len(ids) != np.shape(X_new)[0]:
             raise ValueError(f"place() got {len(ids)} sample ids for {np.shape(X_new)[0]} new embeddings: one id per row")
         X_new = check_embeddings(X_new, "new embeddings", ids=ids)

@@ -241,8 +241,11 @@ class HFSource(Source):
             raise ValueError(f"{path} cannot be read: {type(error).__name__}: {error}") from None
 
     def _image_file(self, data_file: Path, row: int, text: str) -> Path:
-        """An Image value's ``path`` (its bytes null): absolute, or relative to the dataset's
-        folder; inside that folder unless ``allow_outside_root``, as manifests are."""
+        """An Image value's ``path`` (its bytes null): absolute, or relative to the dataset's folder
+        or, where no such file is there, to the working folder (where ``datasets`` itself opens a
+        relative path: what ``Dataset.cast_column("image", Image())`` writes for paths given
+        relative to it); inside that folder unless ``allow_outside_root``, as manifests are. A
+        file in neither place is a FileNotFoundError naming both (the row is recorded as skipped)."""
         from ..locations import is_url
 
         folder = (self.root if self.root.is_dir() else self.root.parent).resolve()
@@ -250,10 +253,16 @@ class HFSource(Source):
             raise ValueError(f"{data_file} row {row}: image path {text!r} is a URL; only local image files are read from "
                              "Hugging Face datasets (store the bytes in the dataset instead)")
         path = Path(text)
-        resolved = (path if path.is_absolute() else folder / path).resolve()
-        if not self.allow_outside_root and not resolved.is_relative_to(folder):
+        bases = [folder] if path.is_absolute() else [folder, Path.cwd().resolve()]
+        candidates = [((path if path.is_absolute() else base / path).resolve(), base) for base in bases]
+        resolved, base = next((c for c in candidates if c[0].is_file()), candidates[0])
+        if not self.allow_outside_root and not resolved.is_relative_to(base):
             raise ValueError(f"{data_file} row {row}: image path {text!r} is outside the dataset's folder {str(folder)!r}; "
                              "pass allow_outside_root=True (--allow-outside-root) to allow it")
+        if not resolved.is_file() and len(candidates) > 1:
+            raise FileNotFoundError(f"{data_file} row {row}: image path {text!r} is neither in the dataset's folder "
+                                    f"({candidates[0][0]}) nor in the working folder ({candidates[1][0]}), where datasets "
+                                    "would open it")
         return resolved
 
     def describe(self) -> dict:
@@ -275,7 +284,12 @@ class HFSource(Source):
                 sample_id = _id_text(values[self.id_column][i], path, i, self.id_column) if self.id_column else str(position)
                 metadata = {name: values[name][i] for name in self.metadata_columns}
                 if nulls[i] and image_paths[i] is not None:  # an image stored by its path, as datasets does for file paths
-                    image = self._image_file(path, i, image_paths[i])
+                    try:
+                        image = self._image_file(path, i, image_paths[i])
+                    except FileNotFoundError as error:
+                        self.skipped.append((sample_id, image_paths[i], "read", str(error)))
+                        position += 1
+                        continue
                     samples.append(Sample(sample_id, image, self._relpath(image), metadata))
                 else:
                     member = ParquetImage(int(groups[i]), int(rows[i]), self.image_column)

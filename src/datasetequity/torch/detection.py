@@ -40,7 +40,17 @@ def weight_box_loss(loss: torch.Tensor, weights: torch.Tensor, reduction: str = 
     """
     if normalizer is None:
         return weighted_reduce(loss, weights, reduction)
-    return weighted_reduce(loss, weights, "sum") / normalizer
+    return weighted_reduce(loss, weights, "sum") / _checked_normalizer(normalizer)
+
+
+def _checked_normalizer(normalizer):
+    """A divisor > 0 and finite: a head with no positive box in the batch would divide by 0 (a
+    NaN or inf loss); clamp its count to at least 1, as mmdetection's ``avg_factor`` is."""
+    value = float(normalizer.detach().sum()) if torch.is_tensor(normalizer) and normalizer.numel() == 1 else normalizer
+    if torch.is_tensor(value) or isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and value < float("inf")):
+        raise ValueError(f"normalizer must be one finite number > 0, got {normalizer!r}; with no positive box in the batch, "
+                         "pass max(count, 1)")
+    return normalizer
 
 
 def broadcast_to_instances(image_weights: torch.Tensor, batch_index: torch.Tensor) -> torch.Tensor:
@@ -72,7 +82,7 @@ def weight_instance_loss(loss: torch.Tensor, image_weights: torch.Tensor, batch_
     weights = broadcast_to_instances(image_weights, batch_index)
     if normalizer is None:
         return weighted_reduce(loss, weights, reduction)
-    return weighted_reduce(loss, weights, "sum") / normalizer
+    return weighted_reduce(loss, weights, "sum") / _checked_normalizer(normalizer)
 
 
 def weight_loss_dict(loss_dict: dict, image_weights: torch.Tensor, reduction: str = "mean") -> dict:

@@ -16,6 +16,10 @@ _REDUCTIONS = ("mean", "sum", "weighted_mean", "none")
 def _per_sample_weights(weights: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
     if weights.ndim != 1 or weights.shape[0] != loss.shape[0]:
         raise ValueError(f"Expected one weight per sample, shape ({loss.shape[0]},), got {tuple(weights.shape)}")
+    bad = ~(torch.isfinite(weights) & (weights >= 0))  # a NaN weight would make the whole batch's loss NaN
+    if bool(bad.any()):
+        where = int(torch.nonzero(bad)[0, 0])
+        raise ValueError(f"weights must be finite numbers >= 0, got {float(weights[where])!r} for sample {where} of the batch")
     # (N,) -> (N, 1, ..., 1) so a per-pixel or per-box loss of shape (N, ...) is weighted per sample.
     return weights.to(device=loss.device, dtype=loss.dtype).reshape(-1, *([1] * (loss.ndim - 1)))
 
