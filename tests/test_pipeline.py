@@ -126,8 +126,10 @@ def test_fit_keeps_the_sample_ids_for_the_bank():
 def _sklearn_checks():
     from sklearn.utils.estimator_checks import parametrize_with_checks
 
-    # No check is expected to fail: an entry here would need its reason, and none is needed.
-    return parametrize_with_checks([DatasetEquity(projection="pca", likelihood="cluster")], expected_failed_checks=lambda e: {})
+    # No check is expected to fail: an entry here would need its reason, and none is needed. The
+    # defaults themselves (t-SNE in 3-D on inputs of 1 and 2 features too), and the cluster likelihood.
+    return parametrize_with_checks([DatasetEquity(), DatasetEquity(projection="pca", likelihood="cluster")],
+                                   expected_failed_checks=lambda e: {})
 
 
 @_sklearn_checks()

@@ -163,7 +163,7 @@ def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_sa
     params["tsne_max_samples"] = max_samples
     # Exact duplicates (copies of one image) would be pulled apart by t-SNE's repulsion and
     # scattered into noise: embed each distinct row once and give every copy its place.
-    unique_index, inverse = _duplicate_rows(embeddings)
+    unique_index, inverse = _duplicate_rows(embeddings, normalize)
     distinct = reduced if unique_index is None else reduced[unique_index]
     if unique_index is not None:
         params["duplicates_merged"] = int(reduced.shape[0] - distinct.shape[0])
@@ -181,18 +181,28 @@ def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_sa
     return Projection(coords, params, fit, reduced, layout, unique_index, inverse)
 
 
-def _duplicate_rows(embeddings: np.ndarray):
+def _duplicate_rows(embeddings: np.ndarray, normalize: bool = False):
     """(first index of each distinct row, in first-seen order; each row's position among
     them) for exact duplicates among the input rows, or (None, None) when there are none.
 
     Rows are compared by a BLAKE2b-128 digest of their bytes, before PCA: PCA's output for two
     equal rows can differ in the last bits, and that would hide the copies from t-SNE. Digests
     keep the memory small (16 bytes a row, where sorting the rows themselves copied them all).
+    With ``normalize`` the rows are compared as PCA sees them, divided by their norms: rows that
+    become equal there (one feature: every row is -1 or 1) are copies for t-SNE too, whose
+    perplexity search fails on points at distance 0.
     """
     import hashlib
 
-    rows = np.ascontiguousarray(embeddings)
-    digests = np.array([hashlib.blake2b(row.tobytes(), digest_size=16).digest() for row in rows], dtype="S16")
+    from .pca import unit_rows
+
+    digests = np.empty(embeddings.shape[0], dtype="S16")
+    for start in range(0, embeddings.shape[0], 65536):
+        block = np.ascontiguousarray(embeddings[start:start + 65536])
+        if normalize:
+            block = np.ascontiguousarray(unit_rows(block))
+        digests[start:start + len(block)] = [hashlib.blake2b(row.tobytes(), digest_size=16).digest() for row in block]
+    rows = embeddings
     _, first, inverse = np.unique(digests, return_index=True, return_inverse=True)
     if len(first) == rows.shape[0]:
         return None, None

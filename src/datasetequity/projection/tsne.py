@@ -96,6 +96,12 @@ def _tsne_every_point(points, n_components, perplexity, seed, n_jobs, backend, n
         coords[:, :k] = points[:, :k]
         used["skipped"] = f"only {n} samples"
         return coords, used
+    if points.shape[1] < n_components:
+        # Fewer features than output dimensions: PCA initialisation needs as many components as
+        # t-SNE has dimensions; columns of zeros change no distance, so no affinity, and give the
+        # missing initial coordinates 0.
+        points = np.hstack([points, np.zeros((n, n_components - points.shape[1]), dtype=points.dtype)])
+        used["padded_features"] = n_components
     if backend == "opentsne":
         import openTSNE
 
