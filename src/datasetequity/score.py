@@ -68,12 +68,19 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
         raise ValueError(f"{folder / 'bank.json'} records no embedding model; only banks made by analyze can score images")
     if model is not None and model != info.get("model"):
         raise ValueError(f"the bank was embedded with {info.get('model')!r}; scoring with {model!r} would compare different spaces")
-    config = EmbedConfig.from_record(info, device=device, batch_size=batch_size, workers=workers, max_pixels=max_pixels,
-                                     shard_size=shard_size)
+    run_options = {"device": device, "batch_size": batch_size, "workers": workers, "max_pixels": max_pixels, "shard_size": shard_size}
+    EmbedConfig(**run_options)  # the caller's own options, refused as theirs
+    try:
+        config = EmbedConfig.from_record(info, **run_options)
+    except (ValueError, TypeError) as error:
+        raise type(error)(f"{folder / 'bank.json'}: the embedding model it records cannot be rebuilt: {error}; was bank.json "
+                          "edited? Its model is the one the bank's embeddings were made with") from None
     fitted = DatasetEquity.load(folder)
+    given = {k for k, v in (dataset_options or {}).items() if v is not None}
     dataset_options = source_options_for_scoring(bank.meta.get("source") or {}, dataset_options)
+    source = _read_source(source, dataset_options, sorted(set(dataset_options) - given - {"dataset"}), folder)
     work = folder if _writable(folder) else _work_folder(folder, out)
-    samples, new, result = embed_source(source, work, embed=config, dataset_options=dataset_options, progress=progress,
+    samples, new, result = embed_source(source, work, embed=config, progress=progress,
                                         errors_file="score_errors.csv", expected_model_id=info["id"])
     if result.interrupted:  # a table of the images done so far would pass for the whole source's
         raise KeyboardInterrupt(f"scoring interrupted after {result.embedded} new embeddings (kept in {work / 'store'}); "
@@ -156,6 +163,20 @@ def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
                 raise ValueError(f"the bank's samples were read with {key} {bank_value}; scoring with {key} {value} would put "
                                  f"the images in another space. Score with the bank's --{key.replace('_', '-')} (the default)")
     return given
+
+
+def _read_source(source, options: dict, from_bank: list, folder: Path):
+    """``source`` read with ``options``; an option it refuses that came from ``bank.json`` (not
+    from the caller) is said to come from there."""
+    from .sources import resolve_source
+
+    try:
+        return resolve_source(source, **options)
+    except (ValueError, TypeError) as error:
+        if not from_bank:
+            raise
+        raise type(error)(f"{error} (read with the bank's own source options {', '.join(from_bank)}, from {folder / 'bank.json'}; "
+                          "give them as options to read the new images otherwise)") from None
 
 
 def _writable(folder: Path) -> bool:

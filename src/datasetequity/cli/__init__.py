@@ -174,31 +174,64 @@ def _run_command(parser, args, argv) -> int:
         print(f"datasetequity: error: {printable(error.strerror)}", file=sys.stderr)
         return 3
     except StorageError as error:
-        out = getattr(args, "out", None)
-        kept = f"; what was embedded is kept in {printable(out)}: run the same command again to resume" if out else ""
-        print(f"datasetequity: error: {printable(error)}{kept}", file=sys.stderr)
+        print(f"datasetequity: error: {printable(error)}{_kept(args, ': run the same command again to resume')}", file=sys.stderr)
         return 3
     except OSError as error:
-        # An output that cannot be written: --out a file, a read-only folder, a full disk.
-        import errno
-
-        where = f"{printable(error.filename)}: " if error.filename else ""
-        hint = ""
-        if error.errno in (errno.ENOSPC, errno.EDQUOT):
-            hint = "; free some space and run the same command again (what was embedded is kept and reused)"
-        elif error.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
-            hint = "; write the outputs to a folder you may write to (--out)"
-        print(f"datasetequity: error: {where}{error.strerror or error}{hint}", file=sys.stderr)
+        print(f"datasetequity: error: {_os_error_text(error, args)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as interrupt:
-        out = getattr(args, "out", None)
         if interrupt.args:  # the command said what it kept
             print(f"datasetequity: {printable(interrupt.args[0])}; run the same command to resume", file=sys.stderr)
-            return 130
-        if args.command == "score":
+        elif args.command == "score":
             print(f"datasetequity: interrupted; nothing written (the new embeddings are kept in {printable(args.bank)}'s "
                   "store), run the same command to resume", file=sys.stderr)
-            return 130
-        kept = f"; what was embedded is kept in {printable(out)}, run the same command to resume" if out else ""
-        print(f"datasetequity: interrupted{kept}", file=sys.stderr)
+        else:
+            print(f"datasetequity: interrupted{_kept(args, ', run the same command to resume') or '; nothing was written'}",
+                  file=sys.stderr)
         return 130
+
+
+def _kept(args, then: str) -> str:
+    """What an interrupted or failed run keeps for the next one: the embeddings in ``--out``'s
+    store, when this command embeds and something was embedded; else nothing to say."""
+    from pathlib import Path
+
+    from .text import printable
+
+    out = getattr(args, "out", None)
+    if out is None or args.command not in _EMBEDDING_COMMANDS or not any(Path(out, "store").glob("*/shard-*.parquet")):
+        return ""
+    return f"; what was embedded is kept in {printable(out)}{then}"
+
+
+def _is_output(path, out) -> bool:
+    """Whether ``path`` is ``--out`` or inside it (or a temporary file beside it: ``.<name>.*``)."""
+    from pathlib import Path
+
+    if out is None:
+        return False
+    path, out = Path(path).absolute(), Path(out).absolute()
+    return path == out or out in path.parents or (path.parent == out.parent and path.name.startswith(f".{out.name}."))
+
+
+def _os_error_text(error: OSError, args) -> str:
+    """An input that cannot be read, or an output that cannot be written (a folder where a file
+    should be, a read-only folder, a full disk, the file size limit), in one line naming it."""
+    import errno
+
+    from .text import printable
+
+    out = getattr(args, "out", None)
+    output = error.filename is None or _is_output(error.filename, out)
+    if error.filename is not None:
+        where = f"{printable(error.filename)}: "
+    else:
+        where = f"writing into {printable(out)}: " if out is not None else ""
+    hint = ""
+    if error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        room = "raise the file size limit (ulimit -f)" if error.errno == errno.EFBIG else "free some space"
+        hint = f"; {room} and run the same command again{_kept(args, ' and reused')}"
+    elif error.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+        hint = ("; write the outputs to a folder you may write to (--out)" if output
+                else "; this input cannot be read: check its permissions")
+    return f"{where}{error.strerror or error}{hint}"

@@ -53,6 +53,10 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
         if not lists or not (pa.types.is_floating(kind.value_type) or pa.types.is_integer(kind.value_type)):
             raise TypeError(f"{path}: the 'embedding' column must hold lists of numbers (one vector per row), got {kind}")
         column = table.column("embedding").combine_chunks()
+        if column.null_count:
+            row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
+            raise ValueError(f"{path}: {column.null_count} row(s) have no embedding (a null value), the first is sample "
+                             f"{sample_ids[row]!r} (row {row}); every row needs a vector")
         lengths = np.asarray(column.value_lengths() if hasattr(column, "value_lengths") else [len(v) for v in column.to_pylist()])
         if len(column) and (lengths != lengths[0]).any():
             row = int(np.flatnonzero(lengths != lengths[0])[0])
