@@ -164,6 +164,14 @@ def test_manifest_and_webdataset_in_s3_and_a_missing_key(s3, tmp_path, capsys):
     pd.testing.assert_series_equal(remote_bank["likelihood"], local_bank["likelihood"])
 
 
+def test_a_brace_pattern_naming_a_missing_shard_in_s3_names_the_shard_and_the_pattern(s3, tmp_path, capsys):
+    pattern = "s3://photos/shards/train-{000000..000005}.tar"  # 3 shards exist
+    assert main(["analyze", pattern, "--dataset", "webdataset", "--out", str(tmp_path / "r"), *FAST]) == 2
+    err = capsys.readouterr().err
+    assert f"WebDataset shard not found: s3://photos/shards/train-000003.tar (named by the pattern '{pattern}')" in err, err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_missing_bucket_and_url_out_are_refused_by_name(s3, tmp_path, capsys):
     assert main(["analyze", "s3://no-such-bucket/photos", "--out", str(tmp_path / "r"), *FAST]) == 2
     assert "'s3://no-such-bucket/photos' does not exist (no such bucket or prefix)" in capsys.readouterr().err

@@ -168,6 +168,22 @@ def test_score_reads_objects_as_the_bank_did_and_places_each_on_itself(kitti, ki
         score(run, kitti, progress=False, dataset_options={"context_margin": 0.5})
 
 
+def test_score_refuses_whole_frames_against_objects_and_crops_against_frames(kitti, kitti_run, analyzed, sample_folder, tmp_path):
+    from datasetequity.score import score
+
+    run = tmp_path / "run"
+    shutil.copytree(kitti_run[0], run)
+    with pytest.raises(ValueError, match="the bank's samples are objects, the boxes of a kitti set cropped; images read as "
+                                         "folder would be whole frames"):
+        score(run, sample_folder / "night", progress=False, dataset_options={"dataset": "folder"})  # was scored, in another space
+    with pytest.raises(ValueError, match="scoring with --unit frame would compare whole frames"):
+        score(run, kitti, progress=False, dataset_options={"unit": "frame"})
+    frames = tmp_path / "frames"
+    shutil.copytree(analyzed.out, frames)
+    with pytest.raises(ValueError, match="the bank's samples are whole frames; scoring with --unit object would compare crops"):
+        score(frames, kitti, progress=False, dataset_options={"dataset": "kitti", "unit": "object"})  # was scored
+
+
 def test_coco_objects_are_the_annotations_pycocotools_reads(tmp_path, photos):
     from pycocotools.coco import COCO
 

@@ -61,12 +61,12 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
         if len(column) and (lengths != lengths[0]).any():
             row = int(np.flatnonzero(lengths != lengths[0])[0])
             raise ValueError(f"{path}: embeddings differ in length: {sample_ids[0]!r} has {lengths[0]}, {sample_ids[row]!r} has {lengths[row]}")
-        if column.null_count:
-            raise ValueError(f"{path}: {column.null_count} embedding(s) are null")
         matrix = column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), -1) if len(column) else np.empty((0, 0))
     elif suffix == ".npy":
         try:
             matrix = np.load(path, allow_pickle=allow_pickle)
+        except PermissionError:
+            raise  # an input that cannot be read, said as such (not as a bad matrix)
         except (ValueError, OSError, EOFError) as error:
             raise ValueError(f"{path} is not a readable .npy matrix of numbers: {error}") from None
         if not isinstance(matrix, np.ndarray) or matrix.ndim != 2:

@@ -142,7 +142,10 @@ class WebDatasetSource(Source):
         if is_url(str(shard)):
             fs, path = url_filesystem(str(shard))
             with reaching(str(shard), "read"):
-                info = fs.info(path)
+                try:
+                    info = fs.info(path)
+                except FileNotFoundError:
+                    raise FileNotFoundError(f"WebDataset shard not found: {shard} (named by the pattern {self.pattern!r})") from None
                 remember(str(shard), info)
                 return fs.open(path, "rb", block_size=8 * 2**20, cache_type="readahead"), int(info["size"])
         return open(shard, "rb"), Path(shard).stat().st_size
@@ -166,6 +169,13 @@ class WebDatasetSource(Source):
                     _refuse_compressed([str(shard)], named_tar=True)
                 with tarfile.open(fileobj=handle, mode="r|") as tar:
                     for info in tar:
+                        if info.issym() or info.islnk():
+                            # webdataset reads regular members only; a link is no sample's data, but it is said.
+                            kind = "a symbolic link" if info.issym() else "a hard link"
+                            self.skipped.append((printable_name(_key_and_suffix(info.name)[0] or info.name), relpath, "list",
+                                                 f"member {printable_name(info.name)} is {kind} (to {printable_name(info.linkname)}), "
+                                                 "not a file: WebDataset reads regular members only"))
+                            continue
                         if not info.isfile():
                             continue
                         if info.offset_data + info.size > size:
