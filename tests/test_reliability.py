@@ -456,14 +456,14 @@ def test_r3_2_an_interrupted_rerun_replaces_none_of_the_runs_outputs(sample_fold
     assert not (tmp_path / "x.pkl").exists()
 
 
-def test_r3_3_ctrl_c_during_embed_keeps_the_store_and_writes_no_sample_list(sample_folder, tmp_path):
+def test_r3_3_ctrl_c_during_embed_keeps_the_store_and_writes_no_sample_list(sample_folder, tmp_path, capsys):
     out = tmp_path / "emb"
     code, text = _interrupt_after_first_shard(out, "embed", sample_folder, "--out", out, "--export", tmp_path / "e.parquet", "--quiet", *_SLOW)
     assert code == 130 and "interrupted" in text, text[-2000:]
     assert not (out / "samples.parquet").exists() and not (tmp_path / "e.parquet").exists()
     assert _shards(out)  # the work is kept
-    with pytest.raises(SystemExit, match="not an 'embed' output folder"):  # no 8-sample bank from it
-        main(["cluster", str(out), "--out", str(tmp_path / "bank"), "--quiet"])
+    assert main(["cluster", str(out), "--out", str(tmp_path / "bank"), "--quiet"]) == 2  # no 8-sample bank from it
+    assert "not an 'embed' output folder" in capsys.readouterr().err
 
 
 def test_r3_4_a_bank_resaved_with_its_rows_reordered_still_scores_right(pca_run, tmp_path, sample_folder):

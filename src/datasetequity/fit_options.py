@@ -91,14 +91,14 @@ def _dof_text(text: str):
 
 
 def _gigabytes(text: str) -> int:
-    """--max-dbscan-gb: a finite number of GB > 0, as bytes."""
+    """--max-dbscan-gb: a finite number of GB, as bytes (the range is checked with the other options)."""
     try:
         value = float(text)
     except ValueError:
         value = float("nan")
-    if not (np.isfinite(value) and value > 0):
+    if not np.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected a finite number of GB > 0, got {text!r}")
-    return max(1, int(value * 1e9))
+    return int(value * 1e9)
 
 
 # numpy's and scikit-learn's seeds are 32-bit: a larger one fails only when the first random step runs.

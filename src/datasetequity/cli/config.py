@@ -104,6 +104,7 @@ def save_config(out: Path, args: argparse.Namespace, config=None) -> None:
 
     values = dict(vars(args))
     values.pop("weights", None)
+    values.pop("given", None)  # which flags were typed: not a setting
     if config is not None:
         values.update(asdict(config))
     from ..locations import is_url

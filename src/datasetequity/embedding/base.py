@@ -218,6 +218,11 @@ class EmbeddingBackend(abc.ABC):
         bundles), or None where none is (random weights, a library's own download cache)."""
         return self.checkpoint_file()
 
+    def weights_digest(self) -> str | None:
+        """The BLAKE2b of :meth:`weights_file` (computed once per file and process), or None."""
+        path = self.weights_file()
+        return None if path is None else checkpoint_digest(path)
+
     def _checkpoint_record(self) -> dict:
         path = self.checkpoint_file()
         if path is not None:

@@ -23,7 +23,6 @@ import threading
 from pathlib import Path
 
 from .agreement import cosines, probe_batch
-from .base import checkpoint_digest
 
 __all__ = ["MIN_COSINE", "OPSET", "GraphCacheError", "cache_folder", "onnx_session", "onnxruntime_available"]
 
@@ -58,8 +57,7 @@ def _graph_record(backend) -> dict:
     import onnxruntime
     import torch
 
-    weights = backend.weights_file()
-    return {"config": backend.config(), "weights_blake2b": checkpoint_digest(weights) if weights is not None else None,
+    return {"config": backend.config(), "weights_blake2b": backend.weights_digest(),
             "opset": OPSET, "exporter": f"torch {torch.__version__} (TorchScript exporter)", "torch": torch.__version__,
             "onnxruntime": onnxruntime.__version__}
 
