@@ -144,3 +144,26 @@ def test_the_object_benchmark_pastes_each_digit_into_its_box_and_writes_a_coco_s
             for m, c, r in (("(a) no weights", 0.9, 0.1), ("(d) oracle", 0.8, 0.5), ("x", 0.89, 0.3))]
     by = {r["method"]: r for r in summarise(rows)}
     assert by["x"]["share_of_gain"] == pytest.approx(0.5) and by["x"]["common_delta"] == pytest.approx(-0.01)
+
+
+def test_the_screening_scripts_global_term_and_tail_probability_are_what_they_say():
+    import numpy as np
+    from sklearn.neighbors import NearestNeighbors
+
+    screen = _benchmark_module("screen")
+    rng = np.random.default_rng(0)
+    space = rng.normal(size=(300, 6))
+    # K-th nearest other sample, every sample a reference (n below the reference size): scikit-learn's.
+    k = int(round(0.15 * 300))
+    expected = NearestNeighbors(n_neighbors=k + 1).fit(space).kneighbors(space)[0][:, k]
+    np.testing.assert_allclose(screen.kth_reference_distance(space, 0.15, block=64), expected, rtol=1e-9)
+    # Against a seeded subset of 100 references, a query's own entry left out when it is one.
+    subset = np.sort(np.random.default_rng(3).choice(300, size=100, replace=False))
+    got = screen.kth_reference_distance(space, 0.15, reference_size=100, seed=3)
+    mine = np.linalg.norm(space[:, None] - space[subset][None], axis=2)
+    mine[np.flatnonzero(np.isin(np.arange(300), subset)), np.arange(100)] = np.inf
+    np.testing.assert_allclose(got, np.sort(mine, axis=1)[:, 14], rtol=1e-9)
+    values = np.array([0.2, 0.5, 0.2, 1.0])
+    assert screen.tail_probability(values).tolist() == [0.5, 0.75, 0.5, 1.0]  # the share at least as rare
+    peers = screen.best_peers()
+    assert len(peers) == 3 * 24 and all(0 <= v <= 1 for v in peers.values())
