@@ -33,15 +33,27 @@ def _add_fit_flags(parser: argparse.ArgumentParser) -> None:
                            help=text)
 
 
+def preset_flags(name: str) -> str:
+    """A preset's options as the flags that set them (the --defaults help reads the table, so it
+    cannot leave one out)."""
+    from ..presets import preset_options
+
+    words = []
+    for key, value in preset_options(name).items():
+        flag = "--" + key.replace("_", "-")
+        words.append((flag if value else f"--no-{key.replace('_', '-')}") if isinstance(value, bool) else f"{flag} {value:g}"
+                     if isinstance(value, float) else f"{flag} {value}")
+    return " ".join(words)
+
+
 def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
     from ..presets import PRESETS
 
     # Not --preset: that flag is resnet101's preprocessing preset (EmbedConfig).
     parser.add_argument("--defaults", choices=tuple(PRESETS), default=None,
-                        help="a named set of defaults (datasetequity.presets): paper is the paper's --likelihood cluster "
-                             "--noise-policy group --no-normalize-embeddings --eta 1 --gamma 5; flags and config keys given explicitly win "
-                             "(default: tuned, --likelihood multiscale_groups --normalize-embeddings --eta 0.1 --gamma 2, chosen by the benchmarks: "
-                             "docs/method.md#defaults)")
+                        help=f"a named set of defaults (datasetequity.presets): paper is the paper's {preset_flags('paper')}; "
+                             "flags and config keys given explicitly win (default: tuned, "
+                             f"{preset_flags('tuned')}, chosen by the benchmarks: docs/method.md#defaults)".replace("%", "%%"))
 
 
 def _add_source_flags(parser: argparse.ArgumentParser) -> None:
