@@ -49,18 +49,18 @@ def _interrupts_held_while_starting():
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
-# The large libraries a command imports on its way (an interrupt that lands inside an import can
-# be swallowed by importlib's own callbacks), loaded while Ctrl-C is held.
+# The commands that embed images (and keep what they embedded in --out's store).
 _EMBEDDING_COMMANDS = ("analyze", "embed", "score")
 
 
 def _load_what_the_command_needs(command: str) -> None:
+    """The libraries every command imports on its way (numpy, pandas, pyarrow, scikit-learn, scipy:
+    an interrupt inside their imports gave a traceback, or was swallowed by importlib's callbacks),
+    loaded while Ctrl-C is held. torch is not: a rerun that finds every embedding stored never
+    loads it (about 1.5 s here), and an interrupt while it loads is the command's, exit 130."""
     import importlib
 
-    names = ["datasetequity.pipeline", "pyarrow.parquet"]
-    if command in _EMBEDDING_COMMANDS:
-        names += ["torch", "onnxruntime"]
-    for name in names:
+    for name in ("datasetequity.pipeline", "pyarrow.parquet"):
         try:
             importlib.import_module(name)
         except ImportError:
