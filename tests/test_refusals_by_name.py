@@ -101,7 +101,8 @@ def test_a_coco_set_without_annotations_says_it_has_no_boxes(tmp_path, photos, c
     annotations.write_text(json.dumps({**data, "annotations": []}))
     assert main(["analyze", str(images), "--dataset", "coco", "--annotations", str(annotations), "--unit", "object",
                  "--out", str(tmp_path / "run"), *QUICK]) == 2
-    assert "annotations of" in capsys.readouterr().err and "hold no boxes to embed as objects"
+    err = _one_line(capsys.readouterr().err)
+    assert f"the coco annotations of {images} hold no boxes to embed as objects (--unit object)" in err, err
 
 
 # -- export options and output folders ---------------------------------------------------------
