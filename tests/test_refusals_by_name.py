@@ -375,3 +375,12 @@ def test_ctrl_c_while_the_command_line_starts_is_one_line_and_exit_130(sample_fo
     line = _one_line(err.split("\r")[-1] if "\r" in err else err)
     assert line.startswith("datasetequity: interrupted"), err
     assert "Exception ignored" not in err and "KeyboardInterrupt" not in err
+
+
+@pytest.mark.subprocess
+def test_the_lightning_module_imports_without_lightning_and_names_the_extra_when_used():
+    code = ("import sys; sys.modules['lightning'] = sys.modules['lightning.pytorch'] = sys.modules['pytorch_lightning'] = None\n"
+            "import datasetequity.torch.lightning as module\n"  # the doctests collect it without the extra
+            "try:\n    module.EquityWeightMonitor\nexcept ImportError as error:\n    print('REFUSED', error)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "REFUSED" in done.stdout and "lightning" in done.stdout, done.stderr[-2000:]
