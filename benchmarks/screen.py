@@ -149,6 +149,17 @@ def _rank_min_discounted(lof_discount: float, lof_k: int = 10, global_share: flo
     return candidate
 
 
+def _lead_with(lof_power: float, global_scale: float = 0.7):
+    """The lead's raw lower-of, with LOF's power and G's scale changed."""
+    def candidate(space, seed):
+        default = _terms(space, seed)[0]
+        lof = np.minimum(1.0, 1.0 / _lof(space, 10)) ** lof_power
+        glob = np.minimum(1.0, global_term(space, seed=seed) * 0.7 / global_scale)
+        return np.minimum.reduce([default, lof, glob])
+
+    return candidate
+
+
 def _alone(index):
     return lambda space, seed: _terms(space, seed)[index]
 
@@ -157,7 +168,8 @@ CANDIDATES = {"default": cand_default, "lead": cand_lead, "rank_min": cand_rank_
               "rank_fisher": cand_rank_fisher, "lof10_alone": _alone(1), "global_alone": _alone(2),
               "rank_min_default_global": _rank_min_of("default", "global"), "rank_min_default_lof": _rank_min_of("default", "lof"),
               **{f"rank_min_lof_x{c:g}": _rank_min_discounted(c) for c in (2, 4, 8)},
-              **{f"rank_min_lof{k}_x{c:g}_g{g:g}": _rank_min_discounted(c, k, g) for k in (10, 20) for c in (1, 2) for g in (0.1, 0.15, 0.3)}}
+              **{f"rank_min_lof{k}_x{c:g}_g{g:g}": _rank_min_discounted(c, k, g) for k in (10, 20) for c in (1, 2) for g in (0.1, 0.15, 0.3)},
+              **{f"lead_lofpow{p:g}_gscale{g:g}": _lead_with(p, g) for p in (0.5, 1, 2, 4) for g in (0.6, 0.7, 0.8)}}
 
 
 # ---- scoring -----------------------------------------------------------------------------------------
