@@ -41,8 +41,10 @@ def preset_flags(name: str) -> str:
     words = []
     for key, value in preset_options(name).items():
         flag = "--" + key.replace("_", "-")
-        words.append((flag if value else f"--no-{key.replace('_', '-')}") if isinstance(value, bool) else f"{flag} {value:g}"
-                     if isinstance(value, float) else f"{flag} {value}")
+        if isinstance(value, bool):
+            words.append(flag if value else flag.replace("--", "--no-", 1))
+        else:
+            words.append(f"{flag} {value:g}" if isinstance(value, float) else f"{flag} {value}")
     return " ".join(words)
 
 

@@ -62,14 +62,13 @@ def _graph_record(backend) -> dict:
             "onnxruntime": onnxruntime.__version__}
 
 
-def _graph_key(backend) -> str:
-    return hashlib.blake2b(json.dumps(_graph_record(backend), sort_keys=True).encode(), digest_size=8).hexdigest()
-
-
-def graph_path(backend) -> Path:
-    """Where ``backend``'s exported graph is cached (its record beside it, ``.json``)."""
+def graph_path(backend, record: dict | None = None) -> Path:
+    """Where ``backend``'s exported graph is cached (its record beside it, ``.json``), keyed by
+    its :func:`_graph_record` (``record``, when the caller has it already)."""
+    record = _graph_record(backend) if record is None else record
+    key = hashlib.blake2b(json.dumps(record, sort_keys=True).encode(), digest_size=8).hexdigest()
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in backend.name)
-    return cache_folder() / f"{safe}-{backend.preprocess.size}-{_graph_key(backend)}.onnx"
+    return cache_folder() / f"{safe}-{backend.preprocess.size}-{key}.onnx"
 
 
 @contextlib.contextmanager
@@ -146,7 +145,7 @@ def _record_path(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
-def _verified(backend, path: Path) -> bool:
+def _verified(backend, path: Path, inputs: dict) -> bool:
     """Whether the cached graph at ``path`` is the one exported for ``backend``: its record beside it
     names the same inputs and the graph's bytes have the digest recorded at export. A missing,
     foreign, edited or truncated graph (or record) is not, and is exported again, with a warning."""
@@ -159,7 +158,7 @@ def _verified(backend, path: Path) -> bool:
     why = None
     try:
         record = json.loads(_record_path(path).read_text(encoding="utf-8"))
-        if record.get("inputs") != json.loads(json.dumps(_graph_record(backend))):
+        if record.get("inputs") != json.loads(json.dumps(inputs)):  # as JSON reads it back (tuples are lists)
             why = "it was exported from other weights, preprocessing or versions"
         elif record.get("graph_blake2b") != file_blake2b(path):
             why = "its bytes are not those exported (changed or truncated)"
@@ -173,12 +172,12 @@ def _verified(backend, path: Path) -> bool:
     return False
 
 
-def _export_into_cache(backend, path: Path) -> None:
+def _export_into_cache(backend, path: Path, inputs: dict) -> None:
     from .._io import file_blake2b, write_json_atomic
 
     try:
         _export(backend, path)
-        write_json_atomic(_record_path(path), {"inputs": _graph_record(backend), "graph_blake2b": file_blake2b(path)})
+        write_json_atomic(_record_path(path), {"inputs": inputs, "graph_blake2b": file_blake2b(path)})
     except (GraphCacheError, ValueError, ImportError):
         raise
     except OSError as error:
@@ -194,11 +193,12 @@ def onnx_session(backend, threads: int):
     from .._optional import require
 
     require("onnxruntime", "onnx")  # a core dependency; missing only where a platform has no wheel
-    path = graph_path(backend)
+    inputs = _graph_record(backend)
+    path = graph_path(backend, inputs)
     with _LOCK:
         key = (str(path), int(threads))
         if key not in _SESSIONS:
-            if not _verified(backend, path):
-                _export_into_cache(backend, path)
+            if not _verified(backend, path, inputs):
+                _export_into_cache(backend, path, inputs)
             _SESSIONS[key] = _open(path, threads)
         return _SESSIONS[key]

@@ -138,14 +138,10 @@ def embed_samples(source, out, config: EmbedConfig, *, dataset_options=None, pro
     for row in getattr(source, "skipped", []):
         _skip(result.errors, *row)
     if not samples:
-        looked = f" (looked for {', '.join(source.extensions)})" if getattr(source, "extensions", None) else ""
         errors_path = out / (errors_file or "errors.csv")
-        unlisted = f"; {len(result.errors)} input(s) could not be listed, see {errors_path}" if result.errors else ""
         if result.errors:
             write_errors(errors_path, result.errors)
-        if hasattr(source, "nothing_listed"):
-            raise ValueError(source.nothing_listed(errors_path))
-        raise ValueError(f"no images found in {source.root}{looked}{unlisted}")
+        raise ValueError(source.nothing_listed(errors_path, len(result.errors)))
     image_fps, locator = _fingerprint_images(samples, out, result.errors)
     result.timings["ingest"] = time.perf_counter() - start
 

@@ -216,6 +216,13 @@ class Source(abc.ABC):
         """What to record about this source in ``bank.json``."""
         return {"name": self.name, "root": self.root if isinstance(self.root, str) else str(self.root.resolve())}
 
+    def nothing_listed(self, errors_path, unlisted: int) -> str:
+        """Why the source listed no sample, for the error that says so (``unlisted``: the inputs
+        recorded as not listable, in ``errors_path``)."""
+        looked = f" (looked for {', '.join(self.extensions)})" if getattr(self, "extensions", None) else ""
+        why = f"; {unlisted} input(s) could not be listed, see {errors_path}" if unlisted else ""
+        return f"no images found in {self.root}{looked}{why}"
+
     def _relpath(self, path) -> str:
         if isinstance(self.root, str):  # a URL: relative to the root's prefix when under it
             prefix = self.root.rstrip("/") + "/"

@@ -248,12 +248,12 @@ class HFSource(Source):
         file in neither place is a FileNotFoundError naming both (the row is recorded as skipped)."""
         from ..locations import is_url
 
-        folder = (self.root if self.root.is_dir() else self.root.parent).resolve()
+        folder, working = self._bases
         if is_url(text):
             raise ValueError(f"{data_file} row {row}: image path {text!r} is a URL; only local image files are read from "
                              "Hugging Face datasets (store the bytes in the dataset instead)")
         path = Path(text)
-        bases = [folder] if path.is_absolute() else [folder, Path.cwd().resolve()]
+        bases = [folder] if path.is_absolute() else [folder, working]
         candidates = [((path if path.is_absolute() else base / path).resolve(), base) for base in bases]
         resolved, base = next((c for c in candidates if c[0].is_file()), candidates[0])
         if not self.allow_outside_root and not resolved.is_relative_to(base):
@@ -275,6 +275,8 @@ class HFSource(Source):
                           "dataset is rebuilt or shuffled. Pass --id-column NAME to key the bank by a stable id.", UserWarning,
                           stacklevel=2)
         samples, position = [], 0
+        # Where relative image paths are looked for, resolved once for the listing (not per row).
+        self._bases = ((self.root if self.root.is_dir() else self.root.parent).resolve(), Path.cwd().resolve())
         columns = ([self.id_column] if self.id_column else []) + self.metadata_columns
         for path in self.files:
             table, groups, rows, nulls, image_paths = self._read(path, columns)

@@ -92,8 +92,9 @@ class ObjectSource(Source):
         self.frames, self.context_margin, self.min_box_size = frames, float(context_margin), float(min_box_size)
         self.name = frames.name
 
-    def nothing_listed(self, errors_path) -> str:
-        """Why there is no object to embed, for the error that says so."""
+    def nothing_listed(self, errors_path, unlisted: int) -> str:
+        """Why there is no object to embed: every box refused (with the most telling reason), or
+        annotations with no boxes."""
         refused = [row for row in self.skipped if row[2] == "objects"]
         if not refused:
             return f"the {self.name} annotations of {self.root} hold no boxes to embed as objects (--unit object)"

@@ -8,6 +8,7 @@ stable per-image id of its own.
 
 from __future__ import annotations
 
+from collections import Counter
 
 from .base import ParquetImage, Sample, Source
 from .objects import FrameObject
@@ -131,9 +132,10 @@ def _objects(source: WaymoSource) -> list[FrameObject]:
     wanted = {WAYMO_CAMERAS[c] for c in source.cameras}
     objects = []
     boxed = {path.name for path in folder.glob("*.parquet")}
+    images_per_file = Counter(frame.path for frame in frames.values())  # once, not a pass over the frames per file
     for path in sorted(source.folder.glob("*.parquet")):
         if path.name not in boxed:
-            count = sum(1 for frame in frames.values() if frame.path == path)
+            count = images_per_file[path]
             source.skipped.append((path.stem, source._relpath(path), "objects", f"no camera_box file {folder / path.name} for this "
                                    f"segment: the boxes of its {count} camera image(s) are not in the bank"))
     for path in sorted(folder.glob("*.parquet")):
