@@ -1,0 +1,77 @@
+"""The README's commands run as written: each command of its Datasets table, on a fake of that
+dataset's layout laid out where the command looks (``/data/...`` under a temporary folder, the
+command's relative paths in the working folder). A flag renamed or a required one left out (the
+table's commands once all lacked ``--out``) fails here."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import shutil
+from pathlib import Path
+
+import pytest
+from fakes import make_bdd100k, make_coco, make_hf, make_kitti, make_nuscenes, make_waymo, make_webdataset
+
+from datasetequity import LikelihoodBank
+from datasetequity.cli import main
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+# Added to every command: no report and a PCA picture keep each run to seconds; nothing else changes.
+QUICK = ["--quiet", "--no-report", "--projection", "pca"]
+
+
+def datasets_table_commands() -> dict[str, str]:
+    """The Datasets table's command of each dataset, its optional ``[...]`` parts left out."""
+    section = README.read_text(encoding="utf-8").split("### Datasets", 1)[1].split("\n### ", 1)[0]
+    commands = {}
+    for line in section.splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split(" | ")]
+        if len(cells) < 2 or not cells[1].startswith("`analyze "):
+            continue
+        command = re.match(r"`([^`]*)`", cells[1]).group(1)
+        commands[cells[0]] = re.sub(r"\s*\[[^\]]*\]", "", command).replace("\\|", "|")
+    return commands
+
+
+def test_the_table_lists_every_dataset_with_a_command():
+    assert set(datasets_table_commands()) == {"KITTI 3D", "nuScenes", "Waymo v2", "BDD100K", "COCO",
+                                              "Hugging Face `datasets` (saved locally)", "WebDataset", "object storage"}
+
+
+@pytest.fixture(scope="module")
+def layouts(tmp_path_factory, photos):
+    """Every fake where the table's commands look for it: ``<root>/data/...`` for the absolute
+    paths, the relative ones (``annotations/``, ``./my_dataset``, ``shards/``) in ``root``."""
+    root = tmp_path_factory.mktemp("docs")
+    data = root / "data"
+    make_kitti(data, photos)
+    make_nuscenes(data, photos, version="v1.0-trainval")
+    make_waymo(data, photos)
+    make_bdd100k(data, photos)
+    images, annotations, _ = make_coco(root / "coco_fake", photos)
+    (data / "coco").mkdir()
+    shutil.move(str(images), data / "coco" / "train2017")
+    (root / "annotations").mkdir()
+    shutil.move(str(annotations), root / "annotations" / "instances_train2017.json")
+    make_hf(root / "hf_fake", photos)
+    shutil.copytree(root / "hf_fake" / "disk", root / "my_dataset")
+    make_webdataset(root / "shards", photos)
+    return root
+
+
+@pytest.mark.parametrize("dataset", ["KITTI 3D", "nuScenes", "Waymo v2", "BDD100K", "COCO", "Hugging Face `datasets` (saved locally)",
+                                     "WebDataset"])
+def test_each_datasets_table_command_runs_as_written(dataset, layouts, monkeypatch):
+    command = datasets_table_commands()[dataset]
+    if dataset == "nuScenes":
+        pytest.importorskip("nuscenes", reason="--split train reads the scene lists of nuscenes-devkit (pip install --no-deps "
+                                               "nuscenes-devkit; the test command installs it)")
+    if dataset == "WebDataset":  # the fake has 3 shards where the example names 100
+        assert "{000000..000099}" in command
+        command = command.replace("{000000..000099}", "{000000..000002}")
+    monkeypatch.chdir(layouts)
+    args = [word.replace("/data/", f"{layouts}/data/", 1) if word.startswith("/data/") else word for word in shlex.split(command)]
+    assert main([*args, *QUICK]) == 0, command
+    out = layouts / args[args.index("--out") + 1]
+    assert len(LikelihoodBank.load(out)) > 0
