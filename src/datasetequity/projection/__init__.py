@@ -196,15 +196,16 @@ def _duplicate_rows(embeddings: np.ndarray, normalize: bool = False):
 
     from .pca import unit_rows
 
-    digests = np.empty(embeddings.shape[0], dtype="S16")
-    for start in range(0, embeddings.shape[0], 65536):
-        block = np.ascontiguousarray(embeddings[start:start + 65536])
+    n = embeddings.shape[0]
+    digests = np.empty(n, dtype="S16")
+    block_rows = 8192  # a 1280-d float32 block is 42 MB: the normalised copy adds little to the peak
+    for start in range(0, n, block_rows):
+        block = np.ascontiguousarray(embeddings[start:start + block_rows])
         if normalize:
             block = np.ascontiguousarray(unit_rows(block))
         digests[start:start + len(block)] = [hashlib.blake2b(row.tobytes(), digest_size=16).digest() for row in block]
-    rows = embeddings
     _, first, inverse = np.unique(digests, return_index=True, return_inverse=True)
-    if len(first) == rows.shape[0]:
+    if len(first) == n:
         return None, None
     order = np.argsort(first)  # first-seen order keeps the seeded steps independent of sorting
     rank = np.empty_like(order)
