@@ -20,7 +20,7 @@ def test_analyze_end_to_end_on_real_photos(sample_folder, tmp_path, capsys):
     assert main(["analyze", str(sample_folder), "--out", str(out), "--seed", "0"]) == 0
     printed = capsys.readouterr().out
     for field in ("samples            45", "embedded           0 new, 45 reused", "clusters", "noise fraction",
-                  "eps ", "likelihood         multiscale_groups: min", "rarest samples     night/", "rarest clusters",
+                  "eps ", "likelihood         calibrated: min", "rarest samples     night/", "rarest clusters",
                   "time per stage", "bank"):
         assert field in printed
     bank = LikelihoodBank.load(out)
@@ -42,7 +42,7 @@ def test_verbose_logs_stages_choices_and_skipped_inputs_and_the_api_stays_silent
     assert "datasetequity: fit" not in capfd.readouterr().err  # silent without -v
     assert main(["analyze", str(folder), "--out", str(tmp_path / "run"), "-v"]) == 0
     logged = capfd.readouterr().err
-    for line in ("datasetequity: fit: 12 samples x 1280 features; likelihood multiscale_groups",
+    for line in ("datasetequity: fit: 12 samples x 1280 features; likelihood calibrated",
                  "datasetequity: chosen: tsne_max_samples 1000, tsne_theta 0.8 (t-SNE only draws the picture)",
                  "datasetequity: skipped broken.jpg (decode)", "datasetequity: embedded 0 image(s)", "datasetequity: projected (tsne3d)",
                  "datasetequity: clustered with dbscan (eps ", "datasetequity: bank of 12 samples written to"):
@@ -292,7 +292,7 @@ def test_defaults_paper_is_the_papers_pipeline_and_explicit_options_win(tmp_path
     assert main(["cluster", emb, "--out", str(tmp_path / "mixed"), "--config", str(tmp_path / "c.toml"),
                  "--likelihood", "density", "--quiet"]) == 0
     params = {name: LikelihoodBank.load(tmp_path / name).meta["parameters"] for name in ("tuned", "paper", "mixed")}
-    assert (params["tuned"]["likelihood"], params["tuned"]["cluster"], params["tuned"]["noise_policy"]) == ("multiscale_groups", "auto", "singleton")
+    assert (params["tuned"]["likelihood"], params["tuned"]["cluster"], params["tuned"]["noise_policy"]) == ("calibrated", "auto", "singleton")
     assert (params["paper"]["likelihood"], params["paper"]["cluster"], params["paper"]["noise_policy"]) == ("cluster", "dbscan", "group")
     assert params["tuned"]["normalize_embeddings"] is True and params["paper"]["normalize_embeddings"] is False
     assert params["mixed"]["normalize_embeddings"] is False  # the preset's, kept under the config's other keys

@@ -96,7 +96,7 @@ def test_coco_analyze_skips_bad_images_and_exports_into_a_copy(coco, tmp_path, c
         likelihood = bank.loc[str(image["id"]), "likelihood"] if str(image["id"]) in bank.index else 1.0
         assert image["datasetequity"]["likelihood"] == likelihood
         assert image["datasetequity"]["weight"] == pytest.approx((0.5 + (1 - likelihood) ** 3) / 1.5)
-    assert exported["datasetequity"]["filled"] == 2 and exported["datasetequity"]["estimator"] == "multiscale_groups"
+    assert exported["datasetequity"]["filled"] == 2 and exported["datasetequity"]["estimator"] == "calibrated"
     assert json.loads(annotations.read_text()) == data  # the original is untouched
     # A kill mid-run resumes to the same bank.
     command = ["analyze", str(images), "--dataset", "coco", "--annotations", str(annotations), *FAST]

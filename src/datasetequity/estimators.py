@@ -18,8 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .likelihood import (GROUP_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood, group_likelihood, linked_group_sizes,
-                         multiscale_likelihood, mutual_groups)
+from .calibration import calibrated_likelihood
+from .likelihood import (FREQUENCY_SHARE, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, LOF_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood,
+                         distance_summary, far_likelihood, frequency_likelihood, group_likelihood, linked_group_sizes,
+                         local_outlier_likelihood, multiscale_likelihood, mutual_groups, reference_reachability_density)
 
 __all__ = ["ESTIMATORS", "ESTIMATOR_COLUMNS", "ESTIMATOR_MEANINGS", "Estimator", "LIKELIHOOD_ESTIMATORS", "LOWER_OF",
            "NeighbourhoodEstimator", "NeighbourhoodLikelihoods", "every_likelihood", "neighbourhood_likelihoods", "reads_clusters"]
@@ -63,22 +65,26 @@ class LowerOf(Estimator):
 
 @dataclass(frozen=True)
 class ReferenceNeighbours:
-    """The reference samples' own nearest other reference samples (``k`` columns, nearest first)."""
+    """The reference samples' own nearest other reference samples (``k`` columns, nearest first),
+    and their coordinates (``points``)."""
 
     distances: np.ndarray
     indices: np.ndarray
     count: int
     k: int
+    points: np.ndarray
 
 
 @dataclass(frozen=True)
 class NeighbourChunk:
     """Some samples' nearest reference samples; ``own[i]``: sample i's position among the
-    references (a fitted reference sample, whose own entry was left out), -1 for any other."""
+    references (a fitted reference sample, whose own entry was left out), -1 for any other;
+    ``points``: the samples' coordinates."""
 
     distances: np.ndarray
     indices: np.ndarray
     own: np.ndarray
+    points: np.ndarray
 
 
 class NeighbourhoodEstimator(Estimator, abc.ABC):
@@ -192,6 +198,96 @@ class Groups(NeighbourhoodEstimator):
                                                 "groups_of_min_size": int(np.sum(group_sizes >= self.min_group))}})
 
 
+class LocalOutlier(NeighbourhoodEstimator):
+    name = "lof"
+    meaning = ("min(1, 1/LOF): the density of the sample's neighbours over its own (scikit-learn's local outlier factor, "
+               "k = 10); low for an image unlike its own neighbours, such as glare on one digit")
+
+    def __init__(self, k: int = LOF_K):
+        self.k = int(k)
+
+    @classmethod
+    def from_options(cls, options: dict) -> "LocalOutlier":
+        return cls(options.get("lof_k", LOF_K))
+
+    def neighbours(self, n_reference: int) -> int:
+        return self.k
+
+    def prepare(self, reference: ReferenceNeighbours) -> Measurement:
+        k = min(self.k, reference.k)
+        density = reference_reachability_density(reference.distances, reference.indices, k)
+        return Measurement(lambda chunk: {self.name: local_outlier_likelihood(chunk.distances, chunk.indices, reference.distances,
+                                                                             density, k)}, {"lof": {"k": k}})
+
+
+class Global(NeighbourhoodEstimator):
+    """Two terms from each sample's distances to every reference sample, in blocks: how far it is
+    from most of the data (``global``) and how many references lie within the typical radius
+    (``frequency``). Neither keeps a neighbour list."""
+
+    name = "global"
+    meaning = ("how far the sample's K-th nearest neighbour is (K = 15% of the samples), against the median sample's "
+               "(1 up to 1.43 times the median): low for a group of its own holding up to a tenth of the data, such as night frames")
+
+    def __init__(self, share: float = GLOBAL_SHARE, scale: float = GLOBAL_SCALE, frequency_share: float = FREQUENCY_SHARE):
+        self.share, self.scale, self.frequency_share = float(share), float(scale), float(frequency_share)
+
+    def neighbours(self, n_reference: int) -> int:
+        return 1  # it reads distances to every reference, not the shared neighbour lists
+
+    def alone(self, count: int) -> dict:
+        return {self.name: np.ones(count), "frequency": np.ones(count)}
+
+    def prepare(self, reference: ReferenceNeighbours) -> Measurement:
+        m = reference.count
+        k, k_frequency = (max(1, min(m - 1, round(share * m))) for share in (self.share, self.frequency_share))
+        own = np.arange(m)
+        kth, _ = distance_summary(reference.points, reference.points, own, (k, k_frequency))
+        typical, radius = float(np.median(kth[:, 0])), float(np.median(kth[:, 1]))
+        far, count = distance_summary(reference.points, reference.points, own, (k,), radius)
+        typical_count = float(np.median(count))
+        kept = {"far": far[:, 0], "count": count}
+
+        def measure(chunk):
+            far, count = np.empty(len(chunk.own)), np.empty(len(chunk.own), dtype=np.int64)
+            mine = chunk.own >= 0  # a fitted reference sample: measured above
+            far[mine], count[mine] = kept["far"][chunk.own[mine]], kept["count"][chunk.own[mine]]
+            if not mine.all():
+                others, others_count = distance_summary(chunk.points[~mine], reference.points, chunk.own[~mine], (k,), radius)
+                far[~mine], count[~mine] = others[:, 0], others_count
+            return {self.name: far_likelihood(far, typical, self.scale), "frequency": frequency_likelihood(count, typical_count)}
+
+        return Measurement(measure, {"global": {"k": k, "share": self.share, "scale": self.scale, "typical_distance": typical},
+                                     "frequency": {"k": k_frequency, "share": self.frequency_share, "radius": radius,
+                                                   "typical_count": typical_count}})
+
+
+class MeasuredWith(Estimator):
+    """An estimator whose likelihood another estimator's measurement returns beside its own."""
+
+    def __init__(self, name: str, measured_by: str, meaning: str):
+        self.name, self.measured_by, self.meaning = name, measured_by, meaning
+
+
+class Calibrated(Estimator):
+    """The default: its terms calibrated against each other and its values against a count
+    (:func:`.calibration.calibrated_likelihood`)."""
+
+    name = "calibrated"
+    meaning = ("about how many samples look like this one, against a typical sample (0.3: about 30% as many; 1: as many or "
+               "more): the samples are ranked by the rarest of three terms (multiscale_groups, lof, global), each as the share "
+               "of samples at least as rare by it, and each rank is given the mean frequency of the samples ranked alike")
+    terms = ("multiscale_groups", "global", "lof")
+    # LOF's tail holds the most ordinary images (any sample at the edge of a digit's cloud): its
+    # tail probability counts twice as large (benchmarks/results/screen.md: worst gap -0.091
+    # against -0.128 counted once, -0.161 four times).
+    discounts = {"lof": 2.0}
+
+    def calibrate(self, values: dict, reference_values: dict) -> tuple[np.ndarray, dict]:
+        return calibrated_likelihood({t: values[t] for t in self.terms}, {t: reference_values[t] for t in self.terms},
+                                     self.discounts, reference_values["frequency"])
+
+
 ESTIMATORS: dict[str, Estimator] = {estimator.name: estimator for estimator in (
     ClusterSizes(),
     Density(),
@@ -204,6 +300,12 @@ ESTIMATORS: dict[str, Estimator] = {estimator.name: estimator for estimator in (
     LowerOf("combined", ("cluster", "multiscale"),
             "the lower of cluster (its cluster's size over the largest cluster's) and multiscale (the k-NN density against "
             "the median's, at several scales)"),
+    LocalOutlier(),
+    Global(),
+    MeasuredWith("frequency", "global",
+                 "how many samples lie within the typical radius of this one (the median sample's distance to its K-th nearest "
+                 "neighbour, K = 30% of the samples), against the median sample's number: 0.3 reads 30% as many look-alikes"),
+    Calibrated(),
 )}
 # Views of the registry, for the callers that take names (docs/method.md says what each is).
 LIKELIHOOD_ESTIMATORS = tuple(ESTIMATORS)
@@ -262,39 +364,61 @@ def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=
                               seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None,
                               group_k: int = GROUP_K, min_group: int = MIN_GROUP) -> NeighbourhoodLikelihoods:
     """Every registered neighbourhood estimator's likelihood of every row of ``space`` (or of
-    ``queries``, new samples measured against ``space`` without refitting), from one search.
+    ``queries``, new samples measured against ``space`` without refitting), from one search, and
+    the calibrated likelihood made from them.
 
     Neighbours are counted among a seeded reference subset of ``reference_size`` samples
     (every sample when there are fewer), so memory and time grow linearly with N: each
     sample's ``K`` nearest references are found in chunks and only what the estimators keep is
-    kept. The reference radii, the typical density and the mutual-neighbour groups come from the
-    reference samples alone, so a new sample gets what it would have got as one of the
-    fitted ones: the groups of the references it would be mutual neighbours with.
+    kept. The reference radii, the typical density, the mutual-neighbour groups and the
+    calibration come from the reference samples alone, so a new sample gets what it would have
+    got as one of the fitted ones: the groups of the references it would be mutual neighbours with.
     """
     options = {"density_k": density_k, "scales": scales, "group_k": group_k, "min_group": min_group}
     estimators = [type(e).from_options(options) for e in ESTIMATORS.values() if isinstance(e, NeighbourhoodEstimator)]
+    calibrated = [e for e in ESTIMATORS.values() if isinstance(e, Calibrated)]
     space = np.ascontiguousarray(space, dtype=np.float32)
     n = space.shape[0]
     count = n if queries is None else len(queries)
     if n < 2:
-        return NeighbourhoodLikelihoods({k: v for e in estimators for k, v in e.alone(count).items()}, {"skipped": f"only {n} samples"})
+        alone = {k: v for e in estimators for k, v in e.alone(count).items()}
+        return NeighbourhoodLikelihoods({**alone, **{e.name: np.ones(count) for e in calibrated}}, {"skipped": f"only {n} samples"})
     m = min(n, int(reference_size))
     reference = np.arange(n) if m == n else np.sort(np.random.default_rng(seed).choice(n, size=m, replace=False))
     k_needed = int(max(1, min(m - 1, max(e.neighbours(m) for e in estimators))))
     from .knn import knn
 
-    ref_distances, ref_indices, used_backend = knn(space[reference], k_needed, backend=backend)
-    measurements = [e.prepare(ReferenceNeighbours(ref_distances, ref_indices, m, k_needed)) for e in estimators]
+    ref_points = space[reference]
+    ref_distances, ref_indices, used_backend = knn(ref_points, k_needed, backend=backend)
+    measurements = [e.prepare(ReferenceNeighbours(ref_distances, ref_indices, m, k_needed, ref_points)) for e in estimators]
     values: dict[str, np.ndarray] = {}
     for rows, neighbours in _chunks(space, reference, ref_distances, ref_indices, k_needed, backend, chunk, queries):
-        for measurement in measurements:
-            for name, array in measurement.measure(neighbours).items():
-                if name not in values:
-                    values[name] = np.empty(count, dtype=array.dtype)
-                values[name][rows] = array
+        _measure(measurements, neighbours, rows, values, count)
+    if queries is None:
+        reference_values = {name: array[reference] for name, array in values.items()}
+    else:  # the references measured as the fitted samples they are
+        reference_values = {}
+        _measure(measurements, NeighbourChunk(ref_distances, ref_indices, np.arange(m), ref_points), np.arange(m), reference_values, m)
     params = {key: value for measurement in measurements for key, value in measurement.record.items()}
+    values, reference_values = (_lower_ofs_of(v) for v in (values, reference_values))
+    for estimator in calibrated:
+        values[estimator.name], params[estimator.name] = estimator.calibrate(values, reference_values)
     params.update({"reference_samples": int(m), "knn_backend": used_backend, "neighbours": int(k_needed)})
     return NeighbourhoodLikelihoods(values, params)
+
+
+def _measure(measurements, neighbours: NeighbourChunk, rows: np.ndarray, values: dict, count: int) -> None:
+    """Every prepared estimator's arrays of one chunk, written into ``values`` at ``rows``."""
+    for measurement in measurements:
+        for name, array in measurement.measure(neighbours).items():
+            if name not in values:
+                values[name] = np.empty(count, dtype=array.dtype)
+            values[name][rows] = array
+
+
+def _lower_ofs_of(values: dict) -> dict:
+    """``values`` with the lower-of estimators that can be made from its likelihoods added."""
+    return {**values, **_lower_ofs({k: v for k, v in values.items() if k in ESTIMATORS})}
 
 
 def _chunks(space, reference, ref_distances, ref_indices, k_needed: int, backend: str, chunk: int, queries):
@@ -304,7 +428,7 @@ def _chunks(space, reference, ref_distances, ref_indices, k_needed: int, backend
 
     n, m = space.shape[0], len(reference)
     if m == n and queries is None:  # every sample is a reference: the search already made is theirs
-        yield np.arange(n), NeighbourChunk(ref_distances, ref_indices, np.arange(m))
+        yield np.arange(n), NeighbourChunk(ref_distances, ref_indices, np.arange(m), space)
         return
     targets = space if queries is None else np.ascontiguousarray(queries, dtype=np.float32)
     position = np.full(n, -1, dtype=np.int64)
@@ -319,7 +443,7 @@ def _chunks(space, reference, ref_distances, ref_indices, k_needed: int, backend
         else:
             distances, indices, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
             own = np.full(len(rows), -1, dtype=np.int64)
-        yield rows, NeighbourChunk(distances, indices, own)
+        yield rows, NeighbourChunk(distances, indices, own, targets[rows])
 
 
 def every_likelihood(cluster: np.ndarray, neighbourhood: NeighbourhoodLikelihoods) -> dict:

@@ -31,14 +31,23 @@ def likelihood_fraction(likelihood: float) -> tuple[int, int]:
     """Integers ``(a, b)`` with ``a / b == likelihood`` in Python's float division.
 
     A float in (0, 1] is an exact binary fraction; with a power-of-two denominator up to
-    2**62 (an int64, whatever the reader stores it in) the quotient is exact for every
-    likelihood above 2**-10 and within 2**-62 of it below.
+    2**62 (an int64, whatever the reader stores it in) that is exact for every likelihood above
+    2**-10. Below, the nearest fraction with a denominator up to 2**62 is taken when its quotient
+    gives the float back (Python's int division is correctly rounded), else the quotient is
+    within 2**-62 of it.
+
+    >>> a, b = likelihood_fraction(0.000222)
+    >>> a / b == 0.000222 and b <= 2**62
+    True
     """
     from fractions import Fraction
 
     exact = Fraction(float(likelihood))
     if exact.denominator <= 2**62:
         return exact.numerator, exact.denominator
+    nearest = exact.limit_denominator(2**62)
+    if nearest.numerator > 0 and nearest.numerator / nearest.denominator == float(likelihood):
+        return nearest.numerator, nearest.denominator
     return max(1, round(exact * 2**62)), 2**62
 
 

@@ -211,11 +211,13 @@ FIT_OPTIONS: tuple[FitOption, ...] = (
               "else scikit-learn", choices=HDBSCAN_BACKENDS),
     FitOption("noise_policy", "singleton", "str", "singleton: each noise sample is a cluster of one; group: all noise is one "
               "cluster (the authors' code); nearest: noise joins its nearest cluster", choices=NOISE_POLICIES),
-    FitOption("likelihood", "multiscale_groups", "str", "the estimator in the bank's likelihood column (every one gets a "
+    FitOption("likelihood", "calibrated", "str", "the estimator in the bank's likelihood column (every one gets a "
               "column of its own): cluster, the paper's |C_i|/max|C|; density, k-NN distance in the PCA space; multiscale, "
               "k-NN distance at several data-chosen scales; groups, the size of the sample's mutual-nearest-neighbour group; "
-              "multiscale_groups, the lower of multiscale and groups; combined, the lower of cluster and multiscale "
-              "(docs/method.md)", choices=LIKELIHOOD_ESTIMATORS),
+              "multiscale_groups, the lower of multiscale and groups; combined, the lower of cluster and multiscale; lof, "
+              "min(1, 1/LOF); global, the distance to the K-th neighbour at a 0.15 share of the data; frequency, the look-alikes within "
+              "the typical radius against a typical sample's; calibrated, multiscale_groups, lof and global ranked on one "
+              "scale, valued as a frequency (docs/method.md)", choices=LIKELIHOOD_ESTIMATORS),
     FitOption("clusters", "auto", "str", "fit: run the t-SNE and the clustering (the cluster columns, the picture's "
               "coordinates, the cluster and combined likelihoods, the report); skip: neither, the PCA space only, for a "
               "likelihood not made from the clusters (faster; the bank's cluster columns are empty and the report refuses "

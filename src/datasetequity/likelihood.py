@@ -344,3 +344,97 @@ def linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.nd
     first = np.ones_like(group, dtype=bool)
     first[:, 1:] = group[:, 1:] != group[:, :-1]
     return np.where(first, sizes[group], 0).sum(axis=1)
+
+
+LOF_K = 10
+GLOBAL_SHARE, GLOBAL_SCALE = 0.15, 0.7
+FREQUENCY_SHARE = 0.3
+
+
+def reference_reachability_density(distances: np.ndarray, indices: np.ndarray, k: int = LOF_K) -> np.ndarray:
+    """Each reference sample's local reachability density among the references (Breunig et al.
+    2000, eq. for lrd): one over its mean reachability distance ``max(d(i, j), k-dist(j))`` to its
+    ``k`` nearest references, as scikit-learn's ``LocalOutlierFactor`` computes it (with its 1e-10
+    so that exact copies give a finite density)."""
+    distances = np.asarray(distances, dtype=np.float64)
+    k_distance = distances[:, k - 1]
+    reach = np.maximum(distances[:, :k], k_distance[indices[:, :k]])
+    return 1.0 / (reach.mean(axis=1) + 1e-10)
+
+
+def local_outlier_likelihood(distances: np.ndarray, indices: np.ndarray, reference_distances: np.ndarray,
+                             reference_density: np.ndarray, k: int = LOF_K) -> np.ndarray:
+    """``min(1, 1 / LOF_k)`` in (0, 1]; 1 = as dense as its neighbours or denser.
+
+    With ``lrd`` the local reachability density (:func:`reference_reachability_density`), a
+    sample's local outlier factor is its ``k`` nearest references' mean ``lrd`` over its own
+    (scikit-learn's ``LocalOutlierFactor(n_neighbors=k)``: on fitted references, its
+    ``-negative_outlier_factor_``; on new samples, ``-score_samples``). It finds an image unlike
+    its own neighbours (glare on one digit, a turned frame) where a density against the whole
+    data's median does not.
+    """
+    k = min(k, distances.shape[1])
+    k_distance = np.asarray(reference_distances[:, k - 1], dtype=np.float64)
+    reach = np.maximum(np.asarray(distances[:, :k], dtype=np.float64), k_distance[indices[:, :k]])
+    own_density = 1.0 / (reach.mean(axis=1) + 1e-10)
+    factor = reference_density[indices[:, :k]].mean(axis=1) / own_density
+    return np.minimum(1.0, 1.0 / np.maximum(factor, 1e-12))
+
+
+def far_likelihood(kth_distance: np.ndarray, typical: float, scale: float = GLOBAL_SCALE) -> np.ndarray:
+    """How far the sample is from most of the data, in (0, 1]; 1 = typical.
+
+    .. math:: L_i = \\min\\left(1, \\frac{\\operatorname{median}_{j \\in R} d_K(j)}{s\\, d_K(i)}\\right)
+
+    with ``d_K`` the distance to the ``K``-th nearest reference at a large share of the data
+    (:data:`GLOBAL_SHARE`) and ``s`` :data:`GLOBAL_SCALE`: a sample whose ``K``-th reference is up
+    to ``1/s`` times the median's distance is typical. A group of its own holding a tenth of the
+    data (night frames) is dense inside, so the small scales call it common; at this scale its
+    ``K``-th neighbour lies outside it, far away.
+    """
+    kth_distance = np.asarray(kth_distance, dtype=np.float64)
+    if typical <= 0:
+        return np.where(kth_distance <= 0, 1.0, 0.0)
+    return np.minimum(1.0, typical / (scale * np.maximum(kth_distance, typical * 1e-12)))
+
+
+def frequency_likelihood(count: np.ndarray, typical_count: float) -> np.ndarray:
+    """How many samples share the sample's appearance, against the typical sample, in (0, 1].
+
+    .. math:: F_i = \min\left(1, \frac{1 + |\{j \in R : d(i, j) \le r\}|}{1 + \operatorname{median}_{j \in R} |\{\ldots\}|}\right)
+
+    with ``r`` the median reference sample's distance to its ``K``-th nearest reference at
+    :data:`FREQUENCY_SHARE` of the data: the number of samples that look like it (the references
+    within that radius, and itself) over the median reference sample's number. ``F = 0.3`` reads
+    "30% as many samples look like it as look like a typical sample"; it is the count the
+    calibrated likelihood's values estimate.
+
+    >>> frequency_likelihood(np.array([0, 29, 99, 400]), 99).tolist()
+    [0.01, 0.3, 1.0, 1.0]
+    """
+    count = np.asarray(count, dtype=np.float64)
+    return np.minimum(1.0, (1.0 + count) / (1.0 + max(0.0, float(typical_count))))
+
+
+def distance_summary(queries: np.ndarray, references: np.ndarray, own: np.ndarray, ks: tuple[int, ...], radius: float | None = None,
+                     block: int = 256) -> tuple[np.ndarray, np.ndarray | None]:
+    """Each query's distance to its ``k``-th nearest reference for each ``k`` of ``ks`` (columns)
+    and, with ``radius``, its number of references within it; its own entry left out (``own[i]``:
+    query i's index among the references, -1 for none). In blocks of ``block`` queries, one
+    partition per block and no neighbour list kept, so memory stays ``block x len(references)``
+    at any N."""
+    references = np.asarray(references, dtype=np.float64)
+    squared = np.einsum("ij,ij->i", references, references)
+    positions = [k - 1 for k in ks]
+    kth = np.empty((len(queries), len(ks)))
+    count = None if radius is None else np.empty(len(queries), dtype=np.int64)
+    for start in range(0, len(queries), block):
+        rows = slice(start, min(len(queries), start + block))
+        q = np.asarray(queries[rows], dtype=np.float64)
+        d2 = np.maximum(np.einsum("ij,ij->i", q, q)[:, None] + squared[None, :] - 2.0 * q @ references.T, 0.0)
+        mine = np.flatnonzero(own[rows] >= 0)
+        d2[mine, own[rows][mine]] = np.inf  # a reference sample is not its own neighbour
+        kth[rows] = np.sqrt(np.partition(d2, positions, axis=1)[:, positions])
+        if count is not None:
+            count[rows] = np.count_nonzero(d2 <= radius * radius, axis=1)
+    return kth, count

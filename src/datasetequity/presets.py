@@ -11,10 +11,11 @@ from .weights import DEFAULT_ETA, DEFAULT_GAMMA, PAPER_ETA, PAPER_GAMMA
 __all__ = ["PRESETS", "preset_options"]
 
 PRESETS: dict[str, dict] = {
-    # multiscale_groups on normalised embeddings: the best worst-case AUROC over seven rare
-    # kinds (benchmarks/results/likelihoods.md); eta 0.1, gamma 2: the largest share of the
-    # oracle's gain at under a point of common accuracy (benchmarks/results/equity_defaults.md).
-    "tuned": {"likelihood": "multiscale_groups", "normalize_embeddings": True, "eta": DEFAULT_ETA, "gamma": DEFAULT_GAMMA},
+    # calibrated on normalised embeddings: the smallest worst gap to the best peer over eight
+    # rare kinds at three shares (benchmarks/results/screen.md, peers.md); eta 0.1, gamma 2: the
+    # largest share of the oracle's gain at under a point of common accuracy, measured on the
+    # earlier multiscale_groups default (benchmarks/results/equity_defaults.md).
+    "tuned": {"likelihood": "calibrated", "normalize_embeddings": True, "eta": DEFAULT_ETA, "gamma": DEFAULT_GAMMA},
     # DatasetEquity (ICCV 2023 workshop): PCA -> 3-D t-SNE -> DBSCAN, L = |C_i| / max |C|,
     # GFL eta 1, gamma 5; the authors' code puts all noise in one cluster.
     "paper": {"likelihood": "cluster", "projection": "tsne3d", "cluster": "dbscan", "noise_policy": "group", "normalize_embeddings": False,

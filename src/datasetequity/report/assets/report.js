@@ -172,7 +172,7 @@
       root.append(el("h3", {}, "Where the estimators disagree"));
       root.append(el("p", { class: "note" }, `likelihood column: ${est.chosen}; computed: ${est.computed.join(", ")}. ` +
         "Each row: samples among one estimator's rarest 5% that another puts at or above its median " +
-        "(cl = cluster, de = density, ms = multiscale, gr = groups, mg = multiscale_groups, co = combined)."));
+        "(cl = cluster, de = density, ms = multiscale, gr = groups, mg = multiscale_groups, co = combined, lo = lof, gl = global, fr = frequency, ca = calibrated)."));
       for (const g of est.groups) {
         const box = el("div", { class: "gallery" });
         box.append(el("div", { class: "note" }, `rare by ${g.rare_by}, common by ${g.common_by}: ${g.count} sample${g.count === 1 ? "" : "s"}`));
@@ -180,7 +180,7 @@
         for (const im of g.images) {
           const fig = el("figure");
           fig.append(im.src ? el("img", { src: im.src, alt: im.id, title: im.id }) : el("div", { class: "missing", title: im.id }));
-          const short = { cluster: "cl", density: "de", multiscale: "ms", groups: "gr", multiscale_groups: "mg", combined: "co" };
+          const short = { cluster: "cl", density: "de", multiscale: "ms", groups: "gr", multiscale_groups: "mg", combined: "co", lof: "lo", global: "gl", frequency: "fr", calibrated: "ca" };
           fig.append(el("figcaption", {}, Object.entries(im.values).map(([k, v]) => `${short[k] || k}=${fmt(v)}`).join(" ")));
           strip.append(fig);
         }
