@@ -12,7 +12,8 @@ row by its norm before PCA (``normalize``, the default for analyze). Estimators:
 paper's |C_i| / max |C| after each projection and clustering), ``density`` (k-NN distance,
 k = 10), ``multiscale`` (k-NN distance at several data-chosen scales), ``groups`` (the size of the
 mutual-nearest-neighbour group), ``multiscale_groups`` (the lower of multiscale and groups, the
-default) and ``combined`` (the lower of multiscale and cluster) - see docs/method.md. Wall time of
+default before calibrated), ``combined`` (the lower of multiscale and cluster), ``lof``, ``global``
+and ``frequency`` (the default's terms) and ``calibrated`` (the default) - see docs/method.md. Wall time of
 each choice beside it (density, multiscale and groups share one neighbour search). Seeds: --seeds
 (medians over seeds in the summary).
 
@@ -94,7 +95,10 @@ def supervised_reference(X: np.ndarray, rare: np.ndarray, seed: int) -> float:
     return best
 
 
-def evaluate(task: dict, seed: int) -> list[dict]:
+NEIGHBOURHOOD = ("calibrated", "multiscale_groups", "lof", "global", "frequency", "density", "multiscale", "groups")
+
+
+def evaluate(task: dict, seed: int, clusters: bool = True) -> list[dict]:
     rows = []
     rare = task["rare_train"]
     for features, normalize in FEATURES:
@@ -106,14 +110,15 @@ def evaluate(task: dict, seed: int) -> list[dict]:
         neighbourhood = neighbourhood_likelihoods(reduced, seed=seed)
         knn_seconds = time.perf_counter() - start + pca_seconds
         base = {"task": task["name"], "features": features, "normalize": normalize, "seed": seed}
-        start = time.perf_counter()
-        separable = supervised_reference(unit_rows(X) if normalize else X, rare, seed)
-        rows.append({**base, "estimator": "supervised reference", "projection": "pca50", "clustering": "labels known",
-                     "auroc": separable, "seconds": time.perf_counter() - start})
-        for estimator in ("density", "multiscale", "groups", "multiscale_groups"):
+        if clusters:
+            start = time.perf_counter()
+            separable = supervised_reference(unit_rows(X) if normalize else X, rare, seed)
+            rows.append({**base, "estimator": "supervised reference", "projection": "pca50", "clustering": "labels known",
+                         "auroc": separable, "seconds": time.perf_counter() - start})
+        for estimator in NEIGHBOURHOOD:
             rows.append({**base, "estimator": estimator, "projection": "pca50", "clustering": "-",
                          "auroc": _auroc(rare, getattr(neighbourhood, estimator)), "seconds": knn_seconds})
-        for projection in ("tsne3d", "pca"):
+        for projection in ("tsne3d", "pca") if clusters else ():
             start = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -170,7 +175,7 @@ def render(rows: list[dict], command: str) -> str:
               f"AUROC of (1 - L) for finding the rare training images, medians over {len(seeds)} seed(s); "
               "'worst' is the lowest over the rare kinds. Seconds: the choice's own wall time on 2 cores "
               "(projection + clustering, or PCA + neighbour search), median over tasks and seeds. The default is "
-              "multiscale_groups (PCA 50) on normalised features. The supervised reference is not an estimator: a "
+              "calibrated (PCA 50) on normalised features; multiscale_groups was the default before it. The supervised reference is not an estimator: a "
               "classifier told which training images are rare (5-fold cross-validated), a rough measure of how "
               "separable each rare kind is in each feature space. It learns from the rare images of the training set "
               "alone (about 22 for the scattered kinds), so it is no ceiling: on turned digits the unsupervised "
@@ -185,6 +190,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="one seed, three tasks")
     parser.add_argument("--rewrite", action="store_true",
                         help="measure nothing: write the Markdown again from the stored results/likelihoods.json")
+    parser.add_argument("--keep-clusters", action="store_true",
+                        help="measure the PCA-50 neighbourhood estimators only and keep the other rows of "
+                             "results/likelihoods.json (cluster, combined, the supervised reference: the same tasks and seeds, "
+                             "and none reads an estimator this measures)")
     args = parser.parse_args()
     if args.rewrite:
         stored = json.loads((RESULTS / "likelihoods.json").read_text())
@@ -192,16 +201,22 @@ def main() -> None:
         return
     tasks = TASKS[:1] + TASKS[3:6:2] if args.quick else TASKS
     seeds = range(1 if args.quick else args.seeds)
+    kept, note = [], ""
+    if args.keep_clusters:
+        stored = json.loads((RESULTS / "likelihoods.json").read_text())
+        kept = [row for row in stored["rows"] if row["clustering"] != "-" and row["seed"] in seeds]
+        note = f" --keep-clusters (the cluster, combined and supervised rows kept from: `{stored['machine'].get('command')}`)"
     rows = []
     for name in tasks:
         for seed in seeds:
             task = make_task(name, seed)
-            rows += evaluate(task, seed)
+            rows += evaluate(task, seed, clusters=not args.keep_clusters)
             print(name, seed, "done", flush=True)
-    command = f"python benchmarks/likelihoods.py --seeds {args.seeds}{' --quick' if args.quick else ''}"
+    rows += kept
+    command = f"python benchmarks/likelihoods.py --seeds {args.seeds}{' --quick' if args.quick else ''}{note}"
     text = render(rows, command)
     print(text)
-    write_results("likelihoods-quick" if args.quick else "likelihoods", {"machine": machine(), "rows": rows}, text)
+    write_results("likelihoods-quick" if args.quick else "likelihoods", {"machine": {**machine(), "command": command}, "rows": rows}, text)
 
 
 if __name__ == "__main__":

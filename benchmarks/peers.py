@@ -53,9 +53,10 @@ SHARES = (0.005, 0.02, 0.10)
 SPACES = (("embeddings", True), ("raw", True), ("raw", False))
 TITLES = {("embeddings", True): "EfficientNet-Lite0 embeddings, normalised (the default)",
           ("raw", True): "raw pixels, normalised (the default)", ("raw", False): "raw pixels, not normalised"}
-OURS = ("multiscale_groups", "multiscale", "groups", "density")
+DEFAULT = "calibrated"
+OURS = (DEFAULT, "multiscale_groups", "lof", "global", "frequency", "multiscale", "groups", "density")
 PEERS = ("cluster (paper: every-point t-SNE + DBSCAN)", "LOF (k=20)", "IsolationForest", "cleanlab outlier")
-SHIPPED_GFL = {"multiscale_groups": (0.1, 2.0), "cluster (paper: every-point t-SNE + DBSCAN)": (1.0, 5.0)}
+SHIPPED_GFL = {DEFAULT: (0.1, 2.0), "multiscale_groups": (0.1, 2.0), "cluster (paper: every-point t-SNE + DBSCAN)": (1.0, 5.0)}
 
 
 def _auroc(rare, score) -> float:
@@ -89,7 +90,7 @@ def local_outlier_factor(space: np.ndarray) -> np.ndarray:
     return -LocalOutlierFactor(n_neighbors=20).fit(space).negative_outlier_factor_
 
 
-def evaluate(task: dict, seed: int, share: float) -> list[dict]:
+def evaluate(task: dict, seed: int, share: float, peers: bool = True) -> list[dict]:
     from sklearn.ensemble import IsolationForest
 
     rare = task["rare_train"]
@@ -107,7 +108,11 @@ def evaluate(task: dict, seed: int, share: float) -> list[dict]:
             row = {**base, "choice": name, "auroc": _auroc(rare, 1 - likelihood), "seconds": ours_seconds}
             if name in SHIPPED_GFL:
                 row["weight_share"] = _share(rare, likelihood, *SHIPPED_GFL[name])
+                row["rare_below_half"] = float(np.mean(likelihood[rare] < 0.5))
+                row["common_below_half"] = float(np.mean(likelihood[~rare] < 0.5))
             rows.append(row)
+        if not peers:
+            continue
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -141,8 +146,10 @@ def render(rows: list[dict], command: str) -> str:
              "about 5 images, 2% about 22, 10% about 108). Every choice reads the same PCA-50 space (of the normalised rows "
              "where the space is normalised); the paper's cluster likelihood runs an every-point openTSNE + DBSCAN. "
              "'worst' is the lowest over the columns; 'gap' is the default's AUROC minus the best peer's in each column, "
-             "its lowest shown. The weight tables give the rare images' share of the total weight under the GFL weight "
-             "each likelihood ships with (multiscale_groups: eta 0.1, gamma 2; the paper's cluster: eta 1, gamma 5), "
+             "its lowest shown. The default is calibrated (docs/method.md); multiscale_groups was the default before it, lof, "
+             "global and frequency are its terms. The weight tables give the rare images' share of the total weight under the "
+             "GFL weight each likelihood ships with (calibrated and multiscale_groups: eta 0.1, gamma 2; the paper's cluster: "
+             "eta 1, gamma 5), "
              "beside the oracle's (inverse kind frequency): 0.500 everywhere.", ""]
     if PEERS[3] not in set(table["choice"]):
         lines += ["cleanlab was not installed for this run, so it has no rows (`pip install 'cleanlab[datalab]'`).", ""]
@@ -156,7 +163,7 @@ def render(rows: list[dict], command: str) -> str:
         med = part.groupby(["choice", "column"])["auroc"].median().unstack("column").reindex(columns=columns)
         med = med.reindex([c for c in order if c in med.index])
         peers = med.loc[[c for c in PEERS if c in med.index]]
-        gap = med.loc["multiscale_groups"] - peers.max()
+        gap = med.loc[DEFAULT] - peers.max()
         lines += [f"## {TITLES[(features, normalize)]}", "", "AUROC:", ""]
         lines += ["| choice | " + " | ".join(columns) + " | worst |", "|---|" + "---|" * (len(columns) + 1)]
         for choice in med.index:
@@ -169,9 +176,16 @@ def render(rows: list[dict], command: str) -> str:
         for choice in shares.index:
             eta, gamma = SHIPPED_GFL[choice]
             lines.append(f"| {choice}, eta {eta:g} gamma {gamma:g} | " + " | ".join(f"{v:.3f}" for v in shares.loc[choice]) + " |")
+        lines += ["", f"How the default's likelihood reads as a count: the share of the rare images with L < 0.5 (rare) and "
+                  "of the other images (common), beside the AUROC; the issue asks for rare near 1 wherever AUROC >= 0.9:", "",
+                  "| | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+        default = part[part["choice"] == DEFAULT].groupby("column")[["rare_below_half", "common_below_half"]].median().reindex(columns)
+        lines.append("| AUROC | " + " | ".join(f"{v:.3f}" for v in med.loc[DEFAULT]) + " |")
+        lines.append("| rare L < 0.5 | " + " | ".join(f"{v:.3f}" for v in default["rare_below_half"]) + " |")
+        lines.append("| common L < 0.5 | " + " | ".join(f"{v:.3f}" for v in default["common_below_half"]) + " |")
         lines.append("")
     seconds = table.groupby("choice")["seconds"].median().reindex([c for c in order if c in set(table["choice"])])
-    lines += ["Median seconds per fit (2 cores; ours: PCA + one neighbour search for all four): "
+    lines += ["Median seconds per fit (2 cores; ours: PCA + one neighbour search and the block distances for all of them): "
               + ", ".join(f"{c} {s:.2f}" for c, s in seconds.items()), ""]
     return "\n".join(lines)
 
@@ -181,6 +195,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="one seed, two kinds, the 2% share")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/peers.json")
+    parser.add_argument("--keep-peers", action="store_true",
+                        help="measure ours only and keep the peers' rows of results/peers.json (the same tasks and seeds; the "
+                             "peers read none of the estimators this measures)")
     args = parser.parse_args()
     if args.rewrite:
         stored = json.loads((RESULTS / "peers.json").read_text())
@@ -189,17 +206,23 @@ def main() -> None:
     kinds = ("occlude", "night") if args.quick else KINDS
     shares = (0.02,) if args.quick else SHARES
     seeds = range(1 if args.quick else args.seeds)
+    kept, note = [], ""
+    if args.keep_peers:
+        stored = json.loads((RESULTS / "peers.json").read_text())
+        kept = [row for row in stored["rows"] if row["choice"] in PEERS and row["seed"] in seeds]
+        note = f" --keep-peers (the peers' rows kept from: `{stored['machine'].get('command', 'an earlier run')}`)"
     rows = []
     for kind in kinds:
         for share in shares:
             for seed in seeds:
                 task = digits_task(kind, seed, share, with_embeddings=True)
-                rows += evaluate(task, seed, share)
+                rows += evaluate(task, seed, share, peers=not args.keep_peers)
                 print(kind, share, seed, "done", flush=True)
-    command = f"python benchmarks/peers.py --seeds {args.seeds}{' --quick' if args.quick else ''}"
+    rows += kept
+    command = f"python benchmarks/peers.py --seeds {args.seeds}{' --quick' if args.quick else ''}{note}"
     text = render(rows, command)
     print(text)
-    write_results("peers-quick" if args.quick else "peers", {"machine": machine(), "rows": rows}, text)
+    write_results("peers-quick" if args.quick else "peers", {"machine": {**machine(), "command": command}, "rows": rows}, text)
 
 
 if __name__ == "__main__":

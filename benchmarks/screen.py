@@ -105,6 +105,12 @@ def _terms(space, seed, lof_k: int = 10, global_share: float = 0.15):
 
 
 def cand_default(space, seed):
+    """The shipped default (calibrated), as analyze computes it."""
+    return neighbourhood_likelihoods(space, seed=seed).calibrated
+
+
+def cand_multiscale_groups(space, seed):
+    """The default before calibrated."""
     return neighbourhood_likelihoods(space, seed=seed).multiscale_groups
 
 
@@ -164,7 +170,7 @@ def _alone(index):
     return lambda space, seed: _terms(space, seed)[index]
 
 
-CANDIDATES = {"default": cand_default, "lead": cand_lead, "rank_min": cand_rank_min, "rank_mean": cand_rank_mean,
+CANDIDATES = {"default": cand_default, "multiscale_groups": cand_multiscale_groups, "lead": cand_lead, "rank_min": cand_rank_min, "rank_mean": cand_rank_mean,
               "rank_fisher": cand_rank_fisher, "lof10_alone": _alone(1), "global_alone": _alone(2),
               "rank_min_default_global": _rank_min_of("default", "global"), "rank_min_default_lof": _rank_min_of("default", "lof"),
               **{f"rank_min_lof_x{c:g}": _rank_min_discounted(c) for c in (2, 4, 8)},
@@ -266,6 +272,7 @@ def main() -> None:
     parser.add_argument("--spaces", default="all", help="all, or embeddings (the default feature space only)")
     parser.add_argument("--kinds", default=",".join(KINDS))
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/screen.json")
+    parser.add_argument("--merge", action="store_true", help="keep the other candidates' rows of results/screen.json")
     args = parser.parse_args()
     if args.rewrite:
         stored = json.loads((RESULTS / "screen.json").read_text())
@@ -279,9 +286,14 @@ def main() -> None:
     spaces = SPACES if args.spaces == "all" else tuple(s for s in SPACES if s[0] == args.spaces)
     start = time.perf_counter()
     rows = evaluate({n: CANDIDATES[n] for n in names}, args.kinds.split(","), SHARES, range(args.seeds), spaces)
-    summary = summarise(rows, best_peers())
     command = " ".join(["python benchmarks/screen.py", *sys.argv[1:]])
     footer = f"\nWall time {time.perf_counter() - start:.0f} s on {machine()['cpu_count']} cores.\n"
+    if args.merge:
+        stored = json.loads((RESULTS / "screen.json").read_text())
+        rows = [row for row in stored["rows"] if row["candidate"] not in names] + rows
+        command = f"{stored['machine']['command']}; then {command} (these candidates' rows replaced)"
+        footer = stored.get("footer", "") + footer
+    summary = summarise(rows, best_peers())
     text = render(summary, command, args.seeds) + footer
     print(text)
     write_results("screen", {"machine": {**machine(), "command": command}, "rows": rows, "summary": summary, "footer": footer}, text)

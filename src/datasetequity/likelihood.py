@@ -422,19 +422,21 @@ def distance_summary(queries: np.ndarray, references: np.ndarray, own: np.ndarra
     and, with ``radius``, its number of references within it; its own entry left out (``own[i]``:
     query i's index among the references, -1 for none). In blocks of ``block`` queries, one
     partition per block and no neighbour list kept, so memory stays ``block x len(references)``
-    at any N."""
-    references = np.asarray(references, dtype=np.float64)
+    at any N. In float32, as the neighbour search: half the time of float64 (the partition and the
+    product are the cost), and these terms read distances at a large share of the data, far above
+    float32's round-off."""
+    references = np.asarray(references, dtype=np.float32)
     squared = np.einsum("ij,ij->i", references, references)
     positions = [k - 1 for k in ks]
     kth = np.empty((len(queries), len(ks)))
     count = None if radius is None else np.empty(len(queries), dtype=np.int64)
     for start in range(0, len(queries), block):
         rows = slice(start, min(len(queries), start + block))
-        q = np.asarray(queries[rows], dtype=np.float64)
-        d2 = np.maximum(np.einsum("ij,ij->i", q, q)[:, None] + squared[None, :] - 2.0 * q @ references.T, 0.0)
+        q = np.asarray(queries[rows], dtype=np.float32)
+        d2 = np.maximum(np.einsum("ij,ij->i", q, q)[:, None] + squared[None, :] - np.float32(2.0) * (q @ references.T), np.float32(0.0))
         mine = np.flatnonzero(own[rows] >= 0)
         d2[mine, own[rows][mine]] = np.inf  # a reference sample is not its own neighbour
-        kth[rows] = np.sqrt(np.partition(d2, positions, axis=1)[:, positions])
+        kth[rows] = np.sqrt(np.partition(d2, positions, axis=1)[:, positions], dtype=np.float64)
         if count is not None:
             count[rows] = np.count_nonzero(d2 <= radius * radius, axis=1)
     return kth, count
