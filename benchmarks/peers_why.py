@@ -3,8 +3,8 @@
 For every kind, share and feature space of benchmarks/results/peers.md (same tasks, same seeds,
 the same PCA-50 space the default reads), this measures what decides a neighbourhood estimator:
 
-- **group**: the rare images against the largest scale the default judges (6% of the data, K
-  images): how many there are, and what share of a rare image's 10 and K nearest neighbours are
+- **group**: the rare images against the largest scale the default judges (15% of the data, K
+  images, its ``global`` term's): how many there are, and what share of a rare image's 10 and K nearest neighbours are
   rare (a rare kind that is its own group, or one mixed into common images);
 - **density**: the rare images' distance to their 10th and K-th nearest neighbour over the common
   images' (below 1: denser than common data, which a density reads as typical);
@@ -43,7 +43,8 @@ from run import digits_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
 from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
-from datasetequity.likelihood import MULTISCALE_SHARES, cluster_likelihood, mutual_groups  # noqa: E402
+from datasetequity.fit_options import OPTIONS_BY_NAME  # noqa: E402
+from datasetequity.likelihood import GLOBAL_SHARE, cluster_likelihood, mutual_groups  # noqa: E402
 from datasetequity.projection import fit_pca, project  # noqa: E402
 
 TARGET, TOLERANCE = 0.9, 0.01
@@ -68,12 +69,12 @@ def measure(task: dict, seed: int, share: float, with_cluster: bool) -> list[dic
     rare = task["rare_train"]
     labels = task["train"][1].numpy()
     n = len(rare)
-    largest = max(5, round(max(MULTISCALE_SHARES) * n))
+    largest = max(5, round(GLOBAL_SHARE * n))
     rows = []
     for features, normalize in SPACES:
         X = np.asarray(task["embeddings"] if features == "embeddings" else task["raw"], dtype=np.float32)
         _, space = fit_pca(X, 50, seed, normalize)
-        default = neighbourhood_likelihoods(space, seed=seed).multiscale_groups
+        default = getattr(neighbourhood_likelihoods(space, seed=seed), OPTIONS_BY_NAME["likelihood"].default)
         distances, indices = NearestNeighbors(n_neighbors=largest + 1).fit(space).kneighbors(space)
         distances, indices = distances[:, 1:], indices[:, 1:]
         groups = mutual_groups(indices, 10, distances)
@@ -110,7 +111,7 @@ def reason(cell: dict) -> str:
     if cell["n_rare"] > cell["largest_scale"] and cell["rare_neighbours_largest"] >= 0.5:
         return (f"one group larger than the largest scale: {cell['n_rare']:.0f} rare images ({cell['rare_neighbours_largest']:.0%} "
                 f"of their {cell['largest_scale']:.0f} nearest are rare) against {cell['largest_common_class']:.0f} in the largest "
-                "common digit class; by count as common as a class, and the default judges no group above 6% of the data")
+                "common digit class; by count as common as a class, and the default judges no group above 15% of the data")
     if cell["rare_neighbours_10"] < 0.5 and cell["distance_ratio_10"] < 1.3:
         return (f"mixed into common images, at their distances: {1 - cell['rare_neighbours_10']:.0%} of a rare image's 10 "
                 f"nearest are common, at only {cell['distance_ratio_10']:.2f}x the common images' 10-NN distance, so a density "
@@ -205,6 +206,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=2, help="seeds 0..N-1 (peers.md ran 2)")
     parser.add_argument("--quick", action="store_true", help="one seed, two kinds, the 2%% share, no t-SNE")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/peers_why.json")
+    parser.add_argument("--no-cluster", dest="cluster", action="store_false",
+                        help="leave out the 'default with the cluster likelihood' column (its every-point t-SNE is most of the time)")
     args = parser.parse_args()
     if args.rewrite:
         stored = json.loads((RESULTS / "peers_why.json").read_text())
@@ -216,13 +219,13 @@ def main() -> None:
     for kind in kinds:
         for share in shares:
             for seed in range(1 if args.quick else args.seeds):
-                rows += measure(digits_task(kind, seed, share, with_embeddings=True), seed, share, with_cluster=not args.quick)
+                rows += measure(digits_task(kind, seed, share, with_embeddings=True), seed, share, with_cluster=args.cluster and not args.quick)
                 print(kind, share, seed, "done", flush=True)
     info = machine()
-    command = "python benchmarks/peers_why.py" + (" --quick" if args.quick else f" --seeds {args.seeds}")
+    command = "python benchmarks/peers_why.py" + (" --quick" if args.quick else f" --seeds {args.seeds}") + ("" if args.cluster else " --no-cluster")
     text = render(rows, command, info["date"])
     print(text)
-    write_results("peers_why-quick" if args.quick else "peers_why", {"machine": info, "rows": rows}, text)
+    write_results("peers_why-quick" if args.quick else "peers_why", {"machine": {**info, "command": command}, "rows": rows}, text)
 
 
 if __name__ == "__main__":

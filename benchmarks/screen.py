@@ -166,6 +166,33 @@ def _lead_with(lof_power: float, global_scale: float = 0.7):
     return candidate
 
 
+_LIBRARY: dict = {}
+
+
+def _library_tails(space, seed) -> dict:
+    """The shipped terms' tail probabilities (multiscale_groups, global, lof, frequency), as the
+    library computes the terms, once per space."""
+    key = (space.shape, float(space[:3].sum()), seed)
+    if key not in _LIBRARY:
+        _LIBRARY.clear()
+        found = neighbourhood_likelihoods(space, seed=seed)
+        _LIBRARY[key] = {name: tail_probability(values) for name, values in (
+            ("d", found.multiscale_groups), ("g", found.values["global"]), ("l", found.lof), ("f", found.frequency))}
+    return _LIBRARY[key]
+
+
+def _discounted(lof: float, glob: float, frequency: float | None, default: float):
+    """The lowest of the library's terms' tail probabilities, each multiplied by its factor
+    (frequency None: left out)."""
+    def candidate(space, seed):
+        tails = _library_tails(space, seed)
+        factors = {"d": default, "g": glob, "l": lof, **({"f": frequency} if frequency else {})}
+        return np.minimum.reduce([np.minimum(1.0, c * tails[name]) for name, c in factors.items()])
+
+    candidate.__doc__ = f"factors lof {lof:g}, global {glob:g}, frequency {frequency}, multiscale_groups {default:g}"
+    return candidate
+
+
 def _alone(index):
     return lambda space, seed: _terms(space, seed)[index]
 
@@ -175,7 +202,10 @@ CANDIDATES = {"default": cand_default, "multiscale_groups": cand_multiscale_grou
               "rank_min_default_global": _rank_min_of("default", "global"), "rank_min_default_lof": _rank_min_of("default", "lof"),
               **{f"rank_min_lof_x{c:g}": _rank_min_discounted(c) for c in (2, 4, 8)},
               **{f"rank_min_lof{k}_x{c:g}_g{g:g}": _rank_min_discounted(c, k, g) for k in (10, 20) for c in (1, 2) for g in (0.1, 0.15, 0.3)},
-              **{f"lead_lofpow{p:g}_gscale{g:g}": _lead_with(p, g) for p in (0.5, 1, 2, 4) for g in (0.6, 0.7, 0.8)}}
+              **{f"lead_lofpow{p:g}_gscale{g:g}": _lead_with(p, g) for p in (0.5, 1, 2, 4) for g in (0.6, 0.7, 0.8)},
+              # The shipped terms' factors, and frequency as a fourth term (named l<lof>_g<global>_f<frequency>_d<default>).
+              **{f"tails_l{lc:g}_g{gc:g}_f{fc or 0:g}_d{dc:g}": _discounted(lc, gc, fc, dc)
+                 for lc in (1.5, 2, 2.5, 3) for gc in (1, 1.5) for fc in (None, 2, 4, 8) for dc in (1, 1.5)}}
 
 
 # ---- scoring -----------------------------------------------------------------------------------------
@@ -245,6 +275,9 @@ def render(summary: list[dict], command: str, seeds: int) -> str:
     lines = ["# Screening candidate likelihoods on the peers' cells", "",
              f"Command: `{command}`. Medians over {seeds} seed(s) per cell (a rare kind at a share); the best peer per cell "
              "from `results/peers.json` (LOF k=20, IsolationForest, cleanlab outlier, the paper's cluster sizes). "
+             "'default' is the shipped default, `calibrated` (rank_min_lof_x2's order, valued by calibration to a count, "
+             "docs/method.md); 'multiscale_groups' the default before it; in the other candidates' names 'default' is "
+             "multiscale_groups, the term they were screened with. "
              "'rare L<0.5' is the share of the rare images whose likelihood is below 0.5, averaged over the cells where "
              "the candidate's AUROC is >= 0.9; 'common L<0.5' the share of the other images below 0.5 (all cells); "
              "'weight' the rare images' median share of the total GFL weight (eta 0.1, gamma 2; the oracle's: 0.500). "

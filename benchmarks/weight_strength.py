@@ -5,8 +5,8 @@ them a small part of the training signal, because GFL's weight ratio is capped a
 and a neighbourhood likelihood says that an image ranks rare, not how rare it is. This benchmark
 trains the equity benchmark's small CNN (benchmarks/equity/run.py) on scikit-learn digits with a
 rare kind at 0.5%, 2% and 10% of the training set, the likelihood made by the default estimator
-(multiscale_groups on the normalised PCA-50 space) from EfficientNet-Lite0 embeddings and from raw
-pixels, and compares these weights:
+(calibrated on the normalised PCA-50 space) from EfficientNet-Lite0 embeddings and from raw pixels
+(``--features`` picks), and compares these weights:
 
 - plain cross-entropy, and the oracle (inverse kind frequency: the rare kind holds half the weight);
 - the shipped GFL weights (eta 0.1, gamma 2) on the likelihood;
@@ -44,6 +44,7 @@ from peers_why import cells, lowered_by_lof  # noqa: E402
 from run import DRIVING_STYLES, digits_task, train_and_test  # noqa: E402
 
 from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.fit_options import OPTIONS_BY_NAME  # noqa: E402
 from datasetequity.projection import fit_pca  # noqa: E402
 from datasetequity.weights import DEFAULT_ETA, DEFAULT_GAMMA, eta_for_tail_share, generalized_focal_weight  # noqa: E402
 
@@ -53,6 +54,17 @@ FEATURES = ("embeddings", "raw pixels")
 TARGETS = (0.25, 0.5)
 GAIN_THRESHOLD = 0.05  # the issue's bar: tasks where the oracle gains at least 5 points
 COMMON_LOSS = 0.01
+# Issue #39's bar: where the ranking is right (AUROC >= 0.9), half the oracle's gain at <= 1.5 points of
+# common accuracy; where it is weaker, rare accuracy no worse than plain training, common within 1 point.
+STRONG_RANKING, STRONG_COMMON_LOSS = 0.9, 0.015
+
+
+def meets_bar(r: dict) -> bool:
+    """Whether a method's result on a task meets the bar for its ranking's strength."""
+    if r["auroc"] >= STRONG_RANKING:
+        return r["gain_share"] >= 0.5 and r["common_delta"] >= -STRONG_COMMON_LOSS
+    return r["gain_share"] >= 0.0 and r["common_delta"] >= -COMMON_LOSS
+DEFAULT = OPTIONS_BY_NAME["likelihood"].default
 
 
 def _rare_share(rare: np.ndarray, weights: np.ndarray) -> float:
@@ -71,7 +83,8 @@ def candidate_weights(likelihood: np.ndarray) -> list[tuple[str, np.ndarray, flo
 CANDIDATE_METHOD = f"GFL η={DEFAULT_ETA:g} γ={DEFAULT_GAMMA:g} on default ∧ LOF (candidate)"
 
 
-def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | None = None, tail_share: bool = True) -> list[dict]:
+def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | None = None, tail_share: bool = True,
+             features_used=FEATURES) -> list[dict]:
     from sklearn.metrics import roc_auc_score
 
     task = digits_task(kind, seed, share, with_embeddings=True)
@@ -81,10 +94,10 @@ def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | N
     rows = [{**base, "features": "-", "method": "plain CE", **train_and_test(task, "plain CE", None, seed, epochs)},
             {**base, "features": "-", "method": "oracle", "rare_weight_share": _rare_share(rare, oracle),
              **train_and_test(task, "oracle", oracle / oracle.mean(), seed, epochs)}]
-    for features in FEATURES:
+    for features in features_used:
         X = np.asarray(task["embeddings"] if features == "embeddings" else task["raw"], dtype=np.float32)
         _, space = fit_pca(X, 50, seed, True)
-        likelihood = neighbourhood_likelihoods(space, seed=seed).multiscale_groups
+        likelihood = getattr(neighbourhood_likelihoods(space, seed=seed), DEFAULT)
         auroc = float(roc_auc_score(rare, 1 - likelihood))
         methods = [(m, w, e, likelihood, auroc) for m, w, e in candidate_weights(likelihood)[: None if tail_share else 1]]
         if candidate == "lof":
@@ -135,7 +148,7 @@ def render(summary: list[dict], command: str, seconds: float, epochs: int, info:
              f"Time: {seconds:.0f} s.", "",
              "Scikit-learn digits with a rare kind on the given share of the 1,078 training images (the rest plain); test set half "
              f"plain, half rare. The equity benchmark's small CNN, {epochs} epochs, Adam. The likelihood is the default estimator "
-             "(multiscale_groups on the normalised PCA-50 space) of the features named; the oracle weighs each image by the inverse "
+             f"({DEFAULT} on the normalised PCA-50 space) of the features named; the oracle weighs each image by the inverse "
              "frequency of its kind (the rare kind holds half the weight). 'share of gain': the method's rare-accuracy gain over "
              "plain training against the oracle's (shown where the oracle gains); 'common Δ': its common accuracy minus plain's; "
              "'rare weight': the rare images' share of the total weight. Means over seeds.", ""]
@@ -149,12 +162,13 @@ def render(summary: list[dict], command: str, seconds: float, epochs: int, info:
             table.append([r["features"], r["method"], fmt(r["auroc"], ".3f"), fmt(r["eta"], ".3f"), f"{r['common']:.3f}", f"{r['rare']:.3f}",
                           fmt(r["gain_share"], ".2f"), f"{r['common_delta']:+.3f}", fmt(r["rare_weight_share"], ".1%")])
             if gain >= GAIN_THRESHOLD and r["features"] != "-":
-                ok = r["gain_share"] >= 0.5 and r["common_delta"] >= -COMMON_LOSS
-                passing.setdefault((r["features"], r["method"]), []).append(ok)
+                passing.setdefault((r["features"], r["method"]), []).append(meets_bar(r))
         lines += [markdown_table(["features", "method", "AUROC", "η", "common", "rare", "share of gain", "common Δ", "rare weight"], table), ""]
     lines += ["## Summary", "",
-              f"Tasks where the oracle gains at least {GAIN_THRESHOLD * 100:g} points of rare accuracy: how many of them each method wins "
-              f"at least half of that gain on, at no more than {COMMON_LOSS * 100:g} point of common accuracy.", ""]
+              f"Tasks where the oracle gains at least {GAIN_THRESHOLD * 100:g} points of rare accuracy: on how many each method meets "
+              f"the bar: where its ranking's AUROC is >= {STRONG_RANKING:g}, at least half of the oracle's gain at no more than "
+              f"{STRONG_COMMON_LOSS * 100:g} points of common accuracy; where it is weaker, rare accuracy no worse than plain "
+              f"training and common within {COMMON_LOSS * 100:g} point.", ""]
     lines.append(markdown_table(["features", "method", "tasks passed"],
                                 [[f, m, f"{sum(v)} of {len(v)}"] for (f, m), v in sorted(passing.items())]))
     methods = list(dict.fromkeys((r["features"], r["method"]) for r in summary if r["features"] != "-"))
@@ -167,11 +181,11 @@ def render(summary: list[dict], command: str, seconds: float, epochs: int, info:
         cells = []
         for key in methods:
             r = here.get(key)
-            mark = "" if r is None or (r["gain_share"] >= 0.5 and r["common_delta"] >= -COMMON_LOSS) else " ✗"
+            mark = "" if r is None or meets_bar(r) else " ✗"
             cells.append("-" if r is None else f"{r['gain_share']:.2f} ({r['common_delta'] * 100:+.1f}){mark}")
         table.append([f"{kind} {share:.1%}", f"{gain * 100:+.1f}", f"{here[('-', 'oracle')]['common_delta'] * 100:+.1f}", *cells])
     lines += ["", "Per task: the share of the oracle's gain each method wins, its common accuracy change in points in brackets; "
-                  "✗ where it misses half the gain or loses more than a point.", ""]
+                  "✗ where it misses the bar above.", ""]
     lines.append(markdown_table(["task", "oracle gain (points)", "oracle common Δ", *[f"{m} ({f})" for f, m in methods]], table))
     lines += _misses(summary)
     return "\n".join(lines) + "\n"
@@ -186,9 +200,9 @@ def _miss_reason(r: dict, diagnosis: dict, others: list[dict]) -> str:
     elif r["auroc"] < 0.9:
         why = (f"the ranking is weak (AUROC {r['auroc']:.3f}): the rare images hold {r['rare_weight_share']:.1%} of the weight "
                "(the oracle: 50%)")
-    elif r["common_delta"] < -COMMON_LOSS:
+    elif r["common_delta"] < -STRONG_COMMON_LOSS:
         why = (f"the ranking is right (AUROC {r['auroc']:.3f}) and the gain won, but common accuracy falls "
-               f"{-r['common_delta'] * 100:.1f} points (the bar: {COMMON_LOSS * 100:g})")
+               f"{-r['common_delta'] * 100:.1f} points (the bar: {STRONG_COMMON_LOSS * 100:g})")
     else:
         why = (f"the ranking is right (AUROC {r['auroc']:.3f}) but the weight too weak: the rare images hold "
                f"{r['rare_weight_share']:.1%} of it (the oracle: 50%)")
@@ -210,14 +224,15 @@ def _misses(summary: list[dict]) -> list[str]:
         found = cells(json.loads((RESULTS / "peers_why.json").read_text())["rows"])
         diagnosis = {(c["kind"], c["share"], c["features"]): c["why"] for c in found.to_dict("records") if c["normalize"]}
     shipped = [r for r in summary if r["method"].endswith("(shipped)") and r["oracle_gain"] >= GAIN_THRESHOLD]
-    missed = [r for r in shipped if not (r["gain_share"] >= 0.5 and r["common_delta"] >= -COMMON_LOSS)]
+    missed = [r for r in shipped if not meets_bar(r)]
     lines = ["", "## Where the shipped weights miss, and why", ""]
     if not missed:
-        return lines + ["They win at least half of the oracle's gain on every task where it gains, at no more than a point of common accuracy.", ""]
+        return lines + ["They meet the bar on every task where the oracle gains.", ""]
     for r in missed:
         others = [o for o in summary if (o["kind"], o["share"], o["features"]) == (r["kind"], r["share"], r["features"])
                   and o["method"] != r["method"]]
-        lines.append(f"- {r['kind']} {r['share']:.1%}, {r['features']}: {r['gain_share']:.2f} of the oracle's gain (the bar: 0.50), "
+        bar = "0.50" if r["auroc"] >= STRONG_RANKING else "0.00, the ranking being weak"
+        lines.append(f"- {r['kind']} {r['share']:.1%}, {r['features']}: {r['gain_share']:.2f} of the oracle's gain (the bar: {bar}), "
                      f"common {r['common_delta'] * 100:+.1f} points. Why: {_miss_reason(r, diagnosis, others)}.")
     return lines + [""]
 
@@ -232,6 +247,7 @@ def main() -> None:
     parser.add_argument("--candidate", choices=("lof",), default=None,
                         help="also train the shipped weights on a candidate likelihood (written to weight_strength_lof)")
     parser.add_argument("--no-tail-share", dest="tail_share", action="store_false", help="leave the data-chosen eta out")
+    parser.add_argument("--features", nargs="+", choices=FEATURES, default=list(FEATURES), help="the feature spaces (default both)")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/weight_strength.json")
     args = parser.parse_args()
     name = "weight_strength" + (f"_{args.candidate}" if args.candidate else "") + ("-quick" if args.quick else "")
@@ -254,7 +270,7 @@ def main() -> None:
             for seed in range(args.seeds):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    rows += run_task(kind, share, seed, args.epochs, args.candidate, args.tail_share)
+                    rows += run_task(kind, share, seed, args.epochs, args.candidate, args.tail_share, args.features)
             summary = summarise(rows)
             seconds = time.perf_counter() - started
             write_results(name, {"command": command, "machine": machine(), "seconds": seconds, "epochs": args.epochs, "runs": rows, "summary": summary},

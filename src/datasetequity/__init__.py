@@ -5,10 +5,11 @@ The method of DatasetEquity (ICCV 2023 workshop): embed every image, project (PC
 cluster; training then weights each sample's loss by the Generalized Focal Loss weight
 W(p, eta, gamma) = (eta + (1 - p)^gamma) / (eta + 1).
 
-The default likelihood is not the paper's cluster size but ``multiscale_groups``, read from
-neighbourhoods in the PCA space (no t-SNE or clustering needed): the lower of a multi-scale
-k-NN density ratio and the size of the sample's group of mutual nearest neighbours
-(``estimators.ESTIMATOR_MEANINGS`` says what each estimator's L means; the benchmarks chose
+The default likelihood is not the paper's cluster size but ``calibrated``, read from
+neighbourhoods in the PCA space (no t-SNE or clustering needed): samples ranked by the rarest of
+three terms (multi-scale density and mutual-neighbour groups, the local outlier factor, the
+distance to most of the data), each as a tail probability, and valued by how many samples look
+alike (``estimators.ESTIMATOR_MEANINGS`` says what each estimator's L means; the benchmarks chose
 it). ``--defaults paper`` / ``DatasetEquity.from_preset("paper")`` gives the paper's pipeline.
 """
 

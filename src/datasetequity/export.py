@@ -56,7 +56,7 @@ def cluster_info(bank: LikelihoodBank) -> dict:
 
     The authors' forks read ``cluster_size / largest_cluster_size``. For the paper's
     estimator that is the cluster's size over the largest's, the bank's likelihood; for any
-    other estimator (``--likelihood density|multiscale|groups|multiscale_groups|combined``) the two integers are chosen so
+    other estimator (``--likelihood calibrated``, the default, and the others) the two integers are chosen so
     that the forks' expression gives the bank's likelihood exactly
     (:func:`likelihood_fraction`). An object bank's entries are keyed by frame: a frame's own
     entry is its rarest object's, and ``'objects'`` beside it holds ``{object_id: {...same

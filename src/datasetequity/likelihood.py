@@ -4,9 +4,9 @@
 size over the largest cluster's size (eq. 3), and its probability is its cluster's size over
 the number of samples (eq. 1). What a noise sample's "cluster" is depends on the noise policy.
 
-The neighbourhood estimators' formulas: density, multiscale and groups, read from nearest
-neighbours in the PCA space without clustering; ``multiscale_groups``, the lower of the last two,
-is the default. :mod:`.estimators` has one class per estimator (its parameters, and what it reads
+The neighbourhood estimators' formulas: density, multiscale, groups, lof, global and frequency,
+read from neighbours in the PCA space without clustering; :mod:`.calibration` combines
+multiscale_groups (the lower of multiscale and groups), lof and global into the default. :mod:`.estimators` has one class per estimator (its parameters, and what it reads
 of the one neighbour search, ``estimators.neighbourhood_likelihoods``) and says in words what
 each one's L means.
 """
