@@ -70,14 +70,18 @@ def test_calibrated_orders_as_the_lowest_tail_probability_and_reads_as_a_frequen
     space, rare = digits_space
     found = neighbourhood_likelihoods(space, backend="sklearn")
     terms = {"multiscale_groups": found.multiscale_groups, "global": found.values["global"], "lof": found.lof}
-    lowest = np.minimum.reduce([tail_probability(terms["multiscale_groups"], terms["multiscale_groups"]),
-                                tail_probability(terms["global"], terms["global"]),
-                                np.minimum(1.0, 2.0 * tail_probability(terms["lof"], terms["lof"]))])
+    tails = np.sort([tail_probability(terms["multiscale_groups"], terms["multiscale_groups"]),
+                     tail_probability(terms["global"], terms["global"]),
+                     np.minimum(1.0, 2.0 * tail_probability(terms["lof"], terms["lof"]))], axis=0)
+    lowest = tails[0]
     L = found.calibrated
-    # The same order as the lowest tail probability, to the sample: a strictly increasing map of it.
-    order = np.argsort(lowest, kind="stable")
-    assert (np.diff(L[order]) >= 0).all() and (np.diff(L[order])[np.diff(lowest[order]) > 0] > 0).all()
+    # The order of the lowest tail probability, its ties broken by the next-lowest, then the next:
+    # L is non-decreasing along it and strictly increasing wherever the lowest changes.
+    order = np.lexsort(tails[::-1])
+    assert (np.diff(L[order]) >= -1e-12).all() and (np.diff(L[order])[np.diff(lowest[order]) > 0] > 0).all()
     assert ((L > 0) & (L <= 1)).all() and L.max() == 1.0
+    # Ties of the lowest tail probability go to the next-lowest term: fewer ties than the lowest alone has.
+    assert len(np.unique(L)) > len(np.unique(lowest))
     # Its values are the frequency of samples ranked alike: their means agree over the rank's deciles.
     for part in np.array_split(order, 10):
         assert abs(L[part].mean() - found.frequency[part].mean() / found.params["calibrated"]["most_typical_frequency"]) < 0.06
@@ -96,6 +100,16 @@ def test_new_samples_get_what_they_would_have_got_as_fitted_ones(digits_space):
     new = neighbourhood_likelihoods(space, reference_size=600, seed=2, backend="sklearn", queries=space[others])
     for name in ("lof", "global", "frequency", "multiscale_groups", "calibrated"):
         np.testing.assert_allclose(getattr(new, name), getattr(fitted, name)[others], rtol=1e-6, err_msg=name)
+
+
+def test_ties_of_the_rarest_term_go_to_the_next_rarest():
+    """Two samples equally rare by their rarest term: the one rarer by its next term ranks rarer,
+    and the order of distinct rarest values is never changed by the others."""
+    a = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+    b = np.array([0.2, 0.1, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3])  # samples 0 and 1: lowest tail 1/8 each
+    c = np.array([0.9, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])  # sample 1 is rarest by a third term too
+    L, _ = calibrated_likelihood({"a": a, "b": b, "c": c}, {"a": a, "b": b, "c": c}, {}, np.ones(8))
+    assert L[1] < L[0] < L[2:].min()
 
 
 def test_calibration_refuses_nothing_and_handles_one_value_everywhere():

@@ -389,12 +389,12 @@ def default_methods(task, default, paper, unnormalised_multiscale):
            (f"the paper's (--defaults paper): GFL η={paper_weights['eta']:g} γ={paper_weights['gamma']:g} on cluster (DBSCAN)",
             generalized_focal_weight(paper.likelihood_, eta=paper_weights["eta"], gamma=paper_weights["gamma"]), None, False),
            (f"GFL η={eta:g} γ={gamma:g} on cluster (DBSCAN)", generalized_focal_weight(paper.likelihood_, eta=eta, gamma=gamma), None, False)]
-    for name in ("cluster", "density", "multiscale", "groups", "combined"):
+    for name in ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined"):
         if name == default.likelihood:
             continue
         out.append((f"GFL η={eta:g} γ={gamma:g} on {estimator_label(name)}",
                     generalized_focal_weight(default.likelihoods_[name], eta=eta, gamma=gamma), None, False))
-    out += [(f"GFL η={eta:g} γ={gamma:g} on multiscale, not normalised (the previous default)",
+    out += [(f"GFL η={eta:g} γ={gamma:g} on multiscale, not normalised (the default two rounds ago)",
              generalized_focal_weight(unnormalised_multiscale, eta=eta, gamma=gamma), None, False),
             (f"equity sampling (η={eta:g} γ={gamma:g}, {default.likelihood})", None, generalized_focal_weight(default.likelihood_, eta=eta, gamma=gamma), False),
             ("oracle style weights", oracle / oracle.mean(), None, False)]
@@ -532,7 +532,8 @@ def _aggregate(rows, keys, metrics):
 
 def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True, machine_info: dict | None = None) -> None:
     auroc = _aggregate(auroc_rows, ["task", "features", "projection", "clustering", "noise_policy"], ["auroc", "mean_l_rare", "mean_l_common", "noise"])
-    estimators = [k for k in ("cluster", "density", "multiscale", "groups", "multiscale_groups", "combined", "paper", "previous")
+    estimators = [k for k in ("calibrated", "cluster", "density", "multiscale", "groups", "multiscale_groups", "combined", "lof", "global",
+                              "frequency", "paper", "previous")
                   if train_rows and f"auroc_{k}" in train_rows[0]]
     training = _aggregate(train_rows, ["task", "method"], ["common", "rare", "worst", "default_auroc"] + [f"auroc_{k}" for k in estimators])
     payload = {"machine": machine_info or machine(), "settings": {"seeds": seeds, "epochs": epochs, "rare_fraction": args.rare, "quick": args.quick},
@@ -566,9 +567,10 @@ def write(args, auroc_rows, train_rows, timing, seeds, epochs, echo=True, machin
                                     [[r["task"], r["features"], r["projection"], r["clustering"], r["noise_policy"], r["auroc"], r["auroc_std"], r["noise"]] for r in auroc]))
     lines.append("\n## 2. Training a small CNN (test accuracy, mean ± std over seeds)\n")
     if args.grid == "defaults":
-        lines.append("Likelihoods of the shipped defaults (`DatasetEquity()`: multiscale_groups on normalised embeddings; its other "
-                     "columns for the other estimators), of the paper's pipeline (`DatasetEquity.from_preset('paper')`: 3-D t-SNE, "
-                     "DBSCAN, cluster likelihood; 'paper' below) and of the previous default (multiscale without normalisation; "
+        chosen = sorted({r.get("default_likelihood", "cluster") for r in train_rows})
+        lines.append(f"Likelihoods of the shipped defaults (`DatasetEquity()`: {', '.join(chosen)} on normalised embeddings; its other "
+                     "columns for the other estimators, multiscale_groups the default before calibrated), of the paper's pipeline (`DatasetEquity.from_preset('paper')`: 3-D t-SNE, "
+                     "DBSCAN, cluster likelihood; 'paper' below) and of the default two rounds ago (multiscale without normalisation; "
                      "'previous' below), "
                      "on EfficientNet-Lite0 embeddings; the oracle knows the style labels.\n")
     else:

@@ -43,29 +43,39 @@ def calibrated_likelihood(terms: dict, reference_terms: dict, discounts: dict, r
     counted as less telling); ``reference_frequency``: the references' frequency likelihood.
 
     .. math:: s_i = \min_t \min(1, c_t\, P_t(i)), \qquad
-              L_i = \frac{(1 - \epsilon)\, g(s_i) + \epsilon\, s_i}{\max_{j \in R} [(1 - \epsilon)\, g(s_j) + \epsilon\, s_j]}
+              L_i = \frac{(1 - \epsilon)\, g(s_i) + \epsilon\, r_i}{\max_{j \in R} [(1 - \epsilon)\, g(s_j) + \epsilon\, r_j]}
 
     with ``P_t`` the tail probability (:func:`tail_probability`), ``g`` the non-decreasing map from
-    ``s`` to the references' frequency fitted by isotonic regression, and ``\epsilon`` the tie break.
-    ``L`` then orders the samples as ``s`` does, and its value is the mean frequency of the
+    ``s`` to the references' frequency fitted by isotonic regression, ``\epsilon`` the tie break and
+    ``r_i`` ``s_i`` with its ties broken by the next-rarest term, then the next. ``L`` then orders the
+    samples as ``r`` does, and its value is the mean frequency of the
     references ranked alike, against that of the references ranked most typical (so the most
     common appearance has 1, as in the paper's |C_i| / max |C|): ``L = 0.3`` reads "samples this
     unusual have about 30% as many look-alikes as the most typical ones". Returns L and what was used.
     """
     from sklearn.isotonic import IsotonicRegression
 
-    def lowest_tail(values: dict) -> np.ndarray:
-        return np.minimum.reduce([np.minimum(1.0, discounts.get(name, 1.0) * tail_probability(values[name], reference_terms[name]))
-                                  for name in reference_terms])
+    m = len(next(iter(reference_terms.values())))
 
-    reference_rank, sample_rank = lowest_tail(reference_terms), lowest_tail(terms)
+    def tails(values: dict) -> np.ndarray:
+        """Each sample's discounted tail probabilities, rarest first (terms x samples)."""
+        return np.sort([np.minimum(1.0, discounts.get(name, 1.0) * tail_probability(values[name], reference_terms[name]))
+                        for name in reference_terms], axis=0)
+
+    def rank(sorted_tails: np.ndarray) -> np.ndarray:
+        """The lowest tail probability, ties broken by the next-lowest, then the next: distinct
+        lowest values differ by at least 1/(2m) (multiples of 1/m, times discounts in halves), so
+        the later terms, weighted by powers of 1/(4m), never reorder them."""
+        return sum(row * (4.0 * m) ** -j for j, row in enumerate(sorted_tails))
+
+    reference_tails, sample_tails = tails(reference_terms), tails(terms)
     mapping = IsotonicRegression(y_min=0.0, y_max=1.0, increasing=True, out_of_bounds="clip")
-    mapping.fit(reference_rank, np.asarray(reference_frequency, dtype=np.float64))
+    mapping.fit(reference_tails[0], np.asarray(reference_frequency, dtype=np.float64))
 
-    def value(rank: np.ndarray) -> np.ndarray:
-        return (1.0 - tie_break) * mapping.predict(rank) + tie_break * rank
+    def value(sorted_tails: np.ndarray) -> np.ndarray:
+        return (1.0 - tie_break) * mapping.predict(sorted_tails[0]) + tie_break * np.minimum(1.0, rank(sorted_tails))
 
-    most_typical = float(value(reference_rank).max())
-    likelihood = np.clip(value(sample_rank) / most_typical, np.finfo(float).tiny, 1.0)
+    most_typical = float(value(reference_tails).max())
+    likelihood = np.clip(value(sample_tails) / most_typical, np.finfo(float).tiny, 1.0)
     return likelihood, {"terms": list(reference_terms), "discounts": dict(discounts), "tie_break": tie_break,
-                        "calibration_samples": int(len(reference_rank)), "most_typical_frequency": most_typical}
+                        "calibration_samples": int(m), "most_typical_frequency": most_typical}
