@@ -161,7 +161,7 @@ def render(rows: list[dict], command: str, date: str) -> str:
              "share and feature space: the default's AUROC, the best peer's (peers.json) and the ceiling a classifier told "
              "the kind reaches (separability.json); then what the default's neighbourhood sees of the rare images (the "
              "module docstring says how each is measured): 'rare in 10 NN' / 'rare in K NN', the median share of a rare "
-             "image's 10 and K nearest neighbours that are rare (K: the largest scale, 6% of the data); 'd10 ratio' / "
+             "image's 10 and K nearest neighbours that are rare (K: the largest scale the default judges, 15% of the data, its global term's); 'd10 ratio' / "
              "'dK ratio', the rare images' median distance to their 10th / K-th neighbour over the common images' "
              "(below 1: denser than common data); 'LOF ratio', their median local outlier factor over the common images'; "
              "'group', the median size of a rare image's mutual-10-NN group and its share of rare images. "
