@@ -86,12 +86,16 @@ def test_weight_strength_says_where_the_shipped_weights_miss_and_why():
     other = {**row, "method": "GFL, η for a 25% tail share", "gain_share": -3.6, "common_delta": -0.026, "eta": 0.032}
     passed = {**row, "kind": "rotate", "gain_share": 0.9, "auroc": 0.99}
     text = "\n".join(misses([row, other, passed]))
-    assert "- invert 10.0%, raw pixels: -0.50 of the oracle's gain (the bar: 0.50)" in text
+    assert "- invert 10.0%, raw pixels: -0.50 of the oracle's gain (the bar: 0.00, the ranking being weak)" in text
     assert "the ranking is inverted (AUROC 0.270)" in text and "η 0.032 for a 25% tail share: -3.60 of the gain at -2.6 points" in text
     assert "rotate" not in text  # a task it passes is not listed
     costly = {**row, "gain_share": 0.8, "auroc": 0.99, "common_delta": -0.016}
     assert "common accuracy falls 1.6 points" in "\n".join(misses([costly]))
-    assert "They win at least half" in "\n".join(misses([passed]))
+    assert "They meet the bar on every task" in "\n".join(misses([passed]))
+    # The bar: a strong ranking may cost up to 1.5 points; a weak one must not lose rare accuracy.
+    meets = _benchmark_module("weight_strength").meets_bar
+    assert meets({**costly, "common_delta": -0.014}) and not meets(costly)
+    assert meets({**row, "gain_share": 0.1, "common_delta": -0.009}) and not meets({**row, "gain_share": 0.1, "common_delta": -0.011})
 
 
 def test_the_gpu_benchmark_runs_its_measurements_and_refuses_without_cuda(monkeypatch, capsys):
