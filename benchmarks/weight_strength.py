@@ -81,6 +81,19 @@ def candidate_weights(likelihood: np.ndarray) -> list[tuple[str, np.ndarray, flo
 
 
 CANDIDATE_METHOD = f"GFL η={DEFAULT_ETA:g} γ={DEFAULT_GAMMA:g} on default ∧ LOF (candidate)"
+# --candidate gfl: other GFL settings on the default likelihood, and the shipped ones on the default before it.
+GFL_CANDIDATES = ((0.1, 4.0), (0.1, 8.0), (0.3, 4.0))
+PREVIOUS_DEFAULT = "multiscale_groups"
+
+
+def gfl_candidates(neighbourhood, likelihood: np.ndarray) -> list[tuple[str, np.ndarray, float, np.ndarray]]:
+    """(method, weights, eta, the likelihood used) for --candidate gfl."""
+    out = [(f"GFL η={eta:g} γ={gamma:g} (candidate)", generalized_focal_weight(likelihood, eta, gamma), eta, likelihood)
+           for eta, gamma in GFL_CANDIDATES]
+    previous = getattr(neighbourhood, PREVIOUS_DEFAULT)
+    out.append((f"GFL η={DEFAULT_ETA:g} γ={DEFAULT_GAMMA:g} on {PREVIOUS_DEFAULT} (the default before)",
+                generalized_focal_weight(previous, DEFAULT_ETA, DEFAULT_GAMMA), DEFAULT_ETA, previous))
+    return out
 
 
 def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | None = None, tail_share: bool = True,
@@ -97,9 +110,12 @@ def run_task(kind: str, share: float, seed: int, epochs: int, candidate: str | N
     for features in features_used:
         X = np.asarray(task["embeddings"] if features == "embeddings" else task["raw"], dtype=np.float32)
         _, space = fit_pca(X, 50, seed, True)
-        likelihood = getattr(neighbourhood_likelihoods(space, seed=seed), DEFAULT)
+        neighbourhood = neighbourhood_likelihoods(space, seed=seed)
+        likelihood = getattr(neighbourhood, DEFAULT)
         auroc = float(roc_auc_score(rare, 1 - likelihood))
         methods = [(m, w, e, likelihood, auroc) for m, w, e in candidate_weights(likelihood)[: None if tail_share else 1]]
+        if candidate == "gfl":
+            methods += [(m, w, e, used, float(roc_auc_score(rare, 1 - used))) for m, w, e, used in gfl_candidates(neighbourhood, likelihood)]
         if candidate == "lof":
             lowered = lowered_by_lof(likelihood, local_outlier_factor(space))
             methods.append((CANDIDATE_METHOD, generalized_focal_weight(lowered, DEFAULT_ETA, DEFAULT_GAMMA), DEFAULT_ETA, lowered,
@@ -141,7 +157,10 @@ def render(summary: list[dict], command: str, seconds: float, epochs: int, info:
     info = info or machine()
     fmt = lambda v, spec: "-" if v != v else format(v, spec)  # noqa: E731  (nan -> '-')
     title = ("# Weight strength: the shipped GFL weights on the default likelihood and on a candidate (default ∧ LOF), by training"
-             if any(r["method"] == CANDIDATE_METHOD for r in summary) else "# Weight strength: the shipped GFL weights against a data-chosen η, by training")
+             if any(r["method"] == CANDIDATE_METHOD for r in summary) else
+             "# Weight strength: GFL settings on the default likelihood, and the shipped ones on the default before it, by training"
+             if any(r["method"].endswith("(candidate)") for r in summary) else
+             "# Weight strength: the shipped GFL weights against a data-chosen η, by training")
     lines = [title, "",
              f"Command: `{command}` on {info['date']}, {info['cpu_count']} cores; datasetequity {info['versions']['datasetequity']}, "
              f"torch {info['versions'].get('torch', '-')}. "
@@ -244,8 +263,10 @@ def main() -> None:
     parser.add_argument("--kinds", nargs="+", default=list(KINDS))
     parser.add_argument("--shares", nargs="+", type=float, default=list(SHARES))
     parser.add_argument("--quick", action="store_true", help="one kind, one share, 2 seeds, 5 epochs")
-    parser.add_argument("--candidate", choices=("lof",), default=None,
-                        help="also train the shipped weights on a candidate likelihood (written to weight_strength_lof)")
+    parser.add_argument("--candidate", choices=("lof", "gfl"), default=None,
+                        help="lof: also train the shipped weights on a candidate likelihood (written to weight_strength_lof); "
+                             f"gfl: GFL at {', '.join(f'eta {e:g} gamma {g:g}' for e, g in GFL_CANDIDATES)} on the default "
+                             f"likelihood and the shipped weights on {PREVIOUS_DEFAULT} (weight_strength_gfl)")
     parser.add_argument("--no-tail-share", dest="tail_share", action="store_false", help="leave the data-chosen eta out")
     parser.add_argument("--features", nargs="+", choices=FEATURES, default=list(FEATURES), help="the feature spaces (default both)")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/weight_strength.json")
