@@ -46,7 +46,7 @@ from datasetequity.clustering import cluster_points  # noqa: E402
 from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.likelihood import cluster_likelihood  # noqa: E402
 from datasetequity.projection import fit_pca, project  # noqa: E402
-from datasetequity.weights import generalized_focal_weight  # noqa: E402
+from datasetequity.weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight  # noqa: E402
 
 KINDS = (*STYLES, *EXTRA_STYLES, *DRIVING_STYLES)
 SHARES = (0.005, 0.02, 0.10)
@@ -56,7 +56,7 @@ TITLES = {("embeddings", True): "EfficientNet-Lite0 embeddings, normalised (the 
 DEFAULT = "calibrated"
 OURS = (DEFAULT, "multiscale_groups", "lof", "global", "frequency", "multiscale", "groups", "density")
 PEERS = ("cluster (paper: every-point t-SNE + DBSCAN)", "LOF (k=20)", "IsolationForest", "cleanlab outlier")
-SHIPPED_GFL = {DEFAULT: (0.1, 2.0), "multiscale_groups": (0.1, 2.0), "cluster (paper: every-point t-SNE + DBSCAN)": (1.0, 5.0)}
+SHIPPED_GFL = {DEFAULT: (DEFAULT_ETA, DEFAULT_GAMMA), "multiscale_groups": (0.1, 2.0), "cluster (paper: every-point t-SNE + DBSCAN)": (1.0, 5.0)}
 
 
 def _auroc(rare, score) -> float:
@@ -148,8 +148,8 @@ def render(rows: list[dict], command: str) -> str:
              "'worst' is the lowest over the columns; 'gap' is the default's AUROC minus the best peer's in each column, "
              "its lowest shown. The default is calibrated (docs/method.md); multiscale_groups was the default before it, lof, "
              "global and frequency are its terms. The weight tables give the rare images' share of the total weight under the "
-             "GFL weight each likelihood ships with (calibrated and multiscale_groups: eta 0.1, gamma 2; the paper's cluster: "
-             "eta 1, gamma 5), "
+             f"GFL weight each likelihood ships with (calibrated: eta {DEFAULT_ETA:g}, gamma {DEFAULT_GAMMA:g}; multiscale_groups, "
+             "the default before: eta 0.1, gamma 2; the paper's cluster: eta 1, gamma 5), "
              "beside the oracle's (inverse kind frequency): 0.500 everywhere.", ""]
     if PEERS[3] not in set(table["choice"]):
         lines += ["cleanlab was not installed for this run, so it has no rows (`pip install 'cleanlab[datalab]'`).", ""]

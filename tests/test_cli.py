@@ -140,7 +140,7 @@ def test_weights_tail_share_chooses_one_eta_for_the_set(tmp_path, capsys):
     eta = float(re.search(r"pass --eta (\S+) to score", printed).group(1))
     assert 0.01 <= eta < 0.1 and "4 samples have L < 0.5; they hold 25.0% of the total weight" in printed
     table = pd.read_csv(out)
-    np.testing.assert_allclose(table["weight"], generalized_focal_weight(likelihood, eta=eta, gamma=2), rtol=1e-5)
+    np.testing.assert_allclose(table["weight"], generalized_focal_weight(likelihood, eta=eta, gamma=8), rtol=1e-5)
     assert tail_share(likelihood, eta=eta) == pytest.approx(0.25, abs=1e-5)
     # without --tail-share the shipped curve, and the tail's share is said
     assert main(["weights", str(tmp_path / "bank"), "--out", str(out)]) == 0
@@ -307,8 +307,8 @@ def test_defaults_paper_is_the_papers_pipeline_and_explicit_options_win(tmp_path
         assert LikelihoodBank.load(tmp_path / name).meta["parameters"]["normalize_embeddings"] is expected, name
     paper = LikelihoodBank.load(tmp_path / "paper").to_pandas()
     assert (paper["likelihood"] == paper["cluster_size"] / paper["largest_cluster_size"]).all()
-    # weights: the tuned eta 0.1, gamma 2 by default, the paper's 1 and 5 with --defaults paper
-    for flags, (eta, gamma) in (([], (0.1, 2.0)), (["--defaults", "paper"], (1.0, 5.0)), (["--defaults", "paper", "--eta", "0.3"], (0.3, 5.0))):
+    # weights: the tuned eta 0.1, gamma 8 by default, the paper's 1 and 5 with --defaults paper
+    for flags, (eta, gamma) in (([], (0.1, 8.0)), (["--defaults", "paper"], (1.0, 5.0)), (["--defaults", "paper", "--eta", "0.3"], (0.3, 5.0))):
         out = tmp_path / f"w{len(flags)}.csv"
         assert main(["weights", str(tmp_path / "paper"), "--out", str(out), *flags]) == 0
         table = pd.read_csv(out)

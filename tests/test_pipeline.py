@@ -106,8 +106,8 @@ def test_estimator_matches_scikit_learn_dbscan_and_the_papers_formula():
     sizes = np.where(reference >= 0, np.bincount(reference[reference >= 0])[np.maximum(reference, 0)], 1)
     np.testing.assert_allclose(model.likelihood_, sizes / sizes.max())
     np.testing.assert_allclose(model.probability_, sizes / len(X))
-    weights = model.to_bank().weights(ids)  # eq. 4 at the default eta 0.1, gamma 2
-    np.testing.assert_allclose(weights, (0.1 + (1 - sizes / sizes.max()) ** 2.0) / 1.1)
+    weights = model.to_bank().weights(ids)  # eq. 4 at the default eta 0.1, gamma 8
+    np.testing.assert_allclose(weights, (0.1 + (1 - sizes / sizes.max()) ** 8.0) / 1.1)
 
 
 def test_fit_keeps_the_sample_ids_for_the_bank():

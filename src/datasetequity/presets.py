@@ -12,9 +12,9 @@ __all__ = ["PRESETS", "preset_options"]
 
 PRESETS: dict[str, dict] = {
     # calibrated on normalised embeddings: the smallest worst gap to the best peer over eight
-    # rare kinds at three shares (benchmarks/results/screen.md, peers.md); eta 0.1, gamma 2: the
-    # largest share of the oracle's gain at under a point of common accuracy, measured on the
-    # earlier multiscale_groups default (benchmarks/results/equity_defaults.md).
+    # rare kinds at three shares (benchmarks/results/screen.md, peers.md); eta 0.1, gamma 8: the
+    # training bar met on 4 of 5 tasks on that likelihood, gamma 2 on 2 of 5
+    # (benchmarks/results/weight_strength_gfl.md).
     "tuned": {"likelihood": "calibrated", "normalize_embeddings": True, "eta": DEFAULT_ETA, "gamma": DEFAULT_GAMMA},
     # DatasetEquity (ICCV 2023 workshop): PCA -> 3-D t-SNE -> DBSCAN, L = |C_i| / max |C|,
     # GFL eta 1, gamma 5; the authors' code puts all noise in one cluster.

@@ -14,10 +14,13 @@ __all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "EASIEST_ETA", "PAPER_ETA", "PAPER_GA
            "eta_for_tail_share", "generalized_focal_weight", "tail_share",
            "weight_bounds"]
 
-# The defaults, chosen by benchmarks/results/equity.md (docs/method.md#defaults): eta = 0.1 lets the
-# rarest sample weigh up to (0.1 + 1) / 0.1 = 11 times the commonest; the paper's eta = 1 allows 2.
+# The defaults (docs/method.md#defaults): eta = 0.1 lets the rarest sample weigh up to (0.1 + 1) / 0.1
+# = 11 times the commonest (benchmarks/results/equity.md; the paper's eta = 1 allows 2). gamma = 8 for
+# the calibrated likelihood, whose values count look-alikes and put 11-15% of ordinary images below
+# 0.5: a steep curve keeps their weight near the commonest's and gives it to the rarest
+# (benchmarks/results/weight_strength_gfl.md: 4 of 5 training tasks meet the bar, gamma 2: 2 of 5).
 DEFAULT_ETA = 0.1
-DEFAULT_GAMMA = 2.0
+DEFAULT_GAMMA = 8.0
 # The paper's values (``--preset paper``).
 PAPER_ETA = 1.0
 PAPER_GAMMA = 5.0
@@ -46,7 +49,7 @@ def generalized_focal_weight(p, eta: float = DEFAULT_ETA, gamma: float = DEFAULT
     eta : float, default=0.1
         Floor of the weight, >= 0. The weight never falls below ``eta / (eta + 1)``;
         ``eta = 0`` gives the focal form ``(1 - p) ** gamma``. The paper used 1.0.
-    gamma : float, default=2.0
+    gamma : float, default=8.0
         Focusing exponent, >= 0. Larger values down-weight common samples harder;
         ``gamma = 0`` gives weight 1 everywhere. The paper used 5.0.
 
@@ -143,7 +146,7 @@ def eta_for_tail_share(p, share: float = TAIL_SHARE, *, gamma: float = DEFAULT_G
         the set, and one η serves every sample, also those scored later).
     share : float, default=0.25
         The tail's target share of the total weight, in (0, 1).
-    gamma : float, default=2.0
+    gamma : float, default=8.0
     below : float, default=0.5
         A sample is in the tail when its likelihood is below this.
     eta_max, eta_min : float, default=0.1, 0.01
@@ -157,7 +160,7 @@ def eta_for_tail_share(p, share: float = TAIL_SHARE, *, gamma: float = DEFAULT_G
     >>> p = [0.2] * 2 + [0.95] * 98
     >>> eta = eta_for_tail_share(p, 0.25)
     >>> round(eta, 4), round(tail_share(p, eta), 3)
-    (0.0391, 0.25)
+    (0.0109, 0.25)
     >>> eta_for_tail_share([0.9, 1.0, 0.97])  # no tail: the weights stay as flat as eta_max makes them
     0.1
     """

@@ -44,7 +44,7 @@ def test_report_data_holds_every_section(analyzed):
     assert data["weights"]["curves"][0]["eta"] == 0.1 and data["weights"]["curves"][0]["w"][-1] == pytest.approx(0.1 / 1.1, abs=1e-5)
     # the rare tail's share of the weight, beside its head count: what the ranking gives in training signal
     likelihood = analyzed.bank.to_pandas()["likelihood"].to_numpy()
-    weight = (0.1 + (1 - likelihood) ** 2) / 1.1
+    weight = (0.1 + (1 - likelihood) ** 8) / 1.1  # the shipped eta 0.1, gamma 8
     tail = data["weights"]["tail"]
     assert tail["samples"] == int((likelihood < 0.5).sum()) and tail["below"] == 0.5
     assert tail["weight_share"] == pytest.approx(weight[likelihood < 0.5].sum() / weight.sum())

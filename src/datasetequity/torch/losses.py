@@ -60,7 +60,7 @@ class EquityWeightedLoss(nn.Module):
         another ``reduction`` is refused, since its batch mean cannot be re-weighted.
     bank : LikelihoodBank, optional
         Where weights come from when ``forward`` gets ``sample_ids``.
-    eta, gamma : float, default=0.1, 2.0 (the paper: 1.0, 5.0)
+    eta, gamma : float, default=0.1, 8.0 (the paper: 1.0, 5.0)
         Generalized Focal Loss parameters (paper eq. 4).
     reduction : {"mean", "sum", "weighted_mean", "none"}, default="mean"
         See :func:`weighted_reduce`. ``"mean"`` with ``normalize=False`` reproduces the
