@@ -269,9 +269,10 @@ def main() -> None:
                              f"likelihood and the shipped weights on {PREVIOUS_DEFAULT} (weight_strength_gfl)")
     parser.add_argument("--no-tail-share", dest="tail_share", action="store_false", help="leave the data-chosen eta out")
     parser.add_argument("--features", nargs="+", choices=FEATURES, default=list(FEATURES), help="the feature spaces (default both)")
+    parser.add_argument("--name", default=None, help="the results file's name (default weight_strength, with the candidate's suffix)")
     parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from results/weight_strength.json")
     args = parser.parse_args()
-    name = "weight_strength" + (f"_{args.candidate}" if args.candidate else "") + ("-quick" if args.quick else "")
+    name = args.name or "weight_strength" + (f"_{args.candidate}" if args.candidate else "") + ("-quick" if args.quick else "")
     if args.rewrite:
         import json
 
