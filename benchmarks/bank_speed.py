@@ -6,7 +6,8 @@ Data:
 - photos: EfficientNet-Lite0 embeddings of 32x32 crops of six real photos (scikit-learn's and the
   equity benchmark's), 3% darkened to night (rare).
 Methods, each in a fresh process (its peak RSS is its own), wall time of DatasetEquity.fit:
-- default: ``DatasetEquity()`` as shipped;
+- default: ``DatasetEquity(clusters="fit")``, what ``analyze`` fits at its defaults (the report
+  draws the t-SNE and the clusters; a plain ``DatasetEquity().fit`` skips them, as no report does);
 - no report: the default with ``clusters="skip"``, what ``analyze --no-report`` fits (the default
   likelihood reads neither the t-SNE nor the clusters, so neither runs; no ARI);
 - theta 0.5: the default with the picture's t-SNE at Barnes-Hut's usual angle (the previous
@@ -42,13 +43,13 @@ from _common import machine, markdown_table, write_results  # noqa: E402
 
 DIM, N_CLUSTERS, RARE_CLUSTERS = 1280, 30, 10
 METHODS = {
-    "default": {},
+    "default": {"clusters": "fit"},  # what analyze fits by default: the report draws the t-SNE and the clusters
     # the authors' embeddings went into PCA as they were: no normalisation
     "scikit-learn 3-D t-SNE + DBSCAN (the authors' stack)": {
         "likelihood": "cluster", "tsne_backend": "sklearn", "tsne_max_samples": 0, "normalize_embeddings": False},
     "openTSNE 3-D t-SNE of every point + DBSCAN": {"likelihood": "cluster", "tsne_max_samples": 0, "normalize_embeddings": False},
     # the default before the picture's t-SNE took a coarser Barnes-Hut angle
-    "default with Barnes-Hut theta 0.5 (the previous default)": {"tsne_theta": 0.5},
+    "default with Barnes-Hut theta 0.5 (the previous default)": {"tsne_theta": 0.5, "clusters": "fit"},
     # what analyze --no-report fits: the default likelihood reads neither the t-SNE nor the clusters
     "default without a report (clusters skip: no t-SNE, no clustering)": {"clusters": "skip"},
 }
@@ -132,7 +133,7 @@ def one_run(kind: str, method: str, n: int, seed: int) -> dict:
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "rss_before_fit_gb": rss_before,
         "auroc": float(roc_auc_score(rare, 1 - model.likelihood_)),
         "auroc_per_estimator": {k: float(roc_auc_score(rare, 1 - v)) for k, v in model.likelihoods_.items()},
-        "ari": None if labels is None or model.labels_ is None else float(adjusted_rand_score(labels, model.cluster_id_)),
+        "ari": None if labels is None or getattr(model, "labels_", None) is None else float(adjusted_rand_score(labels, model.cluster_id_)),
         "likelihood": model.likelihood,
     }
 

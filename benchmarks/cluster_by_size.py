@@ -30,7 +30,7 @@ SIZES = (50, 100, 200, 400, 800, 1000)
 SEEDS = (0, 1, 2)
 
 
-SETTINGS = {"likelihood cluster": {"likelihood": "cluster"}, "picture": {}}
+SETTINGS = {"likelihood cluster": {"likelihood": "cluster"}, "picture": {"clusters": "fit"}}  # the picture: what the report fits
 METHODS = {"dbscan": "DBSCAN (auto eps)", "hdbscan": "HDBSCAN"}
 
 

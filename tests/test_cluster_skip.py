@@ -1,5 +1,6 @@
-"""clusters="skip": no t-SNE and no clustering where nothing reads them (analyze --no-report with a
-likelihood not made from the clusters), with every other likelihood exactly as a full fit gives it."""
+"""clusters="skip", and "auto" where nothing reads them (a plain fit, analyze --no-report, with a
+likelihood not made from the clusters): no t-SNE and no clustering, with every other likelihood
+exactly as a full fit gives it."""
 
 from __future__ import annotations
 
@@ -31,9 +32,79 @@ def digits():
 def fits(digits):
     X, _ = digits
     ids = [f"d{i}" for i in range(len(X))]
-    full = DatasetEquity(seed=0).fit(X, sample_ids=ids)
+    full = DatasetEquity(seed=0, clusters="fit").fit(X, sample_ids=ids)
     skipped = DatasetEquity(seed=0, clusters="skip").fit(X, sample_ids=ids)
     return full, skipped
+
+
+def test_a_plain_fit_at_the_defaults_runs_no_tsne_and_gives_the_same_likelihoods(fits, digits, monkeypatch):
+    """The Python default does no work its output never reads: clusters="auto" with a likelihood not
+    made from the clusters skips the t-SNE (a t-SNE here would fail the test), bit for bit as "skip"."""
+    import datasetequity.projection as projection
+
+    full, skipped = fits
+    X, _ = digits
+
+    def no_tsne(*args, **kwargs):
+        raise AssertionError("a t-SNE ran where nothing reads it")
+
+    monkeypatch.setattr(projection, "tsne", no_tsne)
+    monkeypatch.setattr(projection, "landmark_tsne", no_tsne)
+    auto = DatasetEquity(seed=0).fit(X, sample_ids=[f"d{i}" for i in range(len(X))])
+    assert auto.params_["clusters"] == "skip" and "cluster" not in auto.timings_
+    for name in NEIGHBOURHOOD:
+        np.testing.assert_array_equal(auto.likelihoods_[name], full.likelihoods_[name], err_msg=name)
+    # its bank is the skipped fit's: saving it runs no t-SNE either
+    table = auto.to_bank().to_pandas()
+    assert (table["cluster_id"] == -1).all() and table["cluster_size"].isna().all()
+    monkeypatch.undo()
+    # what the clusters make is fitted when first read, from the fitted PCA space: as clusters="fit" gives it
+    np.testing.assert_array_equal(auto.labels_, full.labels_)
+    np.testing.assert_array_equal(auto.coordinates_, full.coordinates_)
+    np.testing.assert_array_equal(auto.cluster_id_, full.cluster_id_)
+    assert auto.n_clusters_ == full.n_clusters_ and auto.eps_ == full.eps_
+    assert list(auto.likelihoods_) == list(full.likelihoods_)
+    for name, values in full.likelihoods_.items():
+        np.testing.assert_array_equal(auto.likelihoods_[name], values, err_msg=name)
+    np.testing.assert_array_equal(auto.likelihood_, full.likelihood_)
+    assert auto.params_ == full.params_
+    pd.testing.assert_frame_equal(auto.to_bank().to_pandas(), full.to_bank().to_pandas())
+    # clusters="skip" said no: reading one is refused by name, with the way to have it
+    for name in ("coordinates_", "labels_", "cluster_size_", "probability_", "n_clusters_"):
+        with pytest.raises(AttributeError, match=f"{name} was not fitted.*clusters='fit'.*fit_predict"):
+            getattr(skipped, name)
+    assert not hasattr(skipped, "labels_") and (skipped.cluster_id_ == -1).all()
+
+
+def test_a_default_fit_of_5000_embeddings_of_1280_features_runs_no_tsne(monkeypatch):
+    """The issue's size: 5,000 EfficientNet-sized rows (digits, jittered, mapped to 1,280 features)."""
+    import datasetequity.projection as projection
+
+    def no_tsne(*args, **kwargs):
+        raise AssertionError("a t-SNE ran where nothing reads it")
+
+    monkeypatch.setattr(projection, "tsne", no_tsne)
+    monkeypatch.setattr(projection, "landmark_tsne", no_tsne)
+    rng = np.random.default_rng(0)
+    digits = load_digits().data
+    rows = digits[rng.integers(0, len(digits), 5000)] + rng.normal(0, 0.5, size=(5000, digits.shape[1]))
+    X = (rows @ rng.normal(size=(digits.shape[1], 1280))).astype(np.float32)
+    model = DatasetEquity().fit(X)
+    assert model.params_["clusters"] == "skip" and model.likelihood_.shape == (5000,)
+    assert 0 < model.likelihood_.min() and model.likelihood_.max() == 1.0
+
+
+def test_fit_predict_and_a_cluster_likelihood_ask_for_the_clusters(digits):
+    X, _ = digits
+    X = X[:150]
+    labels = DatasetEquity(seed=0, projection="pca").fit_predict(X)
+    model = DatasetEquity(seed=0, projection="pca", clusters="fit").fit(X)
+    np.testing.assert_array_equal(labels, model.labels_)
+    assert DatasetEquity(seed=0, likelihood="cluster").fit(X).params_["clusters"] == "fit"
+    # a refit that skips them forgets the previous fit's clusters
+    model.set_params(clusters="skip").fit(X)
+    with pytest.raises(AttributeError, match="labels_ was not fitted"):
+        model.labels_
 
 
 def test_skipping_the_clusters_leaves_every_other_likelihood_as_it_was(fits):
@@ -44,7 +115,7 @@ def test_skipping_the_clusters_leaves_every_other_likelihood_as_it_was(fits):
     np.testing.assert_array_equal(skipped.likelihood_, full.likelihood_)
     np.testing.assert_array_equal(skipped.space_, full.space_)
     assert "cluster" not in skipped.timings_ and "cluster" in full.timings_
-    assert skipped.coordinates_ is None and skipped.labels_ is None
+    assert not hasattr(skipped, "coordinates_") and not hasattr(skipped, "labels_")
     assert skipped.params_["clusters"] == "skip" and full.params_["clusters"] == "fit"
     assert "tsne" in skipped.params_ and "eps" not in skipped.params_
 
@@ -67,8 +138,9 @@ def test_skip_is_refused_where_the_clusters_are_needed(digits):
         DatasetEquity(clusters="skip").fit_predict(X)
     with pytest.raises(ValueError, match="clusters must be one of"):
         DatasetEquity(clusters="never").fit(X)
-    # auto fits them in the estimator; only a caller that knows no report follows skips them
-    assert resolve_clusters(DatasetEquity().get_params()) == "fit"
+    # auto fits them only for what reads them: a report, or a likelihood made from them
+    assert resolve_clusters(DatasetEquity().get_params()) == "skip"
+    assert resolve_clusters(DatasetEquity().get_params(), report=True) == "fit"
     assert resolve_clusters(DatasetEquity().get_params(), report=False) == "skip"
     assert resolve_clusters(DatasetEquity(likelihood="cluster").get_params(), report=False) == "fit"
 
@@ -95,7 +167,7 @@ def test_within_class_likelihoods_are_unchanged_by_fitting_each_class_without_it
     expected = model.likelihood_.copy()
     for name in np.unique(y):  # each class fitted in full, t-SNE and clusters included, as before
         rows = np.flatnonzero(y == name)
-        expected[rows] = DatasetEquity(seed=0).fit(X[rows]).likelihood_
+        expected[rows] = DatasetEquity(seed=0, clusters="fit").fit(X[rows]).likelihood_
     np.testing.assert_array_equal(values, expected)
     assert len(record["measured"]) == 4
 

@@ -59,7 +59,7 @@ def test_multiscale_likelihood_is_the_lowest_k_distance_ratio_over_scales(plante
 
 def test_each_estimator_finds_what_it_should(planted):
     X, kind = planted
-    model = DatasetEquity(projection="none", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))])
+    model = DatasetEquity(projection="none", seed=0, clusters="fit").fit(X, sample_ids=[str(i) for i in range(len(X))])
     L = model.likelihoods_
     scattered, compact, rare = kind == "scattered", kind == "compact", kind != "common"
     # density finds the scattered outliers, and calls the compact group as common as anything
@@ -80,7 +80,7 @@ def test_each_estimator_finds_what_it_should(planted):
 def test_every_estimator_is_a_bank_column_and_the_chosen_one_is_the_likelihood(planted, tmp_path):
     X, _ = planted
     ids = [f"s{i}" for i in range(len(X))]
-    model = DatasetEquity(projection="none", likelihood="multiscale", seed=0).fit(X, sample_ids=ids)
+    model = DatasetEquity(projection="none", likelihood="multiscale", seed=0, clusters="fit").fit(X, sample_ids=ids)
     bank = model.to_bank()
     table = bank.to_pandas()
     for name in LIKELIHOOD_ESTIMATORS:
@@ -137,7 +137,7 @@ def test_report_shows_the_estimator_and_where_they_disagree(planted, tmp_path):
     from datasetequity.report import report_data
 
     X, _ = planted
-    bank = DatasetEquity(projection="none", likelihood="multiscale", seed=0).fit(X, sample_ids=[str(i) for i in range(len(X))]).to_bank()
+    bank = DatasetEquity(projection="none", likelihood="multiscale", seed=0, clusters="fit").fit(X, sample_ids=[str(i) for i in range(len(X))]).to_bank()
     data = report_data(bank)
     assert data["estimators"]["chosen"] == "multiscale"
     assert data["estimators"]["computed"] == list(LIKELIHOOD_ESTIMATORS)
@@ -276,7 +276,7 @@ def test_normalised_estimator_ignores_an_embedding_s_scale(planted):
 
 def test_a_bank_older_than_an_estimator_gets_it_computed_on_load(planted, tmp_path):
     X, _ = planted
-    model = DatasetEquity(projection="tsne3d", normalize_embeddings=False, seed=0).fit(X, sample_ids=[f"s{i}" for i in range(len(X))])
+    model = DatasetEquity(projection="tsne3d", normalize_embeddings=False, seed=0, clusters="fit").fit(X, sample_ids=[f"s{i}" for i in range(len(X))])
     bank = model.to_bank()
     params = {k: v for k, v in bank.meta["parameters"].items() if k != "normalize_embeddings"}  # as banks before normalisation recorded
     old = LikelihoodBank(bank.to_pandas().drop(columns=["likelihood_groups", "likelihood_multiscale_groups"]),

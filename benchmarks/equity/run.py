@@ -273,14 +273,14 @@ def likelihood_sweep(features: dict, rare: np.ndarray, seed: int) -> list[dict]:
             points = None
             for method, options in CLUSTERINGS:
                 for policy in POLICIES:
-                    model = DatasetEquity(projection=projection, cluster=method, noise_policy=policy, seed=seed, **options)
+                    model = DatasetEquity(projection=projection, cluster=method, noise_policy=policy, seed=seed, clusters="fit", **options)
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         if points is None:
                             model.fit(X)
                             points = model.coordinates_
                         else:  # same projection: reuse its points, refit only the clustering
-                            model = DatasetEquity(projection="none", cluster=method, noise_policy=policy, seed=seed, **options).fit(points)
+                            model = DatasetEquity(projection="none", cluster=method, noise_policy=policy, seed=seed, clusters="fit", **options).fit(points)
                     rows.append({"features": feature_name, "projection": projection, "clustering": method, "noise_policy": policy,
                                  "auroc": float(roc_auc_score(rare, 1 - model.likelihood_)) if rare.any() else float("nan"),
                                  "mean_l_rare": float(model.likelihood_[rare].mean()), "mean_l_common": float(model.likelihood_[~rare].mean()),
@@ -463,7 +463,7 @@ def main() -> None:
             default_features = features.get("efficientnet-lite0", features["raw pixels"])
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                default = DatasetEquity(seed=seed).fit(default_features)
+                default = DatasetEquity(seed=seed, clusters="fit").fit(default_features)  # as analyze fits it
             timing["likelihood"] = timing.get("likelihood", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
             from sklearn.metrics import roc_auc_score

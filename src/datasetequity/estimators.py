@@ -24,7 +24,8 @@ from .likelihood import (FREQUENCY_SHARE, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, L
                          local_outlier_likelihood, multiscale_likelihood, mutual_groups, reference_reachability_density)
 
 __all__ = ["ESTIMATORS", "ESTIMATOR_COLUMNS", "ESTIMATOR_MEANINGS", "Estimator", "LIKELIHOOD_ESTIMATORS", "LOWER_OF",
-           "NeighbourhoodEstimator", "NeighbourhoodLikelihoods", "every_likelihood", "neighbourhood_likelihoods", "reads_clusters"]
+           "NeighbourhoodEstimator", "NeighbourhoodLikelihoods", "every_likelihood", "neighbourhood_likelihoods", "reads_clusters",
+           "with_cluster_likelihood"]
 
 
 class Estimator:
@@ -444,6 +445,12 @@ def _chunks(space, reference, ref_distances, ref_indices, k_needed: int, backend
             distances, indices, _ = knn(ref_points, k_needed, backend=backend, queries=targets[rows])
             own = np.full(len(rows), -1, dtype=np.int64)
         yield rows, NeighbourChunk(distances, indices, own, targets[rows])
+
+
+def with_cluster_likelihood(likelihoods: dict, cluster: np.ndarray) -> dict:
+    """``likelihoods`` (a fit's, made without clusters) with the cluster likelihood and the
+    lower-ofs made from it added, in :data:`ESTIMATORS` order, as :func:`every_likelihood` gives them."""
+    return _lower_ofs({"cluster": cluster, **{k: v for k, v in likelihoods.items() if k != "cluster"}})
 
 
 def every_likelihood(cluster: np.ndarray, neighbourhood: NeighbourhoodLikelihoods) -> dict:

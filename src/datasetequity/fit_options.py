@@ -148,19 +148,20 @@ CLUSTER_STAGES = ("auto", "fit", "skip")
 
 
 def resolve_clusters(params: dict, *, report: bool | None = None) -> str:
-    """"fit" or "skip" for ``params["clusters"]``: "auto" skips them only when no report is to be
-    drawn (``report`` False: analyze --no-report) and the likelihood is not made from them.
+    """"fit" or "skip" for ``params["clusters"]``: "auto" fits the t-SNE and the clusters only when
+    something reads them, a likelihood made from them or a report (``report`` True: analyze, the
+    CLI's report, ``fit_predict``); a plain fit of another likelihood skips them.
 
-    >>> resolve_clusters({"clusters": "auto", "likelihood": "multiscale_groups"}, report=False)
+    >>> resolve_clusters({"clusters": "auto", "likelihood": "calibrated"})
     'skip'
-    >>> resolve_clusters({"clusters": "auto", "likelihood": "cluster"}, report=False)
+    >>> resolve_clusters({"clusters": "auto", "likelihood": "calibrated"}, report=True)
     'fit'
-    >>> resolve_clusters({"clusters": "auto", "likelihood": "multiscale_groups"})
+    >>> resolve_clusters({"clusters": "auto", "likelihood": "cluster"}, report=False)
     'fit'
     """
     if params["clusters"] != "auto":
         return params["clusters"]
-    return "skip" if report is False and not reads_clusters(params["likelihood"]) else "fit"
+    return "fit" if report or reads_clusters(params["likelihood"]) else "skip"
 
 
 def _check_max_samples(value) -> None:
@@ -221,8 +222,8 @@ FIT_OPTIONS: tuple[FitOption, ...] = (
     FitOption("clusters", "auto", "str", "fit: run the t-SNE and the clustering (the cluster columns, the picture's "
               "coordinates, the cluster and combined likelihoods, the report); skip: neither, the PCA space only, for a "
               "likelihood not made from the clusters (faster; the bank's cluster columns are empty and the report refuses "
-              "it); auto: skipped by analyze --no-report when the likelihood is not made from the clusters, fitted "
-              "everywhere else", choices=CLUSTER_STAGES),
+              "it); auto: fitted only when something reads them (a likelihood made from them, the report: analyze "
+              "fits them unless --no-report), skipped by a plain DatasetEquity().fit", choices=CLUSTER_STAGES),
     FitOption("density_k", 10, "int", "k of the density likelihood", check=_positive_int("density_k"), parse=int),
     FitOption("knn_backend", "auto", "str", "nearest neighbours for density, multiscale and groups: auto is faiss when "
               "installed (pip install 'datasetequity[density]'), else scikit-learn", choices=KNN_BACKENDS),

@@ -399,7 +399,7 @@ def far_likelihood(kth_distance: np.ndarray, typical: float, scale: float = GLOB
 
 
 def frequency_likelihood(count: np.ndarray, typical_count: float) -> np.ndarray:
-    """How many samples share the sample's appearance, against the typical sample, in (0, 1].
+    r"""How many samples share the sample's appearance, against the typical sample, in (0, 1].
 
     .. math:: F_i = \min\left(1, \frac{1 + |\{j \in R : d(i, j) \le r\}|}{1 + \operatorname{median}_{j \in R} |\{\ldots\}|}\right)
 

@@ -18,6 +18,7 @@ from .. import __version__
 from ..bank import LikelihoodBank
 from ..objects import class_likelihoods, frame_summary, is_object_bank
 from ..embed_config import DEPRECATED_NAMES, EmbedConfig
+from ..fit_options import resolve_clusters
 from .estimator import DatasetEquity
 from .ingest import AnalysisResult, embed_samples, write_errors
 
@@ -123,18 +124,14 @@ def analyze(source, out, *, embed: EmbedConfig | None = None, dataset_options: d
 
 
 def _estimator(fit_options: dict) -> DatasetEquity:
+    from dataclasses import fields
+
     names = DatasetEquity().get_params().keys()
     unknown = sorted(set(fit_options) - set(names))
     if unknown:
-        raise TypeError(f"unknown option(s) {unknown}; expected embedding options ({', '.join(sorted(f.name for f in _fields(EmbedConfig)))}) "
+        raise TypeError(f"unknown option(s) {unknown}; expected embedding options ({', '.join(sorted(f.name for f in fields(EmbedConfig)))}) "
                         f"or fit options ({', '.join(sorted(names))})")
     return DatasetEquity(**fit_options).validate()
-
-
-def _fields(cls):
-    from dataclasses import fields
-
-    return fields(cls)
 
 
 def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors=0, timings=None,
@@ -145,11 +142,15 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
     ``errors`` is the count of skipped inputs, or their ``(sample_id, path, stage, reason)``
     rows: then ``errors.csv`` is written with the bank, only once the fit has succeeded, and
     ``bank.json`` records its digest, so a bank never stands beside another run's errors.
+    A saved bank is what the report draws, so ``clusters="auto"`` fits the t-SNE and the clusters
+    here (pass ``clusters="skip"`` for a likelihood not made from them and no report).
     """
     if estimator is None:
         estimator = _estimator(fit_options)
     elif fit_options:
         raise TypeError("pass either estimator= or fit options, not both")
+    if estimator.clusters == "auto":  # a saved run is what the report draws: "auto" fits the clusters for it
+        estimator.set_params(clusters=resolve_clusters(estimator.get_params(), report=True))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         estimator.fit(embeddings, sample_ids=sample_ids)

@@ -14,12 +14,12 @@ from sklearn.base import BaseEstimator, ClusterMixin
 from .._validation import check_embeddings, check_sample_ids, sample_id_list
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
-from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters
+from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters, with_cluster_likelihood
 from ..fit_options import FitParams, check_fit_options, parameters_doc, resolve_clusters
 from ..likelihood import cluster_likelihood, place_samples
-from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, project, unit_rows
+from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, add_tsne, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
-from .fitted_state import fitted_arrays as state_arrays, load_estimator
+from .fitted_state import CLUSTER_ATTRIBUTES, fitted_arrays as state_arrays, forget_clusters, load_estimator
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +46,15 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
     sample_ids_ : list of str or None
         The ids given to :meth:`fit`.
     coordinates_ : ndarray (n_samples, n_dims)
-        Projected points.
+        Projected points. This and every cluster attribute below (``labels_``, ``is_noise_``,
+        ``cluster_size_``, ``largest_cluster_size_``, ``probability_``, ``eps_``,
+        ``n_clusters_``, ``noise_fraction_``) exist only when the clusters were fitted
+        (``clusters="fit"``, or ``"auto"`` with a likelihood made from them, or
+        :meth:`fit_predict`); otherwise reading one raises an AttributeError that says so.
     labels_ : ndarray of int (n_samples,)
         Raw cluster labels, -1 for noise.
     cluster_id_ : ndarray of int (n_samples,)
-        Labels after the noise policy.
+        Labels after the noise policy (-1 everywhere when the clusters were not fitted).
     cluster_size_ : ndarray of int (n_samples,)
     largest_cluster_size_ : int
     likelihood_ : ndarray of float (n_samples,)
@@ -107,8 +111,13 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         """Fit on ``X`` (n_samples, n_features); returns ``self``.
 
         ``y`` is ignored, as scikit-learn's unsupervised estimators do; the rows' ids go in
-        ``sample_ids`` and are kept for :meth:`to_bank`.
+        ``sample_ids`` and are kept for :meth:`to_bank`. With ``clusters="auto"`` (the default)
+        the t-SNE and the clustering run only when the likelihood is made from them; the report
+        (``analyze``) and :meth:`fit_predict` ask for them.
         """
+        return self._fit(X, sample_ids, ask_clusters=False)
+
+    def _fit(self, X, sample_ids, *, ask_clusters: bool) -> "DatasetEquity":
         self.validate()
         ids = None if sample_ids is None else sample_id_list(sample_ids)
         # scikit-learn's own input checks (sparse, complex, object and empty input refused in its
@@ -127,7 +136,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         if self.tsne_max_samples == "auto" or self.tsne_theta == "auto":
             log.info("chosen: tsne_max_samples %s, tsne_theta %s (%s)", self._max_samples(), self._theta() or "library default 0.5",
                      "the clusters make the likelihood" if reads_clusters(self.likelihood) else "t-SNE only draws the picture")
-        clusters = resolve_clusters(self.get_params())  # "auto" fits them here; analyze --no-report resolves it first
+        clusters = resolve_clusters(self.get_params(), report=True if ask_clusters else None)
         start = time.perf_counter()
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
@@ -137,16 +146,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         self.timings_["project"] = time.perf_counter() - start
         log.info("projected (%s%s) in %.1f s", self.projection, "" if clusters == "fit" else ": PCA only, the t-SNE skipped",
                  self.timings_["project"])
-        if clusters == "fit":
-            start = time.perf_counter()
-            clustering = self._cluster(projected)
-            result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
-            self.timings_["cluster"] = time.perf_counter() - start
-            log.info("clustered with %s%s: %d clusters, %.1f%% noise, in %.1f s", clustering.params.get("cluster_used", self.cluster),
-                     f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "",
-                     clustering.n_clusters, 100 * clustering.noise_fraction, self.timings_["cluster"])
-        else:
-            clustering, result = None, None
+        clustering, result = self._clusters_of(projected) if clusters == "fit" else (None, None)
+        if clustering is None:
             log.info("clustering skipped (clusters %s): the likelihood %s is not made from the clusters", self.clusters, self.likelihood)
         start = time.perf_counter()
         neighbourhood = self.neighbourhoods(projected.space)
@@ -154,32 +155,67 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         log.info("neighbourhood likelihoods in %.1f s", self.timings_["density"])
         self.likelihoods_ = every_likelihood(None if result is None else result.likelihood, neighbourhood)
         self.sample_ids_ = ids
-        self.coordinates_ = projected.points
         self.pca_ = projected.pca
         self.space_ = projected.space
         self.likelihood_ = self.likelihoods_[self.likelihood]
+        self._neighbourhood_params = dict(neighbourhood.params)
         self._keep_clusters(clustering, result, X.shape[0])
+        self._record(projected, clustering)
+        # "auto" skipped them: kept to fit them, from this PCA space, when something reads them
+        self._unclustered = projected if clusters == "skip" and self.clusters == "auto" else None
+        return self
+
+    def _clusters_of(self, projected):
+        """The clustering of the projected points and its cluster likelihood."""
+        start = time.perf_counter()
+        clustering = self._cluster(projected)
+        result = cluster_likelihood(clustering.labels, self.noise_policy, projected.points)
+        self.timings_["cluster"] = time.perf_counter() - start
+        log.info("clustered with %s%s: %d clusters, %.1f%% noise, in %.1f s", clustering.params.get("cluster_used", self.cluster),
+                 f" (eps {clustering.params['eps']:.4g})" if clustering.params.get("eps") is not None else "",
+                 clustering.n_clusters, 100 * clustering.noise_fraction, self.timings_["cluster"])
+        return clustering, result
+
+    def _record(self, projected, clustering) -> None:
+        """``coordinates_`` (where the projection made points) and ``params_``, the bank's record."""
+        if projected.points is not None:  # the PCA's or the t-SNE's points
+            self.coordinates_ = projected.points
         self.params_ = {
             **projected.params,
-            "clusters": clusters,
+            "clusters": "skip" if clustering is None else "fit",
             **({"cluster": self.cluster, **clustering.params, "noise_policy": self.noise_policy} if clustering is not None else {}),
             "likelihood": self.likelihood,
-            "likelihood_estimators": {"density": {"k": neighbourhood.params.get("density_k")}, **{
-                k: v for k, v in neighbourhood.params.items() if k != "density_k"}},
+            "likelihood_estimators": {"density": {"k": self._neighbourhood_params.get("density_k")}, **{
+                k: v for k, v in self._neighbourhood_params.items() if k != "density_k"}},
             "density_k": self.density_k,
             "knn_backend": self.knn_backend,
             "seed": self.seed,
         }
-        return self
+
+    def _fit_skipped_clusters(self) -> None:
+        """The t-SNE and the clustering that ``clusters="auto"`` left out, run now that something
+        reads them: on the fitted PCA space, with the fit's settings, so every attribute is what
+        ``clusters="fit"`` gives. The other likelihoods and the chosen one do not change."""
+        projected = self.__dict__.pop("_unclustered")
+        log.info("fitting the t-SNE and the clusters that the fit skipped (%s was read)", "a cluster attribute")
+        if projected.points is None:
+            start = time.perf_counter()
+            projected = add_tsne(projected, self.projection, perplexity=self.perplexity, seed=self.seed, n_jobs=self.n_jobs,
+                                 tsne_backend=self.tsne_backend, tsne_dof=self.tsne_dof, tsne_theta=self._theta())
+            self.timings_["project"] = self.timings_.get("project", 0.0) + time.perf_counter() - start
+        clustering, result = self._clusters_of(projected)
+        self.likelihoods_ = with_cluster_likelihood(self.likelihoods_, result.likelihood)
+        self._keep_clusters(clustering, result, len(self.space_))
+        self._record(projected, clustering)
 
     def _keep_clusters(self, clustering, result, count: int) -> None:
-        """The clustering's attributes; without clusters (``clusters="skip"``) the ids are -1 and
-        the sizes, probabilities and raw labels None, as in a bank of given likelihoods."""
+        """The clustering's attributes; without clusters the ids are -1 and the cluster-made
+        attributes absent (reading one says why), as in a bank of given likelihoods."""
         if clustering is None:
-            self.labels_ = self.cluster_size_ = self.largest_cluster_size_ = self.probability_ = self.is_noise_ = None
+            forget_clusters(self)
             self.cluster_id_ = np.full(count, -1, dtype=np.int64)
-            self.eps_, self.n_clusters_, self.noise_fraction_ = None, None, None
             return
+        self._clusters_skipped = False
         self.labels_ = clustering.labels
         self.cluster_id_ = result.cluster_id
         self.is_noise_ = result.is_noise
@@ -190,11 +226,24 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         self.n_clusters_ = clustering.n_clusters
         self.noise_fraction_ = clustering.noise_fraction
 
-    def fit_predict(self, X, y=None, **kwargs):
-        """Fit and return the cluster labels (``labels_``); refused with ``clusters="skip"``."""
+    def fit_predict(self, X, y=None, *, sample_ids=None):
+        """Fit and return the cluster labels (``labels_``): ``clusters="auto"`` fits them for it;
+        refused with ``clusters="skip"``."""
         if self.clusters == "skip":
             raise ValueError("fit_predict returns cluster labels, and clusters='skip' fits none: use clusters 'fit'")
-        return super().fit_predict(X, y, **kwargs)
+        return self._fit(X, sample_ids, ask_clusters=True).labels_
+
+    def __getattr__(self, name):
+        # Only reached when normal lookup fails: a cluster attribute of a fit that skipped the clusters.
+        if name in CLUSTER_ATTRIBUTES and self.__dict__.get("_clusters_skipped"):
+            if self.__dict__.get("_unclustered") is not None:  # "auto" skipped them: fit them now, as asked
+                self._fit_skipped_clusters()
+                return getattr(self, name)
+            raise AttributeError(
+                f"{name} was not fitted: this fit skipped the t-SNE and the clustering (clusters={self.clusters!r}"
+                f"{'' if self.__dict__.get('_unclustered', 0) is None else ', or a bank saved without them'}). Fit with "
+                "clusters='fit', or call fit_predict(X), to have them")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _cluster(self, projected):
         """Cluster the projected points; with landmarks, the embedded points only, and the others vote:
@@ -279,7 +328,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             likelihoods[name] = np.where(same, self.likelihoods_[name][placed.nearest[:, 0]], likelihoods[name])
         if self.projection in ("pca", "none"):
             coords = space
-        elif self.coordinates_ is None:  # the t-SNE was skipped (clusters="skip"): no place to take
+        elif self.__dict__.get("coordinates_") is None:  # the t-SNE was skipped: no place to take
             coords = np.empty((len(space), 0))
         else:
             coords = np.median(self.coordinates_[placed.nearest], axis=1)
@@ -299,7 +348,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         return table
 
     def _dims(self) -> int:
-        return 0 if self.coordinates_ is None else self.coordinates_.shape[1]
+        coordinates = self.__dict__.get("coordinates_")
+        return 0 if coordinates is None else coordinates.shape[1]
 
     def weights(self, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
         """Generalized Focal Loss weight (eq. 4) of every fitted sample."""
@@ -315,7 +365,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         if ids is None:
             raise ValueError("no sample ids: pass sample_ids= to fit() or to_bank() "
                              "(row numbers would not be stable ids; pass [str(i) for i in range(n)] to use them anyway)")
-        record = {"parameters": dict(self.params_), "counts": {"clusters": self.n_clusters_, "noise_fraction": self.noise_fraction_},
+        fitted = {name: self.__dict__.get(name) for name in CLUSTER_ATTRIBUTES}  # what was fitted; no lazy t-SNE for it
+        record = {"parameters": dict(self.params_), "counts": {"clusters": fitted["n_clusters_"], "noise_fraction": fitted["noise_fraction_"]},
                   # What the bank's likelihood column means, in words (ESTIMATOR_MEANINGS).
                   "likelihood_meaning": {"estimator": self.likelihood, "meaning": ESTIMATOR_MEANINGS[self.likelihood]}}
         record.update(meta or {})
@@ -323,8 +374,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         if metadata is not None:
             estimators = pd.concat([estimators, metadata.reset_index(drop=True)], axis=1)
         return LikelihoodBank.from_columns(
-            ids, cluster_id=self.cluster_id_, cluster_size=self.cluster_size_, largest_cluster_size=self.largest_cluster_size_,
-            likelihood=self.likelihood_, probability=self.probability_, is_noise=self.is_noise_, coordinates=self.coordinates_,
+            ids, cluster_id=self.cluster_id_, cluster_size=fitted["cluster_size_"], largest_cluster_size=fitted["largest_cluster_size_"],
+            likelihood=self.likelihood_, probability=fitted["probability_"], is_noise=fitted["is_noise_"], coordinates=fitted["coordinates_"],
             paths=paths, metadata=estimators, meta=record,
         )
 
@@ -354,9 +405,3 @@ def _validate_data(estimator, X):
     except ImportError:  # scikit-learn < 1.6
         return estimator._validate_data(X, reset=True, dtype=[np.float64, np.float32], force_all_finite=False)
     return validate_data(estimator, X, reset=True, dtype=[np.float64, np.float32], ensure_all_finite=False)
-
-
-def _is_real(value) -> bool:
-    from numbers import Real
-
-    return isinstance(value, Real) and not isinstance(value, bool)

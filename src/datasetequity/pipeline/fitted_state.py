@@ -12,7 +12,18 @@ from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
 from ..projection import PCAFit
 
-__all__ = ["fitted_arrays", "load_estimator"]
+__all__ = ["CLUSTER_ATTRIBUTES", "fitted_arrays", "forget_clusters", "load_estimator"]
+
+# What the t-SNE and the clustering make: absent after a fit that skipped them, and refused by name.
+CLUSTER_ATTRIBUTES = ("coordinates_", "labels_", "is_noise_", "cluster_size_", "largest_cluster_size_", "probability_",
+                      "eps_", "n_clusters_", "noise_fraction_")
+
+
+def forget_clusters(model) -> None:
+    """Drop what a previous fit's clustering left on ``model`` and mark the clusters skipped."""
+    for name in CLUSTER_ATTRIBUTES:
+        model.__dict__.pop(name, None)
+    model._clusters_skipped = True
 
 
 def fitted_arrays(model) -> dict:
@@ -59,23 +70,22 @@ def load_estimator(cls, folder):
     model.n_features_in_ = int(arrays["pca_mean"].shape[0] if "pca_mean" in arrays else arrays["space"].shape[1])
     dims = 3 if params.get("projection") in ("tsne3d", "pca") else 2 if params.get("projection") == "tsne2d" else 0
     clustered = bank.has_clusters
-    if clustered or params.get("projection") in ("pca", "none"):
+    if not clustered:
+        forget_clusters(model)
+    if clustered or params.get("projection") in ("pca", "none"):  # else the t-SNE was skipped: no coordinates
         model.coordinates_ = table[["x", "y", "z"][:dims]].to_numpy(dtype=np.float32) if dims else arrays["space"]
-    else:
-        model.coordinates_ = None  # the t-SNE was skipped
     model.space_ = arrays["space"]
     # Banks made before normalisation existed recorded no "normalize_embeddings": they were not normalised.
     normalized = bool(params.get("normalize_embeddings", False))
     model.pca_ = PCAFit(arrays["pca_mean"], arrays["pca_components"], normalized) if "pca_mean" in arrays else None
     model.cluster_id_ = table["cluster_id"].to_numpy(dtype=np.int64)
     if clustered:
+        model._clusters_skipped = False
         model.labels_ = np.where(table["is_noise"].to_numpy(dtype=bool), -1, model.cluster_id_)
         model.is_noise_ = table["is_noise"].to_numpy(dtype=bool)
         model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
         model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
         model.probability_ = table["probability"].to_numpy(dtype=np.float64)
-    else:
-        model.labels_ = model.is_noise_ = model.cluster_size_ = model.largest_cluster_size_ = model.probability_ = None
     model.likelihood_ = table["likelihood"].to_numpy(dtype=np.float64)
     model.normalize_embeddings = normalized
     model.likelihoods_ = {name: table[f"likelihood_{name}"].to_numpy(dtype=np.float64) for name in LIKELIHOOD_ESTIMATORS
@@ -87,11 +97,12 @@ def load_estimator(cls, folder):
         neighbourhood = model.neighbourhoods(model.space_)
         every = every_likelihood(model.likelihoods_.get("cluster"), neighbourhood)
         model.likelihoods_.update({name: every[name] for name in missing})
-    model.eps_ = params.get("eps")
     model.params_ = dict(params)
-    counts = bank.meta.get("counts", {})
-    model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"] if clustered else None)
-    model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()) if clustered else None)
+    if clustered:
+        counts = bank.meta.get("counts", {})
+        model.eps_ = params.get("eps")
+        model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"])
+        model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()))
     return model
 
 

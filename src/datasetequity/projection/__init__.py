@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -13,7 +13,7 @@ from .tsne import DEFAULT_THETA, PICTURE_THETA, TSNE_BACKENDS, check_backend, ch
 
 __all__ = [
     "DEFAULT_MAX_SAMPLES", "DEFAULT_THETA", "PICTURE_MAX_SAMPLES", "PICTURE_THETA", "PROJECTIONS", "TSNE_BACKENDS", "TSNE_DIMS", "LandmarkLayout", "PCAFit", "Projection",
-    "check_backend", "check_max_samples", "check_theta", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
+    "add_tsne", "check_backend", "check_max_samples", "check_theta", "default_perplexity", "fit_pca", "landmark_tsne", "nearest_landmarks", "pca", "project",
     "resolve_dof", "tsne", "unit_rows",
 ]
 
@@ -157,28 +157,45 @@ def _pca_projection(embeddings, seed, normalize, params) -> Projection:
 
 def _tsne_projection(embeddings, method, pca_components, seed, normalize, max_samples, n_jobs, options, params) -> Projection:
     """PCA to ``pca_components``, then t-SNE of the distinct rows (of landmarks above ``max_samples``);
-    ``options`` None: the PCA space only, no t-SNE."""
+    ``options`` None: the PCA space only, no t-SNE (:func:`add_tsne` runs it later)."""
     fit, reduced = fit_pca(embeddings, pca_components, seed, normalize)
     params["pca_components"] = reduced.shape[1]
     params["tsne_max_samples"] = max_samples
     # Exact duplicates (copies of one image) would be pulled apart by t-SNE's repulsion and
     # scattered into noise: embed each distinct row once and give every copy its place.
     unique_index, inverse = _duplicate_rows(embeddings, normalize)
-    distinct = reduced if unique_index is None else reduced[unique_index]
     if unique_index is not None:
-        params["duplicates_merged"] = int(reduced.shape[0] - distinct.shape[0])
-        reduced = distinct[inverse]  # copies in one place in the PCA space too, to the last bit
+        params["duplicates_merged"] = int(reduced.shape[0] - unique_index.shape[0])
+        reduced = reduced[unique_index][inverse]  # copies in one place in the PCA space too, to the last bit
     if options is None:
         params["tsne"] = "not run: nothing reads its points"
         return Projection(None, params, fit, reduced, None, unique_index, inverse)
+    return _with_tsne(Projection(None, params, fit, reduced, None, unique_index, inverse), method, seed, n_jobs, options)
+
+
+def add_tsne(projected: Projection, method: str, *, perplexity: float = 30.0, seed: int = 0, n_jobs: int | None = None,
+             tsne_backend: str = "opentsne", tsne_dof: float | str = "auto", tsne_theta: float | None = None) -> Projection:
+    """The t-SNE a ``project(..., tsne_points=False)`` left out, run on its PCA space: the same
+    points, to the last bit, as ``project`` with ``tsne_points=True`` and the same settings."""
+    if projected.points is not None:
+        raise ValueError("this projection already has its points")
+    params = {k: v for k, v in projected.params.items() if k != "tsne"}
+    options = {"perplexity": perplexity, "backend": tsne_backend, "dof": tsne_dof, "theta": tsne_theta}
+    return _with_tsne(replace(projected, params=params), method, seed, n_jobs, options)
+
+
+def _with_tsne(projected: Projection, method, seed, n_jobs, options) -> Projection:
+    max_samples = projected.params["tsne_max_samples"]
+    unique_index, inverse = projected.unique_index, projected.inverse
+    distinct = projected.space if unique_index is None else projected.space[unique_index]
     if max_samples and distinct.shape[0] > max_samples:
         coords, used, layout = landmark_tsne(distinct, TSNE_DIMS[method], max_samples, seed=seed, n_jobs=n_jobs, **options)
     else:
         (coords, used), layout = tsne(distinct, TSNE_DIMS[method], seed=seed, n_jobs=n_jobs, **options), None
-    params.update(used)
+    params = {**projected.params, **used}
     if unique_index is not None:
         coords = coords[inverse]
-    return Projection(coords, params, fit, reduced, layout, unique_index, inverse)
+    return replace(projected, points=coords, params=params, layout=layout)
 
 
 def _duplicate_rows(embeddings: np.ndarray, normalize: bool = False):
