@@ -9,11 +9,11 @@ rare kind at 0.5%, 2% and 10% of the training set, the likelihood made by the de
 (``--features`` picks), and compares these weights:
 
 - plain cross-entropy, and the oracle (inverse kind frequency: the rare kind holds half the weight);
-- the shipped GFL weights (eta 0.1, gamma 2) on the likelihood;
+- the shipped GFL weights (eta 0.1, gamma 8: weights.DEFAULT_ETA, DEFAULT_GAMMA) on the likelihood;
 - GFL with a data-chosen eta (``eta_for_tail_share``): eta lowered from 0.1 (never below 0.01)
   until the samples with likelihood < 0.5 hold a target share (25% or 50%) of the total weight;
 - with ``--candidate lof``: the shipped weights on a candidate likelihood, the default's lower with
-  min(1, 1/LOF_20)^2 (benchmarks/results/peers_why.md's lead), written to weight_strength_lof.md
+  min(1, 1/LOF_20)^2 (an earlier round's lead), written to weight_strength_lof.md
   (``--no-tail-share`` leaves the data-chosen eta out).
 
 Per task: the oracle's gain in rare accuracy over plain training, each method's share of that gain,
