@@ -57,11 +57,27 @@ def test_table_exports(bank, tmp_path):
     assert pd.read_parquet(tmp_path / "b.parquet")["sample_id"].tolist() == bank.sample_ids
     records = json.loads((tmp_path / "b.json").read_text())
     first = bank.sample_ids[5]
-    assert records[first] == {"likelihood": 2 / 3, "probability": 2 / 7, "cluster_id": -1, "cluster_size": 2, "largest_cluster_size": 3}
+    weight = (0.1 + (1 - 2 / 3) ** 8) / 1.1  # the paper's eq. 4 at the shipped eta 0.1, gamma 8
+    assert records[first] == pytest.approx({"likelihood": 2 / 3, "weight": weight, "probability": 2 / 7, "cluster_id": -1,
+                                            "cluster_size": 2, "largest_cluster_size": 3})
+    # every tabular export carries the weight, at the shipped defaults or the eta and gamma given
+    table = bank.to_pandas()
+    expected = (0.1 + (1 - table["likelihood"]) ** 8) / 1.1
+    np.testing.assert_allclose(csv["weight"], expected)
+    parquet = pd.read_parquet(tmp_path / "b.parquet")
+    np.testing.assert_allclose(parquet["weight"], expected)
+    assert list(parquet.columns) == [*table.columns, "weight"]
+    export_bank(bank, "csv", tmp_path / "paper.csv", eta=1.0, gamma=5.0)
+    np.testing.assert_allclose(pd.read_csv(tmp_path / "paper.csv")["weight"], (1 + (1 - table["likelihood"]) ** 5) / 2)
     with pytest.raises(ValueError, match="export format must be one of"):
         export_bank(bank, "xml", tmp_path / "b.xml")
     with pytest.raises(ValueError, match="needs the info pickle"):
         export_bank(bank, "bevformer", tmp_path / "b.pkl")
+    # an option the format does not take is refused by name, with the formats that take it
+    with pytest.raises(TypeError, match=r"the dd3d export takes split_ids, fill_missing, not eta \(the coco, csv, json, parquet exports\)"):
+        export_bank(bank, "dd3d", tmp_path / "b.pkl", eta=0.5)
+    with pytest.raises(TypeError, match=r"not infos \(the bevformer export\)"):
+        export_bank(bank, "csv", tmp_path / "b.csv", infos=tmp_path / "infos.pkl")
 
 
 def test_import_the_authors_pickle_round_trip(bank, tmp_path, capsys):

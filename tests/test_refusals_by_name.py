@@ -107,10 +107,11 @@ def test_a_coco_set_without_annotations_says_it_has_no_boxes(tmp_path, photos, c
 
 # -- export options and output folders ---------------------------------------------------------
 @pytest.mark.parametrize("flags, refused", [
-    (["--format", "csv", "--eta", "nan"], "--eta does not apply to --format csv"),
+    (["--format", "csv", "--eta", "nan"], "eta must be a finite number >= 0, got nan"),  # csv carries the weight
     (["--format", "dd3d", "--gamma", "-2"], "--gamma does not apply to --format dd3d"),
     (["--format", "json", "--trust-pickle"], "--trust-pickle does not apply to --format json"),
-    (["--format", "parquet", "--eta", "1", "--gamma", "5"], "--eta, --gamma do not apply to --format parquet"),
+    (["--format", "bevformer", "--eta", "1", "--gamma", "5"], "--eta, --gamma do not apply to --format bevformer"),
+    (["--format", "parquet", "--eta", "1", "--gamma", "5"], None),
     (["--format", "csv", "--defaults", "paper"], None),  # a preset sets defaults only; nothing was given
 ])
 def test_export_options_the_format_does_not_use_are_refused(analyzed, tmp_path, capsys, flags, refused):

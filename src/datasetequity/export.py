@@ -6,6 +6,7 @@ pickle) needs ``trust_pickle=True``; writing one (``dd3d``) is harmless.
 
 from __future__ import annotations
 
+import inspect
 import json
 import pickle
 from pathlib import Path
@@ -18,7 +19,7 @@ from .bank import LikelihoodBank
 from .objects import frame_summary, is_object_bank
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
-__all__ = ["EXPORT_FORMATS", "FILL_MISSING", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals"]
+__all__ = ["EXPORT_FORMATS", "EXPORT_OPTIONS", "FILL_MISSING", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
 
 EXPORT_FORMATS = ("dd3d", "bevformer", "coco", "csv", "json", "parquet")
 # What the dd3d export does with ids of the split that are not in the bank (skipped images).
@@ -179,26 +180,28 @@ def _untrusted(path: Path, trust_pickle: bool):
             raise ValueError(f"{path} is not a readable pickle (truncated or damaged?): {type(error).__name__}: {error}") from None
 
 
-def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle: bool = False, split_ids=None,
-                fill_missing: str = "refuse", annotations=None, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
+def export_bank(bank: LikelihoodBank, fmt: str, out, **options) -> dict:
     """Write ``bank`` as ``fmt`` to ``out``; return a summary of what was written.
+
+    Each format takes its own keyword options (:data:`EXPORT_OPTIONS`); one it does not take is
+    refused by name, never ignored.
 
     Formats
     -------
-    dd3d
+    dd3d (``split_ids``, ``fill_missing``)
         ``{id: {'cluster_id', 'cluster_size', 'largest_cluster_size'}}`` pickle, as the
         DD3D fork reads ``<KITTI3D root>/kitti_training_cluster_info.pkl``. It must cover
         every id of the training split (``split_ids``: the split file's ids, or the bank's
         plus the skipped ones), since the fork looks every frame up: ``fill_missing``
         ``"refuse"`` (default) names the missing ids, ``"common"`` gives them likelihood 1.
-    bevformer
+    bevformer (``infos``, ``trust_pickle``)
         A copy of the mmdetection3d/BEVFormer info pickle ``infos`` in which every info
         whose ``token`` is in the bank carries ``info['cluster_info']``; the others are
         left without it (the fork then uses likelihood 1.0), and counted.
 
     Both pickles are written with protocol 3 and numpy 1.x module paths, so the forks'
     environments (Python 3.8, numpy 1.x) load them.
-    coco
+    coco (``annotations``, ``fill_missing``, ``eta``, ``gamma``)
         A copy of the COCO annotation file ``annotations`` in which every image carries
         ``"datasetequity": {"likelihood", "weight"}`` (GFL weight at ``eta``, ``gamma``), matched
         by image id, and the file a top-level ``"datasetequity"`` record of the estimator and
@@ -208,52 +211,83 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, *, infos=None, trust_pickle
         ``{"likelihood", "likelihood_in_class", "weight", "weight_in_class"}`` (matched by
         annotation id; one refused as too small is named, or filled with likelihood 1), and
         every image its rarest object's likelihood and weight and that object's id.
-    csv, parquet
-        The bank table.
-    json
-        ``{id: {likelihood, probability, cluster_id, cluster_size, largest_cluster_size}}``.
+    csv, parquet (``eta``, ``gamma``)
+        The bank table and a ``weight`` column, the GFL weight of ``likelihood`` at ``eta``,
+        ``gamma`` (the shipped defaults unless given); an object bank's also ``weight_in_class``.
+    json (``eta``, ``gamma``)
+        ``{id: {likelihood, weight, probability, cluster_id, cluster_size, largest_cluster_size}}``.
     """
     if fmt not in EXPORT_FORMATS:
         raise ValueError(f"export format must be one of {EXPORT_FORMATS}, got {fmt!r}")
+    unknown = sorted(set(options) - set(EXPORT_OPTIONS[fmt]))
+    if unknown:
+        takers = {name: [f for f, names in EXPORT_OPTIONS.items() if name in names] for name in unknown}
+        raise TypeError(f"the {fmt} export takes {', '.join(EXPORT_OPTIONS[fmt]) or 'no options'}, not "
+                        + "; ".join(f"{name} (the {', '.join(fmts) or 'no'} export{'s' if len(fmts) > 1 else ''})" for name, fmts in takers.items()))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    return _EXPORTERS[fmt](bank, out, **options)
+
+
+def _export_dd3d(bank: LikelihoodBank, out: Path, split_ids=None, fill_missing: str = "refuse") -> dict:
+    info, filled = _fill_missing(cluster_info(bank), split_ids if split_ids is not None else [], fill_missing)
+    data = _dumps_for_numpy1(info)
+    with atomic_path(out) as tmp:
+        Path(tmp).write_bytes(data)
+    return {"format": "dd3d", "samples": len(info), "filled": len(filled), "out": str(out)}
+
+
+def weight_columns(bank: LikelihoodBank, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
+    """The tabular exports' weight columns, in the bank's row order: ``weight`` (GFL of
+    ``likelihood``) and, for an object bank, ``weight_in_class``."""
+    from .weights import check_gfl_parameters, generalized_focal_weight
+
+    eta, gamma = check_gfl_parameters(eta, gamma)
     table = bank.to_pandas()
-    if fmt not in ("dd3d",) and split_ids is not None:
-        raise ValueError(f"split ids apply to the dd3d export only, not {fmt!r}")
-    if fmt == "dd3d":
-        info, filled = _fill_missing(cluster_info(bank), split_ids if split_ids is not None else [], fill_missing)
-        data = _dumps_for_numpy1(info)
-        with atomic_path(out) as tmp:
-            Path(tmp).write_bytes(data)
-        return {"format": fmt, "samples": len(info), "filled": len(filled), "out": str(out)}
-    if fmt == "coco":
-        return _export_coco(bank, out, annotations, fill_missing, eta, gamma)
-    if fmt == "bevformer":
-        return _export_bevformer(bank, out, infos, trust_pickle)
-    if fmt == "csv":
-        with atomic_path(out) as tmp:
-            table.to_csv(tmp, index=False)
-    elif fmt == "parquet":
-        import pyarrow.parquet as pq
-
-        with atomic_path(out) as tmp:
-            pq.write_table(bank.to_arrow(), tmp)
-    else:
-        records = {}
-        for row in table.itertuples(index=False):
-            size = getattr(row, "cluster_size")
-            records[row.sample_id] = {
-                "likelihood": float(row.likelihood),
-                "probability": None if pd.isna(row.probability) else float(row.probability),
-                "cluster_id": int(row.cluster_id),
-                "cluster_size": None if pd.isna(size) else int(size),
-                "largest_cluster_size": None if pd.isna(row.largest_cluster_size) else int(row.largest_cluster_size),
-            }
-        write_json_atomic(out, records)
-    return {"format": fmt, "samples": len(table), "out": str(out)}
+    columns = {"weight": generalized_focal_weight(table["likelihood"].to_numpy(dtype=np.float64), eta=eta, gamma=gamma)}
+    if "likelihood_in_class" in table:
+        columns["weight_in_class"] = generalized_focal_weight(table["likelihood_in_class"].to_numpy(dtype=np.float64), eta=eta, gamma=gamma)
+    return columns
 
 
-def _export_bevformer(bank: LikelihoodBank, out: Path, infos, trust_pickle: bool) -> dict:
+def _export_csv(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
+    table = bank.to_pandas().assign(**weight_columns(bank, eta, gamma))
+    with atomic_path(out) as tmp:
+        table.to_csv(tmp, index=False)
+    return {"format": "csv", "samples": len(table), "out": str(out)}
+
+
+def _export_parquet(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = bank.to_arrow()
+    for name, values in weight_columns(bank, eta, gamma).items():
+        table = table.append_column(name, pa.array(values, type=pa.float64()))
+    with atomic_path(out) as tmp:
+        pq.write_table(table, tmp)
+    return {"format": "parquet", "samples": table.num_rows, "out": str(out)}
+
+
+def _export_json(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
+    table = bank.to_pandas()
+    weight = weight_columns(bank, eta, gamma)["weight"]
+    records = {}
+    for row, row_weight in zip(table.itertuples(index=False), weight):
+        size = getattr(row, "cluster_size")
+        records[row.sample_id] = {
+            "likelihood": float(row.likelihood),
+            "weight": float(row_weight),
+            "probability": None if pd.isna(row.probability) else float(row.probability),
+            "cluster_id": int(row.cluster_id),
+            "cluster_size": None if pd.isna(size) else int(size),
+            "largest_cluster_size": None if pd.isna(row.largest_cluster_size) else int(row.largest_cluster_size),
+        }
+    write_json_atomic(out, records)
+    return {"format": "json", "samples": len(table), "out": str(out)}
+
+
+def _export_bevformer(bank: LikelihoodBank, out: Path, infos=None, trust_pickle: bool = False) -> dict:
     """A copy of the info pickle ``infos`` whose infos in the bank carry ``cluster_info``."""
     if infos is None:
         raise ValueError("the bevformer export needs the info pickle to annotate (--infos FILE.pkl)")
@@ -273,7 +307,8 @@ def _export_bevformer(bank: LikelihoodBank, out: Path, infos, trust_pickle: bool
     return {"format": "bevformer", "infos": len(entries), "annotated": annotated, "not_in_bank": len(entries) - annotated, "out": str(out)}
 
 
-def _export_coco(bank: LikelihoodBank, out: Path, annotations, fill_missing: str, eta: float, gamma: float) -> dict:
+def _export_coco(bank: LikelihoodBank, out: Path, annotations=None, fill_missing: str = "refuse", eta: float = DEFAULT_ETA,
+                 gamma: float = DEFAULT_GAMMA) -> dict:
     from .sources.coco import read_coco
     from .weights import check_gfl_parameters, generalized_focal_weight
 
@@ -373,3 +408,9 @@ def import_authors_pickle(path, *, trust_pickle: bool = False) -> LikelihoodBank
     return LikelihoodBank.from_columns(
         ids, cluster_id=cids, cluster_size=sizes_a, largest_cluster_size=largest_a, likelihood=sizes_a / largest_a,
         probability=sizes_a / len(ids), is_noise=np.asarray(cids) < 0, meta={"source": {"name": "authors-pickle", "file": str(path)}})
+
+
+# One writer per format; the keyword options each takes are its writer's own parameters.
+_EXPORTERS = {"dd3d": _export_dd3d, "bevformer": _export_bevformer, "coco": _export_coco, "csv": _export_csv,
+              "json": _export_json, "parquet": _export_parquet}
+EXPORT_OPTIONS = {name: tuple(inspect.signature(writer).parameters)[2:] for name, writer in _EXPORTERS.items()}

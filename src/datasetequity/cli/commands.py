@@ -233,15 +233,17 @@ def _run_export(args) -> int:
         raise ValueError("--fill-missing applies to --format dd3d and coco only")
     if args.annotations is not None and args.fmt != "coco":
         raise ValueError("--annotations applies to --format coco only")
-    unused = {"eta": "coco", "gamma": "coco", "infos": "bevformer", "trust_pickle": "bevformer"}
-    given = [name for name, fmt in unused.items() if name in getattr(args, "given", ()) and args.fmt != fmt]
+    from ..export import EXPORT_OPTIONS
+
+    accepted = EXPORT_OPTIONS[args.fmt]
+    given = [name for name in ("eta", "gamma", "infos", "trust_pickle") if name in getattr(args, "given", ()) and name not in accepted]
     if given:
         flags = ", ".join("--" + name.replace("_", "-") for name in given)
-        raise ValueError(f"{flags} {'does' if len(given) == 1 else 'do'} not apply to --format {args.fmt} (--eta and --gamma make the weight of --format coco; "
-                         "--infos and --trust-pickle read the info pkl of --format bevformer); "
-                         f"{'the weights command writes weights for any bank' if 'eta' in given or 'gamma' in given else 'drop them'}")
-    summary = export_bank(bank, args.fmt, args.out, infos=args.infos, trust_pickle=args.trust_pickle, split_ids=split_ids,
-                          fill_missing=args.fill_missing, annotations=args.annotations, eta=args.eta, gamma=args.gamma)
+        raise ValueError(f"{flags} {'does' if len(given) == 1 else 'do'} not apply to --format {args.fmt} (--eta and --gamma make the weight of "
+                         "--format coco, csv, json and parquet; --infos and --trust-pickle read the info pkl of --format bevformer); drop them")
+    values = {"infos": args.infos, "trust_pickle": args.trust_pickle, "split_ids": split_ids, "fill_missing": args.fill_missing,
+              "annotations": args.annotations, "eta": args.eta, "gamma": args.gamma}
+    summary = export_bank(bank, args.fmt, args.out, **{name: values[name] for name in accepted})
     details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))
     print(f"wrote {args.fmt} export to {args.out} ({details})")
     return 0

@@ -246,7 +246,7 @@ def _add_export_commands(sub) -> None:
     p = sub.add_parser("export", help="write a bank in the form training code reads (dd3d, bevformer, coco, csv, json, parquet)",
                        description="dd3d: the {id: {cluster_id, cluster_size, largest_cluster_size}} pickle DD3D reads "
                                    "(kitti_training_cluster_info.pkl); bevformer: a copy of an mmdetection3d/BEVFormer info pkl "
-                                   "whose infos carry cluster_info; coco: a copy of a COCO annotation file whose images carry the likelihood and weight; csv, json, parquet: the bank table.")
+                                   "whose infos carry cluster_info; coco: a copy of a COCO annotation file whose images carry the likelihood and weight; csv, json, parquet: the bank table with each sample's GFL weight.")
     p.add_argument("bank", metavar="BANK", type=Path, help="bank folder or bank.parquet")
     p.add_argument("--format", dest="fmt", choices=EXPORT_FORMATS, required=True, help="output format")
     p.add_argument("--out", type=Path, required=True, help="file to write")
@@ -261,7 +261,7 @@ def _add_export_commands(sub) -> None:
                         "does for unknown samples (default: %(default)s)")
     p.add_argument("--annotations", type=Path, default=None,
                    help="coco: the annotation file to copy, each image gaining datasetequity.likelihood and .weight")
-    _add_weight_flags(p, "coco: the weight")
+    _add_weight_flags(p, "coco, csv, json, parquet: the weight")
     _add_preset_flag(p)
 
     p = sub.add_parser("import-pkl", help="turn the authors' cluster-info pickle into a bank, for comparison",
