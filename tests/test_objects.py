@@ -5,6 +5,7 @@ object is, crops that are the box's pixels, and likelihoods among each class's o
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 
 import numpy as np
@@ -382,9 +383,22 @@ def test_the_report_shows_each_classs_rarest_objects_cropped_beside_their_frames
     width, height = (1 + 2 * margin) * (row["x2"] - row["x1"]), (1 + 2 * margin) * (row["y2"] - row["y1"])
     assert abs(crop.size[0] / crop.size[1] - width / height) < 0.1  # the crop's shape, not the frame's
     assert frame.size[0] / frame.size[1] > 3  # the whole KITTI frame (1242x375)
+
+
+@pytest.mark.subprocess
+def test_a_browser_draws_the_report_of_an_object_bank(kitti_run, tmp_path):
+    import re
+    import subprocess
+    from html import unescape
+
+    from datasetequity import LikelihoodBank
+    from datasetequity.report._data import report_data
+
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
-        return  # CI installs chromium (.ci/run); the data above is checked everywhere
+        pytest.skip("no chromium here to draw the report (CI installs it: .ci/run)")
+    out, _ = kitti_run
+    first = report_data(LikelihoodBank.load(out), folder=out, thumbnails=False)["objects"]["classes"][0]["objects"][0]
     assert main(["report", str(out), "--out", str(tmp_path / "report.html")]) == 0
     dom = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
                           "--virtual-time-budget=5000", "--dump-dom", (tmp_path / "report.html").as_uri()],
@@ -393,6 +407,39 @@ def test_the_report_shows_each_classs_rarest_objects_cropped_beside_their_frames
     assert attrs.get("data-status") == "ok", attrs.get("data-error")
     assert "objects" in attrs["data-drawn"].split(",")
     assert f"frame {first['frame_id']}" in unescape(dom.stdout)
+
+
+def test_bank_json_says_the_unit_and_a_frame_bank_with_frame_id_and_class_columns_is_frames(kitti_run, tmp_path):
+    """A frame-level dataset whose columns happen to be called frame_id and class (a Hugging Face
+    table, say) is not taken for objects: the bank says what a row is."""
+    from datasetequity import LikelihoodBank
+    from datasetequity.export import export_bank
+    from datasetequity.pipeline import fit_bank
+
+    out, _ = kitti_run
+    objects = LikelihoodBank.load(out)
+    assert json.loads((out / "bank.json").read_text())["unit"] == "object" and objects.unit == "object"
+    rng = np.random.default_rng(0)
+    ids = [f"img{i:03d}" for i in range(40)]
+    metadata = pd.DataFrame({"frame_id": [f"clip{i // 4}" for i in range(40)], "class": rng.choice(["day", "night"], 40)})
+    frames = fit_bank(ids, rng.normal(size=(40, 8)), tmp_path / "frames", metadata=metadata, projection="pca")
+    assert frames.unit == "frame" and json.loads((tmp_path / "frames" / "bank.json").read_text())["unit"] == "frame"
+    assert "likelihood_in_class" not in frames.to_pandas() and not (tmp_path / "frames" / "frames.parquet").exists()
+    export_bank(frames, "dd3d", tmp_path / "frames.pkl")
+    with open(tmp_path / "frames.pkl", "rb") as handle:
+        assert sorted(pickle.load(handle)) == ids  # one entry per image, not one per "frame_id"
+    # the same rows declared as objects are objects
+    boxes = fit_bank(ids, rng.normal(size=(40, 8)), tmp_path / "boxes", metadata=metadata, projection="pca", unit="object")
+    assert boxes.unit == "object" and "likelihood_in_class" in boxes.to_pandas()
+    with pytest.raises(ValueError, match="unit='object' needs metadata with each object's frame_id and class"):
+        fit_bank(ids, rng.normal(size=(40, 8)), tmp_path / "none", projection="pca", unit="object")
+    # a bank of the previous release, whose bank.json had no unit, reads as it did
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    record = json.loads((old / "bank.json").read_text())
+    del record["unit"]
+    (old / "bank.json").write_text(json.dumps(record))
+    assert LikelihoodBank.load(old).unit == "object"
 
 
 def test_the_dd3d_export_of_an_object_bank_keeps_the_forks_frame_entry_and_adds_each_object(kitti, kitti_run, tmp_path):

@@ -250,7 +250,8 @@ class LikelihoodBank:
             for column in metadata.columns:
                 if column not in table.columns:
                     table[column] = metadata[column].to_numpy()
-        return cls(table, meta)
+        # a new bank says what a row is; an object bank is made by fit_bank, which says "object"
+        return cls(table, {"unit": "frame", **(meta or {})})
 
     @classmethod
     def from_arrays(
@@ -436,8 +437,20 @@ class LikelihoodBank:
 
     # -- tables -------------------------------------------------------------------------
     def to_pandas(self) -> pd.DataFrame:
-        """The bank as a pandas DataFrame (a copy)."""
-        return self._table.copy()
+        """The bank as a pandas DataFrame (a copy); ``attrs["unit"]`` says what a row is (:attr:`unit`)."""
+        table = self._table.copy()
+        table.attrs["unit"] = self.unit
+        return table
+
+    @property
+    def unit(self) -> str:
+        """What one row is: ``"frame"`` (an image or a multi-camera sample) or ``"object"`` (a box),
+        as bank.json's ``unit`` says. Banks written before it said: ``"object"`` when the rows
+        carry a ``frame_id`` and a ``class``, as those releases decided."""
+        recorded = self.meta.get("unit")
+        if recorded is not None:
+            return recorded
+        return "object" if {"frame_id", "class"} <= set(self._table.columns) else "frame"
 
     def to_arrow(self):
         import pyarrow as pa

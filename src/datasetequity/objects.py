@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 import pandas as pd
 
-__all__ = ["MIN_CLASS_OBJECTS", "class_likelihoods", "frame_summary", "is_object_bank"]
+__all__ = ["MIN_CLASS_OBJECTS", "class_likelihoods", "frame_summary", "has_object_columns", "is_object_bank"]
 
 # A class with fewer objects is not measured on its own (its objects keep their likelihood
 # among all objects): a handful of samples has no neighbourhood structure to measure.
@@ -23,7 +23,17 @@ MIN_CLASS_OBJECTS = 10
 
 
 def is_object_bank(table: pd.DataFrame) -> bool:
-    """Whether a bank's table holds objects (a ``frame_id`` and a ``class`` per row)."""
+    """Whether a bank's table holds objects: as its bank says (``attrs["unit"]``, set by
+    ``LikelihoodBank.to_pandas`` from bank.json); a table from elsewhere, by its ``frame_id`` and
+    ``class`` columns. A frame-level bank with columns of those names is not taken for objects."""
+    unit = table.attrs.get("unit")
+    if unit is not None:
+        return unit == "object"
+    return has_object_columns(table)
+
+
+def has_object_columns(table: pd.DataFrame) -> bool:
+    """Whether ``table`` has what an object bank's rows carry: a ``frame_id`` and a ``class``."""
     return "frame_id" in table.columns and "class" in table.columns
 
 
@@ -71,7 +81,7 @@ def frame_summary(table: pd.DataFrame) -> pd.DataFrame:
     ``rarest_in_class_object``. Frames are in order of first appearance in the bank; frames
     whose every box was refused (too small) are not in it: they have no object likelihood.
     """
-    if not is_object_bank(table):
+    if not has_object_columns(table):
         raise ValueError("not an object bank: frame summaries need the frame_id and class columns of analyze --unit object")
     order = table.reset_index(drop=True)
     groups = order.groupby("frame_id", sort=False)

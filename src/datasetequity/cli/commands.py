@@ -259,10 +259,8 @@ def _split_ids(split_file, folder: Path, bank) -> list[str]:
         return read_split_file(split_file)
     from ..bank import file_digest
 
-    from ..objects import is_object_bank
-
     table = bank.to_pandas()
-    objects = is_object_bank(table)
+    objects = bank.unit == "object"
     # An object bank's export is keyed by frame: its frames, and the frames of the boxes it skipped.
     ids = list(dict.fromkeys(table["frame_id"].astype(str))) if objects else list(bank.sample_ids)
     errors = folder / "errors.csv"

@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import __version__
 from ..bank import LikelihoodBank
-from ..objects import class_likelihoods, frame_summary, is_object_bank
+from ..objects import class_likelihoods, frame_summary, has_object_columns
 from ..embed_config import DEPRECATED_NAMES, EmbedConfig
 from ..fit_options import resolve_clusters
 from .estimator import DatasetEquity
@@ -135,13 +135,16 @@ def _estimator(fit_options: dict) -> DatasetEquity:
 
 
 def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=None, errors=0, timings=None,
-             estimator: DatasetEquity | None = None, **fit_options) -> LikelihoodBank:
+             estimator: DatasetEquity | None = None, unit: str | None = None, **fit_options) -> LikelihoodBank:
     """Fit :class:`DatasetEquity` on embeddings and save the bank (and the fitted model
     :meth:`DatasetEquity.load` reads) under ``out``.
 
     ``errors`` is the count of skipped inputs, or their ``(sample_id, path, stage, reason)``
     rows: then ``errors.csv`` is written with the bank, only once the fit has succeeded, and
     ``bank.json`` records its digest, so a bank never stands beside another run's errors.
+    ``unit`` is what a row is, ``"frame"`` or ``"object"`` (rows with ``frame_id`` and ``class``
+    metadata, each then measured among its class too), written to bank.json; None takes the
+    source's (``meta["source"]["unit"]``, as ``analyze --unit object`` records it), else frame.
     A saved bank is what the report draws, so ``clusters="auto"`` fits the t-SNE and the clusters
     here (pass ``clusters="skip"`` for a likelihood not made from them and no report).
     """
@@ -160,7 +163,8 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
     if timings is not None:
         timings.update(estimator.timings_)
     record = dict(meta or {})
-    objects = metadata is not None and is_object_bank(metadata)
+    objects = _unit(unit, record, metadata) == "object"
+    record["unit"] = "object" if objects else "frame"
     if objects:  # an object bank: each object among its class's objects too
         metadata = metadata.copy()
         start = time.perf_counter()
@@ -195,3 +199,17 @@ def fit_bank(sample_ids, embeddings, out, *, paths=None, metadata=None, meta=Non
     bank.save(out, fitted=estimator.fitted_arrays(), companions=companions)
     log.info("bank of %d samples written to %s", len(bank), out)
     return bank
+
+
+def _unit(unit, record: dict, metadata) -> str:
+    """The bank's unit: the one given, else the source's recorded one, else "frame"; an object bank
+    needs its rows' frame_id and class."""
+    if unit not in (None, "frame", "object"):
+        raise ValueError(f"unit must be 'frame' or 'object', got {unit!r}")
+    given = unit is not None
+    unit = unit or (record.get("source") or {}).get("unit") or "frame"
+    if unit == "object" and not (metadata is not None and has_object_columns(metadata)):
+        if given:
+            raise ValueError("unit='object' needs metadata with each object's frame_id and class columns")
+        unit = "frame"  # embeddings of an object run clustered again without their boxes: rows, not objects
+    return unit

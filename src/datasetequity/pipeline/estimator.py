@@ -368,7 +368,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         fitted = {name: self.__dict__.get(name) for name in CLUSTER_ATTRIBUTES}  # what was fitted; no lazy t-SNE for it
         record = {"parameters": dict(self.params_), "counts": {"clusters": fitted["n_clusters_"], "noise_fraction": fitted["noise_fraction_"]},
                   # What the bank's likelihood column means, in words (ESTIMATOR_MEANINGS).
-                  "likelihood_meaning": {"estimator": self.likelihood, "meaning": ESTIMATOR_MEANINGS[self.likelihood]}}
+                  "likelihood_meaning": {"estimator": self.likelihood, "meaning": ESTIMATOR_MEANINGS[self.likelihood]},
+                  "unit": "frame"}  # what a row is; fit_bank says "object" for a bank of boxes
         record.update(meta or {})
         estimators = pd.DataFrame({f"likelihood_{name}": values for name, values in self.likelihoods_.items()})
         if metadata is not None:
