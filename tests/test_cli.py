@@ -212,7 +212,7 @@ def test_bad_options_are_refused_before_any_image_is_read(sample_folder, tmp_pat
     out = tmp_path / "run"
     cases = [
         (["--eps", "-1"], "eps must be a finite number > 0"),
-        (["--min-samples", "0"], "min_samples must be >= 1"),
+        (["--min-samples", "0"], "min_samples must be an integer >= 1"),
         (["--perplexity", "0"], "perplexity must be a finite number > 0"),
         (["--eps-quantile", "5"], "eps_quantile must be a number in (0, 1]"),
         (["--image-size", "100000"], "image_size must be an integer in [8, 4096]"),

@@ -114,7 +114,7 @@ def test_all_noise_is_reported(points3d):
         ({"method": "kmeans"}, ValueError, "clustering method must be one of"),
         ({"eps": -1.0}, ValueError, "eps must be a finite number > 0, got -1.0"),
         ({"eps": float("nan")}, ValueError, "eps must be a finite number > 0"),
-        ({"min_samples": 0}, ValueError, "min_samples must be >= 1, got 0"),
+        ({"min_samples": 0}, ValueError, "min_samples must be an integer >= 1, got 0"),
         ({"min_samples": 2.5}, TypeError, "min_samples must be an integer"),
         ({"eps_method": "elbow"}, ValueError, "eps method must be one of"),
         ({"eps_quantile": 0.0}, ValueError, r"eps quantile must be in \(0, 1\]"),

@@ -75,3 +75,31 @@ def test_each_datasets_table_command_runs_as_written(dataset, layouts, monkeypat
     assert main([*args, *QUICK]) == 0, command
     out = layouts / args[args.index("--out") + 1]
     assert len(LikelihoodBank.load(out)) > 0
+
+
+def _python_block() -> str:
+    section = README.read_text(encoding="utf-8").split("\n## Python\n", 1)[1]
+    return section.split("```python\n", 1)[1].split("\n```", 1)[0]
+
+
+def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_path, monkeypatch, capsys):
+    """Every line of README "## Python", run in a folder where `datasetequity sample data/sample`
+    and the first analyze have run (the shared run: its embeddings are reused). The names the
+    block takes from the reader (embeddings of their own) are real embeddings of the sample."""
+    import shutil
+
+    import numpy as np
+
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(sample_folder, tmp_path / "data" / "sample")
+    shutil.copytree(analyzed.out, tmp_path / "runs" / "sample")
+    embeddings = np.load(analyzed.out / "fitted.npz")["space"].astype(np.float32)  # the sample's PCA space: embeddings of its own
+    given = {"embeddings": embeddings, "ids": [f"s{i}" for i in range(len(embeddings))],
+             "new_embeddings": embeddings[:5] + 0.01, "likelihoods": np.array([0.1, 0.5, 1.0])}
+    block = _python_block()
+    assert "de.score(" in block and "de.InvalidOptionError" in block
+    exec(compile(block, "README.md ## Python", "exec"), given)
+    assert "min_samples must be an integer >= 1, got 0" in capsys.readouterr().out
+    assert len(given["scored"]) == 3 and "weight" in given["scored"]  # the three night crops
+    assert "weight" in __import__("pandas").read_csv(tmp_path / "runs" / "bank.csv").columns
+    assert (tmp_path / "runs" / "sample" / "report.html").stat().st_size > 10_000

@@ -172,7 +172,7 @@ def test_estimator_bad_arguments():
         ({"projection": "umap"}, "projection must be one of"),
         ({"cluster": "kmeans"}, "cluster must be one of"),
         ({"noise_policy": "drop"}, "noise_policy must be one of"),
-        ({"min_samples": 0}, "min_samples must be >= 1"),
+        ({"min_samples": 0}, "min_samples must be an integer >= 1"),
         ({"perplexity": -1}, "perplexity must be a finite number > 0"),
         ({"eps": -1.0}, "eps must be a finite number > 0"),
         ({"eps_quantile": 5}, r"eps_quantile must be a number in \(0, 1\]"),

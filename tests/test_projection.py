@@ -103,7 +103,7 @@ def test_default_perplexity():
     "kwargs, error, match",
     [
         ({"method": "umap"}, ValueError, "projection must be one of"),
-        ({"pca_components": 0}, ValueError, "pca_components must be >= 1"),
+        ({"pca_components": 0}, ValueError, "pca_components must be an integer >= 1"),
         ({"tsne_backend": "cuml"}, ValueError, "t-SNE backend must be one of"),
         ({"tsne_backend": "fft"}, ValueError, "fft t-SNE backend was removed"),
     ],

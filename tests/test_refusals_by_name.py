@@ -385,3 +385,28 @@ def test_the_lightning_module_imports_without_lightning_and_names_the_extra_when
             "try:\n    module.EquityWeightMonitor\nexcept ImportError as error:\n    print('REFUSED', error)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "REFUSED" in done.stdout and "lightning" in done.stdout, done.stderr[-2000:]
+
+
+# -- one error type for a refused option ---------------------------------------------------------
+def test_a_refused_option_is_one_error_type_everywhere(tmp_path):
+    """A bool where an integer goes, or an integer out of range, is an InvalidOptionError (a
+    ValueError and a TypeError, as scikit-learn's InvalidParameterError) from every option table,
+    with one wording: the fit options, the embedding options and score's k."""
+    from datasetequity import DatasetEquity, EmbedConfig, InvalidOptionError
+    from datasetequity.score import check_k
+
+    refusals = [
+        (lambda: DatasetEquity(min_samples=True).fit(np.eye(4)), "min_samples must be an integer, got bool True"),
+        (lambda: DatasetEquity(min_samples=0).fit(np.eye(4)), "min_samples must be an integer >= 1, got 0"),
+        (lambda: DatasetEquity(cluster="kmeans").fit(np.eye(4)), "cluster must be one of"),
+        (lambda: EmbedConfig(batch_size=True), "batch_size must be an integer, got bool True"),
+        (lambda: EmbedConfig(batch_size=0), "batch_size must be an integer >= 1, got 0"),
+        (lambda: EmbedConfig(model="no-such-model"), "unknown embedding model 'no-such-model'"),
+        (lambda: check_k(True), "k (--k) must be an integer, got bool True"),
+        (lambda: check_k(0), "k (--k) must be an integer >= 1, got 0"),
+    ]
+    for call, message in refusals:
+        with pytest.raises(InvalidOptionError) as caught:
+            call()
+        assert message in str(caught.value)
+        assert isinstance(caught.value, ValueError) and isinstance(caught.value, TypeError)

@@ -379,7 +379,7 @@ def test_import_pkl_takes_the_folders_lock(tmp_path, capsys):
 def test_zero_and_empty_values_are_refused_not_clamped(sample_folder, tmp_path, capsys):
     night = str(sample_folder / "night")
     for flags, message in ((["--max-pixels", "0"], "max_pixels must be an integer >= 1"),
-                           (["--max-dbscan-gb", "0"], "max_dbscan_bytes must be >= 1")):
+                           (["--max-dbscan-gb", "0"], "max_dbscan_bytes must be an integer >= 1")):
         assert main(["analyze", night, "--out", str(tmp_path / "r"), "--quiet", *flags]) == 2
         assert message in capsys.readouterr().err
     analyze(sample_folder / "night", tmp_path / "run", progress=False, projection="pca")

@@ -28,15 +28,19 @@ _EXPORTS = {
     "AnalysisResult": ".pipeline",
     "DatasetEquity": ".pipeline",
     "EmbedConfig": ".embed_config",
+    "InvalidOptionError": "._validation",
     "LikelihoodBank": ".bank",
     "analyze": ".pipeline",
     "auto_eps": ".clustering",
     "cluster_likelihood": ".likelihood",
     "cluster_points": ".clustering",
     "embed_source": ".pipeline",
+    "export_bank": ".export",
     "fit_bank": ".pipeline",
     "generalized_focal_weight": ".weights",
     "project": ".projection",
+    "score": ".score",
+    "write_report": ".report",
 }
 
 __all__ = sorted([*_EXPORTS, "__version__"])

@@ -8,6 +8,7 @@ from numbers import Real
 import numpy as np
 
 __all__ = [
+    "InvalidOptionError",
     "check_embeddings",
     "check_nonnegative",
     "check_positive_int",
@@ -17,22 +18,32 @@ __all__ = [
 ]
 
 
+class InvalidOptionError(ValueError, TypeError):
+    """An option's value refused, the message naming the option and what it takes.
+
+    A ValueError, and a TypeError too (as scikit-learn's ``InvalidParameterError`` is), so a
+    wrong type and a wrong value are one error to catch, and code that caught either still does.
+    """
+
+
 def check_nonnegative(value, name: str) -> float:
     """Return ``value`` as a float, or raise if it is not a finite number >= 0."""
     if isinstance(value, bool) or not isinstance(value, Real):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+        raise InvalidOptionError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
     value = float(value)
     if not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        raise InvalidOptionError(f"{name} must be a finite number >= 0, got {value!r}")
     return value
 
 
-def check_positive_int(value, name: str, minimum: int = 1) -> int:
-    """Return ``value`` as an int, or raise if it is not an integer >= ``minimum``."""
+def check_positive_int(value, name: str, minimum: int = 1, maximum: int | None = None) -> int:
+    """Return ``value`` as an int, or raise :class:`InvalidOptionError` if it is not an integer in
+    ``[minimum, maximum]`` (a bool is not an integer here): the one integer check of every option."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+        raise InvalidOptionError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    if value < minimum or (maximum is not None and value > maximum):
+        bounds = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
+        raise InvalidOptionError(f"{name} must be an integer {bounds}, got {value}")
     return int(value)
 
 

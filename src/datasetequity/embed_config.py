@@ -12,6 +12,7 @@ import dataclasses
 import warnings
 from dataclasses import dataclass, field, fields
 
+from ._validation import InvalidOptionError, check_positive_int
 from .engines import ENGINES
 
 __all__ = ["DEPRECATED_NAMES", "RUN_FIELDS", "EmbedConfig", "VIEW_COMBINE"]
@@ -93,6 +94,15 @@ class EmbedConfig:
     ray_actors: int | None = _option(None, "model actors (default: one per GPU, else half the CPUs)", type=int)
 
     def __post_init__(self):
+        """Refuse a value with :class:`~datasetequity.InvalidOptionError`, as the fit options do."""
+        try:
+            self._check_fields()
+        except InvalidOptionError:
+            raise
+        except (ValueError, TypeError) as error:
+            raise InvalidOptionError(str(error)) from None
+
+    def _check_fields(self) -> None:
         _check_str(self.model, "model")
         if self.model not in _models():
             prefix, _, rest = self.model.partition(":")
@@ -284,9 +294,7 @@ def _check_choice(value, name: str, allowed, optional: bool = False) -> None:
 def _check_int(value, name: str, minimum: int, maximum: int | None = None, optional: bool = False) -> None:
     if value is None and optional:
         return
-    bounds = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum or (maximum is not None and value > maximum):
-        raise ValueError(f"{name} must be an integer {bounds}, got {value!r}")
+    check_positive_int(value, name, minimum=minimum, maximum=maximum)
 
 
 def _check_device(device) -> None:

@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import check_positive_int
+from ._validation import InvalidOptionError, check_positive_int
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
 from .estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from .knn import KNN_BACKENDS
@@ -62,10 +62,16 @@ class FitOption:
         return str(self.default)
 
     def check_value(self, value) -> None:
-        if self.check is not None:
-            self.check(value)
-        elif self.choices is not None and value not in self.choices:
-            raise ValueError(f"{self.name} must be one of {self.choices}, got {value!r}")
+        """Refuse a value with :class:`InvalidOptionError`, whatever the check raised."""
+        try:
+            if self.check is not None:
+                self.check(value)
+            elif self.choices is not None and value not in self.choices:
+                raise InvalidOptionError(f"{self.name} must be one of {self.choices}, got {value!r}")
+        except InvalidOptionError:
+            raise
+        except (ValueError, TypeError) as error:
+            raise InvalidOptionError(str(error)) from None
 
 
 def _auto_or(convert, expected: str):

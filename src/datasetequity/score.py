@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ._validation import check_positive_int
 from .bank import LikelihoodBank, resolve_bank_folder
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
@@ -207,5 +208,4 @@ def _work_folder(folder: Path, out) -> Path:
 
 def check_k(k) -> None:
     """Refuse a neighbour count that is not an integer >= 1, naming --k."""
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise ValueError(f"k (--k) must be an integer >= 1, got {k!r}")
+    check_positive_int(k, "k (--k)")
