@@ -80,8 +80,11 @@ def test_closing_the_pipeline_stops_it_and_keeps_what_was_stored(images, tmp_pat
 
                 os.kill(os.getpid(), signal.SIGINT)
 
-    monkeypatch.setitem(engines.ENGINES, "local", stop_after_two_batches)
-    report = embed_items(items, backend, store, EmbedConfig(batch_size=4), max_pixels=DEFAULT_MAX_PIXELS, progress=False)
+    engines.register_engine("local", stop_after_two_batches, replace=True)
+    try:
+        report = embed_items(items, backend, store, EmbedConfig(batch_size=4), max_pixels=DEFAULT_MAX_PIXELS, progress=False)
+    finally:
+        engines.register_engine("local", original, replace=True)
     assert report.interrupted and 0 < report.embedded < 19
     stored = EmbeddingStore(tmp_path, backend.model_id, backend.dim)
     assert sum(fp in stored for *_, fp in items) == report.embedded

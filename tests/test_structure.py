@@ -164,3 +164,32 @@ def test_no_argparse_private_api():
                  for number, line in enumerate(path.read_text().splitlines(), start=1)
                  if re.search(r"\._actions\b|\._action_groups\b|\._group_actions\b|argparse\._[A-Za-z]", line)]
     assert not offenders, offenders
+
+
+def test_every_registry_is_one_registry_type_and_takes_entries_only_through_register():
+    """Estimators, embedding models, sources, engines and exports: one Registry type each, a
+    read-only mapping; an entry added outside register() fails, and so does a silent overwrite."""
+    import pytest
+
+    import datasetequity.embedding as embedding
+    import datasetequity.engines as engines
+    import datasetequity.estimators as estimators
+    import datasetequity.export as export
+    import datasetequity.sources as sources
+    from datasetequity._registry import Registry
+
+    registries = {estimators: estimators.ESTIMATORS, embedding: embedding.EMBEDDINGS, sources: sources.SOURCES,
+                  engines: engines.ENGINES, export: export.EXPORTERS}
+    for module, registry in registries.items():
+        assert type(registry) is Registry, module.__name__
+        assert module.available() and set(module.available()) <= set(registry) | {f"{p}:<name>" for p in embedding.EMBEDDING_PREFIXES}
+        name = next(iter(registry))
+        with pytest.raises(TypeError):
+            registry["added-by-hand"] = registry[name]  # a Registry has no item assignment
+        with pytest.raises(ValueError, match=f"{registry.kind} {name!r} is already registered"):
+            registry.register(name, registry[name])
+        assert "added-by-hand" not in registry
+    # and no module reaches past register(): the entries are written in _registry.py only
+    for path in PACKAGE.rglob("*.py"):
+        if path.name != "_registry.py":
+            assert "._registered" not in path.read_text(encoding="utf-8"), path

@@ -18,12 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._registry import Registry
 from .calibration import calibrated_likelihood
 from .likelihood import (FREQUENCY_SHARE, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, LOF_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood,
                          distance_summary, far_likelihood, frequency_likelihood, group_likelihood, linked_group_sizes,
                          local_outlier_likelihood, multiscale_likelihood, mutual_groups, reference_reachability_density)
 
-__all__ = ["ESTIMATORS", "ESTIMATOR_COLUMNS", "ESTIMATOR_MEANINGS", "Estimator", "LIKELIHOOD_ESTIMATORS", "LOWER_OF",
+__all__ = ["ESTIMATORS", "ESTIMATOR_COLUMNS", "ESTIMATOR_MEANINGS", "Estimator", "LIKELIHOOD_ESTIMATORS", "LOWER_OF", "available", "register_estimator",
            "NeighbourhoodEstimator", "NeighbourhoodLikelihoods", "every_likelihood", "neighbourhood_likelihoods", "reads_clusters",
            "with_cluster_likelihood"]
 
@@ -289,7 +290,11 @@ class Calibrated(Estimator):
                                      self.discounts, reference_values["frequency"])
 
 
-ESTIMATORS: dict[str, Estimator] = {estimator.name: estimator for estimator in (
+# Every likelihood estimator, in the order the bank's columns take: register(estimator.name, estimator) adds one.
+ESTIMATORS = Registry("likelihood estimator")
+register_estimator = ESTIMATORS.register
+available = ESTIMATORS.available
+for _estimator in (
     ClusterSizes(),
     Density(),
     Multiscale(),
@@ -307,7 +312,9 @@ ESTIMATORS: dict[str, Estimator] = {estimator.name: estimator for estimator in (
                  "how many samples lie within the typical radius of this one (the median sample's distance to its K-th nearest "
                  "neighbour, K = 30% of the samples), against the median sample's number: 0.3 reads 30% as many look-alikes"),
     Calibrated(),
-)}
+):
+    ESTIMATORS.register(_estimator.name, _estimator)
+del _estimator
 # Views of the registry, for the callers that take names (docs/method.md says what each is).
 LIKELIHOOD_ESTIMATORS = tuple(ESTIMATORS)
 LOWER_OF = {name: e.lower_of for name, e in ESTIMATORS.items() if e.lower_of}

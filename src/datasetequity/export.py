@@ -15,13 +15,18 @@ import numpy as np
 import pandas as pd
 
 from ._io import atomic_path, write_json_atomic
+from ._registry import Registry
 from .bank import LikelihoodBank
 from .objects import frame_summary, is_object_bank
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
-__all__ = ["EXPORT_FORMATS", "EXPORT_OPTIONS", "FILL_MISSING", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
+__all__ = ["EXPORTERS", "EXPORT_FORMATS", "EXPORT_OPTIONS", "FILL_MISSING", "available", "export_options", "register_export", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
 
-EXPORT_FORMATS = ("dd3d", "bevformer", "coco", "csv", "json", "parquet")
+# Every export format: register(name, writer(bank, out, **its options) -> summary dict) adds one.
+EXPORTERS = Registry("export format")
+register_export = EXPORTERS.register
+available = EXPORTERS.available
+EXPORT_FORMATS = ("dd3d", "bevformer", "coco", "csv", "json", "parquet")  # the built-in ones, in the CLI's order
 # What the dd3d export does with ids of the split that are not in the bank (skipped images).
 FILL_MISSING = ("refuse", "common")
 # The forks run Python 3.8 with numpy 1.x: protocol 3, and numpy's module paths of 1.x.
@@ -217,16 +222,17 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, **options) -> dict:
     json (``eta``, ``gamma``)
         ``{id: {likelihood, weight, probability, cluster_id, cluster_size, largest_cluster_size}}``.
     """
-    if fmt not in EXPORT_FORMATS:
-        raise ValueError(f"export format must be one of {EXPORT_FORMATS}, got {fmt!r}")
-    unknown = sorted(set(options) - set(EXPORT_OPTIONS[fmt]))
+    if fmt not in EXPORTERS:
+        raise ValueError(f"export format must be one of {tuple(EXPORTERS)}, got {fmt!r}")
+    accepted = export_options(fmt)
+    unknown = sorted(set(options) - set(accepted))
     if unknown:
-        takers = {name: [f for f, names in EXPORT_OPTIONS.items() if name in names] for name in unknown}
-        raise TypeError(f"the {fmt} export takes {', '.join(EXPORT_OPTIONS[fmt]) or 'no options'}, not "
+        takers = {name: [f for f in EXPORTERS if name in export_options(f)] for name in unknown}
+        raise TypeError(f"the {fmt} export takes {', '.join(accepted) or 'no options'}, not "
                         + "; ".join(f"{name} (the {', '.join(fmts) or 'no'} export{'s' if len(fmts) > 1 else ''})" for name, fmts in takers.items()))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    return _EXPORTERS[fmt](bank, out, **options)
+    return EXPORTERS[fmt](bank, out, **options)
 
 
 def _export_dd3d(bank: LikelihoodBank, out: Path, split_ids=None, fill_missing: str = "refuse") -> dict:
@@ -411,6 +417,15 @@ def import_authors_pickle(path, *, trust_pickle: bool = False) -> LikelihoodBank
 
 
 # One writer per format; the keyword options each takes are its writer's own parameters.
-_EXPORTERS = {"dd3d": _export_dd3d, "bevformer": _export_bevformer, "coco": _export_coco, "csv": _export_csv,
-              "json": _export_json, "parquet": _export_parquet}
-EXPORT_OPTIONS = {name: tuple(inspect.signature(writer).parameters)[2:] for name, writer in _EXPORTERS.items()}
+for _name, _writer in (("dd3d", _export_dd3d), ("bevformer", _export_bevformer), ("coco", _export_coco), ("csv", _export_csv),
+                       ("json", _export_json), ("parquet", _export_parquet)):
+    EXPORTERS.register(_name, _writer)
+del _name, _writer
+
+
+def export_options(fmt: str) -> tuple[str, ...]:
+    """The keyword options the ``fmt`` export takes: its writer's parameters after ``bank, out``."""
+    return tuple(inspect.signature(EXPORTERS.get_entry(fmt)).parameters)[2:]
+
+
+EXPORT_OPTIONS = {name: export_options(name) for name in EXPORTERS}

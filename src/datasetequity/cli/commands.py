@@ -233,9 +233,9 @@ def _run_export(args) -> int:
         raise ValueError("--fill-missing applies to --format dd3d and coco only")
     if args.annotations is not None and args.fmt != "coco":
         raise ValueError("--annotations applies to --format coco only")
-    from ..export import EXPORT_OPTIONS
+    from ..export import export_options
 
-    accepted = EXPORT_OPTIONS[args.fmt]
+    accepted = export_options(args.fmt)
     given = [name for name in ("eta", "gamma", "infos", "trust_pickle") if name in getattr(args, "given", ()) and name not in accepted]
     if given:
         flags = ", ".join("--" + name.replace("_", "-") for name in given)

@@ -2,43 +2,37 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from .._registry import Registry
 
-__all__ = ["available_embeddings", "create_embedding", "register_embedding", "register_embedding_prefix"]
+__all__ = ["EMBEDDINGS", "EMBEDDING_PREFIXES", "available", "available_embeddings", "create_embedding", "register_embedding",
+           "register_embedding_prefix"]
 
-_REGISTRY: dict[str, Callable] = {}
-_PREFIXES: dict[str, Callable] = {}
+EMBEDDINGS = Registry("embedding model")
+EMBEDDING_PREFIXES = Registry("embedding model prefix")
 
 
-def register_embedding(name: str):
+def register_embedding(name: str, *, replace: bool = False):
     """Class decorator: make a backend available as ``create_embedding(name, ...)``."""
-
-    def decorate(factory):
-        _REGISTRY[name] = factory
-        return factory
-
-    return decorate
+    return EMBEDDINGS.register(name, replace=replace)
 
 
-def register_embedding_prefix(prefix: str):
+def register_embedding_prefix(prefix: str, *, replace: bool = False):
     """Decorator: ``create_embedding("prefix:rest")`` calls ``factory(rest, **options)``."""
-
-    def decorate(factory):
-        _PREFIXES[prefix] = factory
-        return factory
-
-    return decorate
+    return EMBEDDING_PREFIXES.register(prefix, replace=replace)
 
 
 def available_embeddings() -> list[str]:
-    return sorted(_REGISTRY) + [f"{p}:<name>" for p in sorted(_PREFIXES)]
+    return EMBEDDINGS.available() + [f"{p}:<name>" for p in EMBEDDING_PREFIXES.available()]
+
+
+available = available_embeddings
 
 
 def create_embedding(name: str, **options):
     """Instantiate the embedding backend registered as ``name`` (or ``prefix:rest``)."""
-    if name in _REGISTRY:
-        return _REGISTRY[name](**options)
+    if name in EMBEDDINGS:
+        return EMBEDDINGS[name](**options)
     prefix, _, rest = name.partition(":")
-    if rest and prefix in _PREFIXES:
-        return _PREFIXES[prefix](rest, **options)
+    if rest and prefix in EMBEDDING_PREFIXES:
+        return EMBEDDING_PREFIXES[prefix](rest, **options)
     raise ValueError(f"unknown embedding model {name!r}; expected one of {available_embeddings()}")

@@ -9,26 +9,30 @@ from __future__ import annotations
 
 import signal
 from dataclasses import dataclass, field
-from typing import Callable
+from .._registry import Registry
 
-__all__ = ["ENGINES", "EmbedReport", "embed_items"]
+__all__ = ["ENGINES", "EmbedReport", "available", "embed_items", "register_engine"]
+
+# The one place engine names live: name -> function yielding (indices, vectors, bad) per batch.
+ENGINES = Registry("engine")
+register_engine = ENGINES.register
+available = ENGINES.available
 
 
+@register_engine("local")
 def _local(items, backend, config, max_pixels):
     from .local import local_batches
 
     return local_batches(items, backend, config, max_pixels)
 
 
+@register_engine("ray")
 def _ray(items, backend, config, max_pixels):
     from .ray import ray_batches
 
     return ray_batches(items, backend, batch_size=config.resolved_batch_size(), max_pixels=max_pixels,
                        address=config.ray_address, concurrency=config.ray_actors)
 
-
-# The one place engine names live: name -> function yielding (indices, vectors, bad) per batch.
-ENGINES: dict[str, Callable] = {"local": _local, "ray": _ray}
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Where samples come from: folders, manifests, and dataset adapters, registered by name."""
 
 from .base import IMAGE_EXTENSIONS, ParquetImage, Sample, Source
-from .registry import available_sources, create_source, register_source, resolve_source
+from .registry import SOURCES, available, available_sources, create_source, register_source, resolve_source
 from .folder import FolderSource
 from .manifest import ManifestSource
 from .kitti import KittiSource
@@ -14,6 +14,7 @@ from .webdataset import WebDatasetSource
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "SOURCES",
     "BDD100KSource",
     "CocoSource",
     "FolderSource",
@@ -26,6 +27,7 @@ __all__ = [
     "Source",
     "WaymoSource",
     "WebDatasetSource",
+    "available",
     "available_sources",
     "create_source",
     "devkit_splits",

@@ -3,43 +3,39 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
 
+from .._registry import Registry
 from .base import Source
 from .objects import UNITS
 
 # The options of ``--unit object`` beside the unit (see sources/objects.py), taken by every source with boxes.
 OBJECT_OPTIONS = ("context_margin", "min_box_size")
 
-__all__ = ["OBJECT_OPTIONS", "available_sources", "create_source", "register_source", "resolve_source", "source_options"]
+__all__ = ["OBJECT_OPTIONS", "SOURCES", "available", "available_sources", "create_source", "register_source", "resolve_source",
+           "source_options"]
 
-_REGISTRY: dict[str, Callable[..., Source]] = {}
+SOURCES = Registry("dataset")
 
 
-def register_source(name: str):
+def register_source(name: str, *, replace: bool = False):
     """Class decorator: make a :class:`Source` available as ``create_source(name, ...)``."""
-
-    def decorate(factory):
-        _REGISTRY[name] = factory
-        return factory
-
-    return decorate
+    return SOURCES.register(name, replace=replace)
 
 
 def available_sources() -> list[str]:
-    return sorted(_REGISTRY)
+    return SOURCES.available()
+
+
+available = available_sources
 
 
 def create_source(name: str, root, **options) -> Source:
     """Instantiate the source registered as ``name`` for ``root``."""
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise ValueError(f"unknown dataset {name!r}; expected one of {available_sources()}") from None
+    factory = SOURCES.get_entry(name)
     from ..locations import is_url
 
     if is_url(str(root)) and not getattr(factory, "reads_urls", False):
-        readers = ", ".join(n for n in available_sources() if getattr(_REGISTRY[n], "reads_urls", False))
+        readers = ", ".join(n for n in available_sources() if getattr(SOURCES[n], "reads_urls", False))
         raise ValueError(f"{root}: the {name} source reads local files only (object storage: {readers}); copy the dataset "
                          "to a local disk first")
     unit = options.pop("unit", None) or "frame"
@@ -65,7 +61,7 @@ def create_source(name: str, root, **options) -> Source:
 
 
 def _with_boxes() -> list[str]:
-    return [name for name in available_sources() if hasattr(_REGISTRY[name], "objects")]
+    return [name for name in available_sources() if hasattr(SOURCES[name], "objects")]
 
 
 def source_options(name: str) -> list[str]:
@@ -74,9 +70,9 @@ def source_options(name: str) -> list[str]:
     import inspect
 
     kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-    parameters = inspect.signature(_REGISTRY[name]).parameters
+    parameters = inspect.signature(SOURCES[name]).parameters
     own = [key for key, p in list(parameters.items())[1:] if p.kind in kinds]
-    return own + ["unit", *OBJECT_OPTIONS] if hasattr(_REGISTRY[name], "objects") else own
+    return own + ["unit", *OBJECT_OPTIONS] if hasattr(SOURCES[name], "objects") else own
 
 
 def _flag(option: str) -> str:
