@@ -97,7 +97,7 @@ def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_p
     given = {"embeddings": embeddings, "ids": [f"s{i}" for i in range(len(embeddings))],
              "new_embeddings": embeddings[:5] + 0.01, "likelihoods": np.array([0.1, 0.5, 1.0])}
     block = _python_block()
-    assert "de.score(" in block and "de.InvalidOptionError" in block
+    assert "score(" in block and "de.InvalidOptionError" in block
     exec(compile(block, "README.md ## Python", "exec"), given)
     assert "min_samples must be an integer >= 1, got 0" in capsys.readouterr().out
     assert len(given["scored"]) == 3 and "weight" in given["scored"]  # the three night crops

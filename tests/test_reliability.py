@@ -428,7 +428,7 @@ def _copy_run(run, tmp_path):
     return Path(shutil.copytree(run, tmp_path / "run"))
 
 
-def test_r3_1_ctrl_c_during_score_writes_nothing_and_exits_130(pca_run, tmp_path, china):
+def test_ctrl_c_during_score_writes_nothing_and_exits_130(pca_run, tmp_path, china):
     run = _copy_run(pca_run, tmp_path)
     write_photos(tmp_path / "new", china, 40, seed=7)  # images the store has not seen
     out = tmp_path / "scores.parquet"
@@ -437,7 +437,7 @@ def test_r3_1_ctrl_c_during_score_writes_nothing_and_exits_130(pca_run, tmp_path
     assert not out.exists() and "nothing written" in text
 
 
-def test_r3_2_an_interrupted_rerun_replaces_none_of_the_runs_outputs(sample_folder, tmp_path, china):
+def test_an_interrupted_rerun_replaces_none_of_the_runs_outputs(sample_folder, tmp_path, china):
     import shutil
 
     data = tmp_path / "data"
@@ -456,7 +456,7 @@ def test_r3_2_an_interrupted_rerun_replaces_none_of_the_runs_outputs(sample_fold
     assert not (tmp_path / "x.pkl").exists()
 
 
-def test_r3_3_ctrl_c_during_embed_keeps_the_store_and_writes_no_sample_list(sample_folder, tmp_path, capsys):
+def test_ctrl_c_during_embed_keeps_the_store_and_writes_no_sample_list(sample_folder, tmp_path, capsys):
     out = tmp_path / "emb"
     code, text = _interrupt_after_first_shard(out, "embed", sample_folder, "--out", out, "--export", tmp_path / "e.parquet", "--quiet", *_SLOW)
     assert code == 130 and "interrupted" in text, text[-2000:]
@@ -466,7 +466,7 @@ def test_r3_3_ctrl_c_during_embed_keeps_the_store_and_writes_no_sample_list(samp
     assert "not an 'embed' output folder" in capsys.readouterr().err
 
 
-def test_r3_4_a_bank_resaved_with_its_rows_reordered_still_scores_right(pca_run, tmp_path, sample_folder):
+def test_a_bank_resaved_with_its_rows_reordered_still_scores_right(pca_run, tmp_path, sample_folder):
     from datasetequity.score import score
 
     run = _copy_run(pca_run, tmp_path)
@@ -492,7 +492,7 @@ def test_r3_4_a_bank_resaved_with_its_rows_reordered_still_scores_right(pca_run,
 
 
 @pytest.mark.parametrize("key,value", [("likelihood", "density"), ("normalize_embeddings", False)])
-def test_r3_5_an_edited_bank_json_is_refused(pca_run, tmp_path, sample_folder, key, value, capsys):
+def test_an_edited_bank_json_is_refused(pca_run, tmp_path, sample_folder, key, value, capsys):
     from datasetequity.score import score
 
     run = _copy_run(pca_run, tmp_path)
@@ -506,7 +506,7 @@ def test_r3_5_an_edited_bank_json_is_refused(pca_run, tmp_path, sample_folder, k
         assert "edited" in capsys.readouterr().err
 
 
-def test_r3_6_toml_settings_in_two_places_or_two_spellings_are_refused(sample_folder, tmp_path, capsys):
+def test_toml_settings_in_two_places_or_two_spellings_are_refused(sample_folder, tmp_path, capsys):
     cases = {"mixed.toml": ('seed = 3\n[datasetequity]\nmin_samples = 4\n', r"both at the top level \(seed\)"),
              "spelled.toml": ('min-samples = 3\nmin_samples = 4\n', "'min-samples' and 'min_samples' are the same setting")}
     for name, (text, message) in cases.items():
@@ -515,7 +515,7 @@ def test_r3_6_toml_settings_in_two_places_or_two_spellings_are_refused(sample_fo
             main(["analyze", str(sample_folder), "--out", str(tmp_path / "o"), "--config", str(tmp_path / name)])
 
 
-def test_r3_7_a_duplicate_key_inside_one_shard_is_recorded(tmp_path, flower):
+def test_a_duplicate_key_inside_one_shard_is_recorded(tmp_path, flower):
     import io
     import tarfile
 
@@ -536,7 +536,7 @@ def test_r3_7_a_duplicate_key_inside_one_shard_is_recorded(tmp_path, flower):
     assert [row[0] for row in source.skipped] == ["a"] and "appears twice in the shard" in source.skipped[0][3]
 
 
-def test_r3_8_15_metadata_named_like_bank_columns_or_of_mixed_kinds_is_kept(sample_folder, tmp_path):
+def test_metadata_named_like_bank_columns_or_of_mixed_kinds_is_kept(sample_folder, tmp_path):
     photos = sorted(sample_folder.rglob("*.jpg"))[:12]
     rows = [{"id": f"f{k}", "path": str(p), "cluster_id": k % 3, "x": 0.5 * k, "likelihood_cluster": "mine",
              "weather": "rain" if k % 2 else 3} for k, p in enumerate(photos)]
@@ -552,7 +552,7 @@ def test_r3_8_15_metadata_named_like_bank_columns_or_of_mixed_kinds_is_kept(samp
     assert table["cluster_id"].dtype.kind == "i" and len(result.bank) == 12
 
 
-def test_r3_9_null_ids_are_refused_and_integral_ids_stay_integral(tmp_path):
+def test_null_ids_are_refused_and_integral_ids_stay_integral(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -566,7 +566,7 @@ def test_r3_9_null_ids_are_refused_and_integral_ids_stay_integral(tmp_path):
     assert load_precomputed(tmp_path / "float.parquet")[0] == ["1", "2", "3"]  # was "1.0", "2.0", "3.0"
 
 
-def test_r3_9_hf_null_ids_are_refused_by_row(tmp_path, flower):
+def test_hf_null_ids_are_refused_by_row(tmp_path, flower):
     datasets = pytest.importorskip("datasets", reason="the dev extra installs datasets")
     import io
 
@@ -581,7 +581,7 @@ def test_r3_9_hf_null_ids_are_refused_by_row(tmp_path, flower):
         create_source("hf", tmp_path / "d.parquet", id_column="uid").samples()
 
 
-def test_r3_10_embeddings_of_huge_magnitude_give_the_same_likelihoods():
+def test_embeddings_of_huge_magnitude_give_the_same_likelihoods():
     from sklearn.datasets import make_blobs
 
     X, _ = make_blobs([60, 20, 5], n_features=16, random_state=0)
@@ -607,7 +607,7 @@ def _closed_port() -> int:
 @pytest.mark.subprocess
 @pytest.mark.parametrize("source,dataset", [("s3://photos/folder", None), ("s3://photos/shards/train-{000..001}.tar", "webdataset"),
                                             ("s3://photos/shards", "webdataset")])
-def test_r3_12_an_unreachable_store_is_one_line_and_exit_3(tmp_path, source, dataset):
+def test_an_unreachable_store_is_one_line_and_exit_3(tmp_path, source, dataset):
     pytest.importorskip("s3fs", reason="the dev extra installs s3fs")
     env = {**os.environ, **_UNREACHABLE, "AWS_ENDPOINT_URL": f"http://127.0.0.1:{_closed_port()}"}
     command = [*CLI, "analyze", source, "--out", str(tmp_path / "run"), "--quiet"] + (["--dataset", dataset] if dataset else [])
@@ -616,7 +616,7 @@ def test_r3_12_an_unreachable_store_is_one_line_and_exit_3(tmp_path, source, dat
     assert re.search(r"(cannot|could not) (list|reach|read)", done.stderr) and "s3://photos" in done.stderr
 
 
-def test_r3_13_14_hf_in_object_storage_and_an_unreachable_ray_address_are_refused(sample_folder, tmp_path, capsys):
+def test_hf_in_object_storage_and_an_unreachable_ray_address_are_refused(sample_folder, tmp_path, capsys):
     for dataset in ("hf", "kitti", "coco"):  # was AttributeError: 'str' object has no attribute 'exists'
         assert main(["analyze", "s3://bucket/data", "--dataset", dataset, "--out", str(tmp_path / "a"), "--quiet"]) == 2
         assert f"the {dataset} source reads local files only" in capsys.readouterr().err
@@ -628,7 +628,7 @@ def test_r3_13_14_hf_in_object_storage_and_an_unreachable_ray_address_are_refuse
     assert time.monotonic() - start < 10
 
 
-def test_r3_11_the_coco_export_never_overwrites_its_annotation_file(tmp_path, photos, capsys):
+def test_the_coco_export_never_overwrites_its_annotation_file(tmp_path, photos, capsys):
     from fakes import make_coco
 
     images, annotations, _ = make_coco(tmp_path / "coco", photos)

@@ -117,7 +117,7 @@ def test_banks_made_with_a_checkpoint_or_onnx_are_scored_with_that_model(sample_
     if option == "checkpoint":
         setting = {"checkpoint": _perturbed_checkpoint(tmp_path / "tuned.pth")}
     else:
-        pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
+        import onnxruntime  # noqa: F401  (a core dependency: its absence is a failure, not a skip)
         setting = {"runtime": "onnx"}
     result = analyze(images, tmp_path / "run", progress=False, projection="pca", **setting)
     assert result.bank.meta["model"]["embed"][option] is not None
@@ -127,7 +127,7 @@ def test_banks_made_with_a_checkpoint_or_onnx_are_scored_with_that_model(sample_
     if option == "checkpoint":
         # A changed checkpoint file is no longer the bank's model: refused, not mixed.
         _perturbed_checkpoint(tmp_path / "tuned.pth")
-        torch = pytest.importorskip("torch")
+        import torch
         state = torch.load(tmp_path / "tuned.pth", weights_only=True)
         first = next(iter(state))
         state[first] = state[first] + 1

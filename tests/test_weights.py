@@ -32,7 +32,7 @@ def test_scalar_in_scalar_out():
 
 
 def test_torch_tensor_keeps_dtype_and_device():
-    torch = pytest.importorskip("torch")
+    import torch
     for dtype in (torch.float16, torch.float32, torch.float64):
         p = torch.tensor([0.0, 0.5, 1.0], dtype=dtype)
         w = generalized_focal_weight(p, eta=1.0, gamma=5.0)
@@ -41,7 +41,7 @@ def test_torch_tensor_keeps_dtype_and_device():
 
 
 def test_torch_gradient_flows():
-    torch = pytest.importorskip("torch")
+    import torch
     p = torch.tensor([0.2, 0.7], dtype=torch.float64, requires_grad=True)
     generalized_focal_weight(p, eta=0.5, gamma=2.0).sum().backward()
     np.testing.assert_allclose(p.grad.numpy(), -2 * (1 - p.detach().numpy()) / 1.5)
@@ -65,7 +65,7 @@ def test_bad_arguments(kwargs, error, match):
 
 
 def test_bad_torch_values_named():
-    torch = pytest.importorskip("torch")
+    import torch
     with pytest.raises(ValueError, match=r"got 2.0 for index 1"):
         generalized_focal_weight(torch.tensor([0.5, 2.0]))
 

@@ -39,7 +39,6 @@ _EXPORTS = {
     "fit_bank": ".pipeline",
     "generalized_focal_weight": ".weights",
     "project": ".projection",
-    "score": ".score",
     "write_report": ".report",
 }
 

@@ -42,8 +42,8 @@ def _models() -> list[str]:
 class EmbedConfig:
     """How images become embeddings: model, checkpoint, preprocessing, device, engine.
 
-    Every field is checked when the config is made (``ValueError``/``TypeError`` naming
-    the field and what was expected), before any image is read.
+    Every field is checked when the config is made (an :class:`~datasetequity.InvalidOptionError`,
+    a ValueError and TypeError, naming the field and what was expected), before any image is read.
 
     Examples
     --------
@@ -53,7 +53,7 @@ class EmbedConfig:
     >>> EmbedConfig(image_size=100000)
     Traceback (most recent call last):
     ...
-    ValueError: image_size must be an integer in [8, 4096], got 100000
+    datasetequity._validation.InvalidOptionError: image_size must be an integer in [8, 4096], got 100000
     """
 
     model: str = _option(DEFAULT_MODEL, "embedding backend: {models} (default: %(default)s); all but "
