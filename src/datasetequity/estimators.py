@@ -20,7 +20,7 @@ import numpy as np
 
 from ._registry import Registry
 from .calibration import calibrated_likelihood
-from .likelihood import (FREQUENCY_SHARE, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, LOF_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood,
+from .likelihood import (DENSITY_K, FREQUENCY_SHARE, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, LOF_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood,
                          distance_summary, far_likelihood, frequency_likelihood, group_likelihood, linked_group_sizes,
                          local_outlier_likelihood, multiscale_likelihood, mutual_groups, reference_reachability_density)
 
@@ -119,12 +119,12 @@ class Density(NeighbourhoodEstimator):
     meaning = ("how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in the PCA "
                "space; 1 at or above the median density): low where a sample has few close neighbours")
 
-    def __init__(self, k: int = 10):
+    def __init__(self, k: int = DENSITY_K):
         self.k = int(k)
 
     @classmethod
     def from_options(cls, options: dict) -> "Density":
-        return cls(options.get("density_k", 10))
+        return cls(options.get("density_k", DENSITY_K))
 
     def neighbours(self, n_reference: int) -> int:
         return self.k
@@ -203,7 +203,7 @@ class Groups(NeighbourhoodEstimator):
 class LocalOutlier(NeighbourhoodEstimator):
     name = "lof"
     meaning = ("min(1, 1/LOF): the density of the sample's neighbours over its own (scikit-learn's local outlier factor, "
-               "k = 10); low for an image unlike its own neighbours, such as glare on one digit")
+               f"k = {LOF_K}); low for an image unlike its own neighbours, such as glare on one digit")
 
     def __init__(self, k: int = LOF_K):
         self.k = int(k)
@@ -368,7 +368,7 @@ class NeighbourhoodLikelihoods:
         raise AttributeError(name)
 
 
-def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = 10, scales=MULTISCALE_SHARES, reference_size: int = 5000,
+def neighbourhood_likelihoods(space: np.ndarray, *, density_k: int = DENSITY_K, scales=MULTISCALE_SHARES, reference_size: int = 5000,
                               seed: int = 0, backend: str = "auto", chunk: int = 65536, queries: np.ndarray | None = None,
                               group_k: int = GROUP_K, min_group: int = MIN_GROUP) -> NeighbourhoodLikelihoods:
     """Every registered neighbourhood estimator's likelihood of every row of ``space`` (or of

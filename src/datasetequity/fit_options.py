@@ -24,7 +24,7 @@ from ._validation import InvalidOptionError, check_positive_int
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
 from .estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from .knn import KNN_BACKENDS
-from .likelihood import NOISE_POLICIES
+from .likelihood import DENSITY_K, NOISE_POLICIES
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, check_backend,
                          check_max_samples, check_theta, resolve_dof)
 
@@ -230,7 +230,7 @@ FIT_OPTIONS: tuple[FitOption, ...] = (
               "likelihood not made from the clusters (faster; the bank's cluster columns are empty and the report refuses "
               "it); auto: fitted only when something reads them (a likelihood made from them, the report: analyze "
               "fits them unless --no-report), skipped by a plain DatasetEquity().fit", choices=CLUSTER_STAGES),
-    FitOption("density_k", 10, "int", "k of the density likelihood", check=_positive_int("density_k"), parse=int),
+    FitOption("density_k", DENSITY_K, "int", "k of the density likelihood", check=_positive_int("density_k"), parse=int),
     FitOption("knn_backend", "auto", "str", "nearest neighbours for density, multiscale and groups: auto is faiss when "
               "installed (pip install 'datasetequity[density]'), else scikit-learn", choices=KNN_BACKENDS),
     FitOption("seed", 0, "int", "seed for every random step: the same inputs and seed give the same result",

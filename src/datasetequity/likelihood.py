@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GROUP_K", "MIN_GROUP", "MULTISCALE_SHARES", "NOISE_POLICIES", "ClusterLikelihood", "Placement", "cluster_likelihood",
+__all__ = ["DENSITY_K", "GROUP_K", "MIN_GROUP", "MULTISCALE_SHARES", "NOISE_POLICIES", "ClusterLikelihood", "Placement", "cluster_likelihood",
            "density_likelihood", "group_likelihood", "linked_group_sizes", "multiscale_likelihood", "mutual_groups", "place_samples"]
 
 NOISE_POLICIES = ("singleton", "group", "nearest")
@@ -214,7 +214,11 @@ GROUP_K = 10
 MIN_GROUP = 5
 
 
-def density_likelihood(distances: np.ndarray, k: int = 10, reference: float | None = None) -> np.ndarray:
+# The density likelihood's neighbourhood size, the one default of density_k (fit option, estimator, function).
+DENSITY_K = 10
+
+
+def density_likelihood(distances: np.ndarray, k: int = DENSITY_K, reference: float | None = None) -> np.ndarray:
     """k-nearest-neighbour density likelihood, in (0, 1]; 1 = the most typical samples.
 
     With ``d_k(i)`` the distance from sample ``i`` to its ``k``-th nearest neighbour (in
