@@ -205,3 +205,26 @@ def test_property_same_seed_same_bank(seed, n, projection):
     second = DatasetEquity(projection=projection, seed=seed).fit(X, sample_ids=ids).to_bank().to_pandas()
     pd.testing.assert_frame_equal(first, second)
     assert (first["likelihood"] > 0).all() and first["likelihood"].max() == 1.0
+
+
+def test_a_fit_scans_its_input_once(monkeypatch):
+    """check_embeddings' finite scan runs once per array a fit is given, not once per stage."""
+    import datasetequity._validation as validation
+
+    scanned = []
+    real_scan = validation.finite_rows
+
+    def counting_scan(array):
+        scanned.append(array.shape)
+        return real_scan(array)
+
+    X, _ = make_blobs([60, 20], n_features=12, random_state=0)
+    monkeypatch.setattr(validation, "finite_rows", counting_scan)
+    DatasetEquity(projection="pca", likelihood="cluster").fit(X)
+    monkeypatch.undo()
+    assert scanned.count(X.shape) == 1, scanned  # the input, at the boundary
+    assert len(scanned) == 2, scanned  # and the projected points, once, where the clustering takes them
+    # outside a fit every call checks: a NaN put in after one fit is refused by the next
+    X[3, 2] = np.nan
+    with pytest.raises(ValueError, match="must be finite; 1 row"):
+        DatasetEquity(projection="pca").fit(X)

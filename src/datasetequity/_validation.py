@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
+from contextvars import ContextVar
 from numbers import Real
 
 import numpy as np
@@ -10,6 +12,8 @@ import numpy as np
 __all__ = [
     "InvalidOptionError",
     "check_embeddings",
+    "checked_once",
+    "finite_rows",
     "check_nonnegative",
     "check_positive_int",
     "check_probability_array",
@@ -57,8 +61,26 @@ def check_probability_array(p: np.ndarray, name: str = "p", ids=None) -> None:
         raise ValueError(f"{name} must be in [0, 1], got {value!r} for {label}")
 
 
+# Arrays already checked by the call in progress (checked_once): a fit checks its input once, at
+# the boundary, and the stages under it do not scan the same matrix again.
+_CHECKED: ContextVar[tuple] = ContextVar("checked_embeddings", default=())
+
+
+@contextmanager
+def checked_once(*arrays):
+    """Within this block, :func:`check_embeddings` passes ``arrays`` (these very objects, already
+    checked) without scanning them again; outside it every call checks."""
+    token = _CHECKED.set(_CHECKED.get() + arrays)
+    try:
+        yield
+    finally:
+        _CHECKED.reset(token)
+
+
 def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarray:
     """Return ``embeddings`` as a 2-D float array with finite values, or raise."""
+    if any(embeddings is checked for checked in _CHECKED.get()):
+        return embeddings
     array = np.asarray(embeddings)
     if array.ndim != 2:
         raise ValueError(f"Expected 2D {name} of shape (n_samples, n_features), got {array.ndim}D with shape {array.shape}")
@@ -69,8 +91,7 @@ def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarr
     if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
         raise TypeError(f"Expected real-valued {name}, got dtype {array.dtype}")
     array = array.astype(np.float32 if array.dtype == np.float16 else np.result_type(array.dtype, np.float32), copy=False)
-    # In blocks: a boolean copy of a 1,000,000 x 1280 (memory-mapped) matrix would be 1.3 GB.
-    finite = np.concatenate([np.isfinite(array[i:i + 65536]).all(axis=1) for i in range(0, array.shape[0], 65536)])
+    finite = finite_rows(array)
     if not finite.all():
         row = int(np.flatnonzero(~finite)[0])
         label = f"sample {ids[row]!r}" if ids is not None else f"row {row}"
@@ -78,6 +99,12 @@ def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarr
             f"{name} must be finite; {int((~finite).sum())} row(s) hold NaN or inf, the first is {label}"
         )
     return array
+
+
+def finite_rows(array: np.ndarray) -> np.ndarray:
+    """Whether each row of ``array`` is finite, scanned in blocks: a boolean copy of a
+    1,000,000 x 1280 (memory-mapped) matrix would be 1.3 GB."""
+    return np.concatenate([np.isfinite(array[i:i + 65536]).all(axis=1) for i in range(0, array.shape[0], 65536)])
 
 
 def id_text(value, where: str) -> str:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._validation import check_embeddings, check_positive_int
+from ._validation import check_embeddings, check_positive_int, checked_once
 
 __all__ = [
     "DEFAULT_MAX_DBSCAN_BYTES",
@@ -207,7 +207,8 @@ def cluster_points(
         params["cluster_used"] = method
 
     if method == "dbscan":
-        labels = _dbscan_labels(points, eps, min_samples, eps_method, eps_quantile, max_dbscan_bytes, params)
+        with checked_once(points):  # auto_eps reads the points checked above
+            labels = _dbscan_labels(points, eps, min_samples, eps_method, eps_quantile, max_dbscan_bytes, params)
     else:
         labels = _hdbscan_labels(points, min_samples, min_cluster_size, hdbscan_backend, params)
     return ClusteringResult(np.asarray(labels, dtype=np.int64), params)

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from sklearn.base import BaseEstimator, ClusterMixin
 
-from .._validation import check_embeddings, check_sample_ids, sample_id_list
+from .._validation import check_embeddings, check_sample_ids, checked_once, sample_id_list
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
 from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters, with_cluster_likelihood
@@ -118,6 +118,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         return self._fit(X, sample_ids, ask_clusters=False)
 
     def _fit(self, X, sample_ids, *, ask_clusters: bool) -> "DatasetEquity":
+        """Validate the input once, here, then fit: the stages below do not scan it again."""
         self.validate()
         ids = None if sample_ids is None else sample_id_list(sample_ids)
         # scikit-learn's own input checks (sparse, complex, object and empty input refused in its
@@ -137,6 +138,10 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             log.info("chosen: tsne_max_samples %s, tsne_theta %s (%s)", self._max_samples(), self._theta() or "library default 0.5",
                      "the clusters make the likelihood" if reads_clusters(self.likelihood) else "t-SNE only draws the picture")
         clusters = resolve_clusters(self.get_params(), report=True if ask_clusters else None)
+        with checked_once(X):
+            return self._fit_checked(X, ids, clusters)
+
+    def _fit_checked(self, X, ids, clusters: str) -> "DatasetEquity":
         start = time.perf_counter()
         projected = project(
             X, self.projection, pca_components=self.pca_components, perplexity=self.perplexity, seed=self.seed,
