@@ -89,6 +89,7 @@ def _run_analyze(args) -> int:
 
 def _run_embed(args) -> int:
     from ..pipeline import embed_source
+    from ..pipeline.embed_folder import export_embeddings, write_embed_folder
 
     config = _embed_config(args)
     samples, embeddings, result = embed_source(args.source, args.out, embed=config, dataset_options=_dataset_options(args),
@@ -97,71 +98,19 @@ def _run_embed(args) -> int:
         print(f"interrupted: {result.embedded} images embedded and kept in {args.out / 'store'}; no sample list or export "
               "written. Run the same command to resume", file=sys.stderr)
         return 130
-    _write_sample_list(args.out, samples, result)
+    write_embed_folder(args.out, samples, result)
     save_config(args.out, args, config)
     if args.export:
-        _export_embeddings(args.export, samples, embeddings)
+        export_embeddings(args.export, samples, embeddings)
     if not args.quiet:
         print(f"embedded {result.embedded} new, {result.reused} reused, {len(result.errors)} skipped (errors.csv) "
               f"into {args.out / 'store' / result.model_id}")
     return 0
 
 
-def _write_sample_list(out: Path, samples, result) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from .._io import atomic_path, write_json_atomic
-
-    table = pa.table({
-        "sample_id": [s.sample_id for s in samples],
-        "path": [s.relpath for s in samples],
-        "fingerprint": pa.array([list(result.image_fingerprints[s.sample_id]) for s in samples], pa.list_(pa.string())),
-    })
-    with atomic_path(out / "samples.parquet") as tmp:
-        pq.write_table(table, tmp)
-    write_json_atomic(out / "embedding.json", {"model_id": result.model_id, "model": result.model, "source": result.source})
-
-
-def _export_embeddings(path: Path, samples, embeddings) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from .._io import atomic_path
-
-    values = pa.array(np.ascontiguousarray(embeddings, dtype=np.float32).ravel())
-    table = pa.table({
-        "sample_id": [s.sample_id for s in samples],
-        "path": [s.relpath for s in samples],
-        "embedding": pa.FixedSizeListArray.from_arrays(values, embeddings.shape[1]),
-    })
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
-
-
-def _embeddings_from_run(folder: Path):
-    import json
-
-    import pyarrow.parquet as pq
-
-    from ..store import EmbeddingStore
-
-    info_path, list_path = folder / "embedding.json", folder / "samples.parquet"
-    if not (info_path.is_file() and list_path.is_file()):
-        raise ValueError(f"{folder} is not an 'embed' output folder: expected {info_path.name} and {list_path.name}")
-    info = json.loads(info_path.read_text(encoding="utf-8"))
-    table = pq.read_table(list_path).to_pydict()
-    model = {"id": info["model_id"], **info["model"]}
-    store = EmbeddingStore(folder / "store", model["id"], model["dim"])
-    # The fingerprints of each sample's images, as embed stored them (several for multi-camera samples;
-    # folders written before the list column joined them with spaces).
-    fingerprints = [f.split() if isinstance(f, str) else list(f) for f in table["fingerprint"]]
-    embeddings = store.combined(fingerprints, model.get("view_combine", "mean"))
-    return table["sample_id"], embeddings, table["path"], {"model": model, "source": info["source"]}, fingerprints
-
-
 def _run_cluster(args) -> int:
     from ..embedding.precomputed import load_precomputed
+    from ..pipeline.embed_folder import read_embed_folder
     from ..pipeline import fit_bank
 
     from ..pipeline import DatasetEquity
@@ -170,7 +119,7 @@ def _run_cluster(args) -> int:
     start = time.perf_counter()
     metadata = None
     if args.embeddings.is_dir():
-        ids, embeddings, paths, meta, fingerprints = _embeddings_from_run(args.embeddings)
+        ids, embeddings, paths, meta, fingerprints = read_embed_folder(args.embeddings)
         import pandas as pd
 
         metadata = pd.DataFrame({"fingerprint": fingerprints})
