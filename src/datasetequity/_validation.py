@@ -14,6 +14,7 @@ __all__ = [
     "check_embeddings",
     "checked_once",
     "finite_rows",
+    "flag_name",
     "check_nonnegative",
     "check_positive_int",
     "check_probability_array",
@@ -28,6 +29,15 @@ class InvalidOptionError(ValueError, TypeError):
     A ValueError, and a TypeError too (as scikit-learn's ``InvalidParameterError`` is), so a
     wrong type and a wrong value are one error to catch, and code that caught either still does.
     """
+
+
+def flag_name(option: str) -> str:
+    """The command-line flag of an option's name: ``"batch_size"`` -> ``"--batch-size"``.
+
+    >>> flag_name("tsne_max_samples")
+    '--tsne-max-samples'
+    """
+    return "--" + option.replace("_", "-")
 
 
 def check_nonnegative(value, name: str) -> float:

@@ -12,7 +12,7 @@ import dataclasses
 import warnings
 from dataclasses import dataclass, field, fields
 
-from ._validation import InvalidOptionError, check_positive_int
+from ._validation import InvalidOptionError, check_positive_int, flag_name
 from .engines import ENGINES
 
 __all__ = ["DEPRECATED_NAMES", "RUN_FIELDS", "EmbedConfig", "VIEW_COMBINE"]
@@ -250,7 +250,7 @@ class EmbedConfig:
             if only is not None and spec.name not in only:
                 continue
             meta = spec.metadata
-            flag = meta.get("flag") or "--" + spec.name.replace("_", "-")
+            flag = meta.get("flag") or flag_name(spec.name)
             help_text = meta["help"].replace("{models}", ", ".join(_models()))
             if spec.default is True:
                 group.add_argument(flag, dest=spec.name, action="store_false", default=None, help=help_text)

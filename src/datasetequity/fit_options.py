@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from ._validation import InvalidOptionError, check_positive_int
+from ._validation import InvalidOptionError, check_positive_int, flag_name
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
 from .estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from .knn import KNN_BACKENDS
@@ -52,7 +52,7 @@ class FitOption:
 
     @property
     def cli_flag(self) -> str:
-        return self.flag or "--" + self.name.replace("_", "-")
+        return self.flag or flag_name(self.name)
 
     def described_default(self) -> str:
         if self.default_text is not None:
@@ -301,7 +301,7 @@ def options_markdown() -> str:
     lines += ["", "## Embedding (`EmbedConfig`, `analyze`, `embed`)", "", "| parameter / TOML key | flag | default | what it does |",
               "|---|---|---|---|"]
     for spec in fields(EmbedConfig):
-        flag = spec.metadata.get("flag") or "--" + spec.name.replace("_", "-")
+        flag = spec.metadata.get("flag") or flag_name(spec.name)
         text = spec.metadata["help"].replace("{models}", "the registered backends").replace("%(default)s", str(spec.default))
         stated = re.search(r" \(default: ((?:[^()]|\([^()]*\))*)\)", text)  # the help's own words for the default
         default = stated.group(1) if stated else {True: "on", None: "not set"}.get(spec.default, spec.default)

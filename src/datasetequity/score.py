@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ._validation import check_positive_int
+from ._validation import check_positive_int, flag_name
 from .bank import LikelihoodBank, resolve_bank_folder
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
@@ -162,7 +162,7 @@ def source_options_for_scoring(recorded: dict, given: dict | None) -> dict:
             if _option_value(key, given[key]) != _option_value(key, recorded[key]):
                 bank_value, value = (_shown(_option_value(key, v)) for v in (recorded[key], given[key]))
                 raise ValueError(f"the bank's samples were read with {key} {bank_value}; scoring with {key} {value} would put "
-                                 f"the images in another space. Score with the bank's --{key.replace('_', '-')} (the default)")
+                                 f"the images in another space. Score with the bank's {flag_name(key)} (the default)")
     return given
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._validation import flag_name
 from ..weights import TAIL_BELOW
 
 from .config import save_config
@@ -52,7 +53,7 @@ def _dataset_options(args, *, needs_dataset: bool = True) -> dict:
         value = getattr(args, flag, None)
         if value is not None:
             options[key] = value
-    given = [f"--{flag.replace('_', '-').replace('dataset-', '')}" for flag, key in SOURCE_FLAGS
+    given = [flag_name(flag).replace('dataset-', '') for flag, key in SOURCE_FLAGS
              if getattr(args, flag, None) is not None and key != "allow_outside_root"]
     if given and not args.dataset and needs_dataset:
         raise ValueError(f"{', '.join(given)} needs --dataset")
@@ -187,7 +188,7 @@ def _run_export(args) -> int:
     accepted = export_options(args.fmt)
     given = [name for name in ("eta", "gamma", "infos", "trust_pickle") if name in getattr(args, "given", ()) and name not in accepted]
     if given:
-        flags = ", ".join("--" + name.replace("_", "-") for name in given)
+        flags = ", ".join(flag_name(name) for name in given)
         raise ValueError(f"{flags} {'does' if len(given) == 1 else 'do'} not apply to --format {args.fmt} (--eta and --gamma make the weight of "
                          "--format coco, csv, json and parquet; --infos and --trust-pickle read the info pkl of --format bevformer); drop them")
     values = {"infos": args.infos, "trust_pickle": args.trust_pickle, "split_ids": split_ids, "fill_missing": args.fill_missing,

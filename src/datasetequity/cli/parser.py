@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from .. import __version__
+from .._validation import flag_name
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["SOURCE_FLAGS", "build_parser"]
@@ -40,7 +41,7 @@ def preset_flags(name: str) -> str:
 
     words = []
     for key, value in preset_options(name).items():
-        flag = "--" + key.replace("_", "-")
+        flag = flag_name(key)
         if isinstance(value, bool):
             words.append(flag if value else flag.replace("--", "--no-", 1))
         else:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .._registry import Registry
+from .._validation import flag_name
 from .base import Source
 from .objects import UNITS
 
@@ -76,7 +77,7 @@ def source_options(name: str) -> list[str]:
 
 
 def _flag(option: str) -> str:
-    return "--" + option.replace("_", "-")
+    return flag_name(option)
 
 
 def resolve_source(location, dataset: str | None = None, **options) -> Source:
