@@ -19,7 +19,7 @@ from ..fit_options import FitParams, check_fit_options, parameters_doc, resolve_
 from ..likelihood import cluster_likelihood, place_samples
 from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, add_tsne, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
-from .fitted_state import CLUSTER_ATTRIBUTES, fitted_arrays as state_arrays, forget_clusters, load_estimator
+from .fitted_state import CLUSTER_ATTRIBUTES, fitted_arrays as state_arrays, forget_clusters, keep_clusters, load_estimator
 
 log = logging.getLogger(__name__)
 
@@ -220,16 +220,10 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             forget_clusters(self)
             self.cluster_id_ = np.full(count, -1, dtype=np.int64)
             return
-        self._clusters_skipped = False
-        self.labels_ = clustering.labels
-        self.cluster_id_ = result.cluster_id
-        self.is_noise_ = result.is_noise
-        self.cluster_size_ = result.cluster_size
-        self.largest_cluster_size_ = result.largest_cluster_size
-        self.probability_ = result.probability
-        self.eps_ = clustering.params.get("eps")
-        self.n_clusters_ = clustering.n_clusters
-        self.noise_fraction_ = clustering.noise_fraction
+        keep_clusters(self, labels=clustering.labels, cluster_id=result.cluster_id, is_noise=result.is_noise,
+                      cluster_size=result.cluster_size, largest_cluster_size=result.largest_cluster_size,
+                      probability=result.probability, eps=clustering.params.get("eps"), n_clusters=clustering.n_clusters,
+                      noise_fraction=clustering.noise_fraction)
 
     def fit_predict(self, X, y=None, *, sample_ids=None):
         """Fit and return the cluster labels (``labels_``): ``clusters="auto"`` fits them for it;

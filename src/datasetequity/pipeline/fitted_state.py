@@ -12,11 +12,21 @@ from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
 from ..projection import PCAFit
 
-__all__ = ["CLUSTER_ATTRIBUTES", "fitted_arrays", "forget_clusters", "load_estimator"]
+__all__ = ["CLUSTER_ATTRIBUTES", "fitted_arrays", "forget_clusters", "keep_clusters", "load_estimator"]
 
 # What the t-SNE and the clustering make: absent after a fit that skipped them, and refused by name.
 CLUSTER_ATTRIBUTES = ("coordinates_", "labels_", "is_noise_", "cluster_size_", "largest_cluster_size_", "probability_",
                       "eps_", "n_clusters_", "noise_fraction_")
+
+
+def keep_clusters(model, *, labels, cluster_id, is_noise, cluster_size, largest_cluster_size, probability, eps, n_clusters,
+                  noise_fraction) -> None:
+    """The one writer of the cluster attributes (:data:`CLUSTER_ATTRIBUTES` and ``cluster_id_``):
+    a fit sets them from its clustering, :func:`load_estimator` from the bank's columns."""
+    model._clusters_skipped = False
+    model.labels_, model.cluster_id_, model.is_noise_ = labels, cluster_id, is_noise
+    model.cluster_size_, model.largest_cluster_size_, model.probability_ = cluster_size, largest_cluster_size, probability
+    model.eps_, model.n_clusters_, model.noise_fraction_ = eps, n_clusters, noise_fraction
 
 
 def forget_clusters(model) -> None:
@@ -80,12 +90,14 @@ def load_estimator(cls, folder):
     model.pca_ = PCAFit(arrays["pca_mean"], arrays["pca_components"], normalized) if "pca_mean" in arrays else None
     model.cluster_id_ = table["cluster_id"].to_numpy(dtype=np.int64)
     if clustered:
-        model._clusters_skipped = False
-        model.labels_ = np.where(table["is_noise"].to_numpy(dtype=bool), -1, model.cluster_id_)
-        model.is_noise_ = table["is_noise"].to_numpy(dtype=bool)
-        model.cluster_size_ = table["cluster_size"].to_numpy(dtype=np.int64)
-        model.largest_cluster_size_ = int(table["largest_cluster_size"].max())
-        model.probability_ = table["probability"].to_numpy(dtype=np.float64)
+        is_noise = table["is_noise"].to_numpy(dtype=bool)
+        counts = bank.meta.get("counts", {})
+        keep_clusters(model, labels=np.where(is_noise, -1, model.cluster_id_), cluster_id=model.cluster_id_, is_noise=is_noise,
+                      cluster_size=table["cluster_size"].to_numpy(dtype=np.int64),
+                      largest_cluster_size=int(table["largest_cluster_size"].max()),
+                      probability=table["probability"].to_numpy(dtype=np.float64), eps=params.get("eps"),
+                      n_clusters=counts.get("clusters", bank.counts()["clusters"]),
+                      noise_fraction=counts.get("noise_fraction", float(is_noise.mean())))
     model.likelihood_ = table["likelihood"].to_numpy(dtype=np.float64)
     model.normalize_embeddings = normalized
     model.likelihoods_ = {name: table[f"likelihood_{name}"].to_numpy(dtype=np.float64) for name in LIKELIHOOD_ESTIMATORS
@@ -98,11 +110,6 @@ def load_estimator(cls, folder):
         every = every_likelihood(model.likelihoods_.get("cluster"), neighbourhood)
         model.likelihoods_.update({name: every[name] for name in missing})
     model.params_ = dict(params)
-    if clustered:
-        counts = bank.meta.get("counts", {})
-        model.eps_ = params.get("eps")
-        model.n_clusters_ = counts.get("clusters", bank.counts()["clusters"])
-        model.noise_fraction_ = counts.get("noise_fraction", float(model.is_noise_.mean()))
     return model
 
 
