@@ -39,7 +39,7 @@ from _common import RESULTS, machine, write_results  # noqa: E402
 from run import _digits_variants, burst_task, digits_task, efficientnet_embeddings, photo_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
-from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.likelihood import cluster_likelihood  # noqa: E402
 from datasetequity.projection import fit_pca, project, unit_rows  # noqa: E402
 

@@ -43,7 +43,7 @@ from _common import RESULTS, machine, write_results  # noqa: E402
 from run import DRIVING_STYLES, EXTRA_STYLES, STYLES, digits_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
-from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.likelihood import cluster_likelihood  # noqa: E402
 from datasetequity.projection import fit_pca, project  # noqa: E402
 from datasetequity.weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight  # noqa: E402

@@ -42,7 +42,7 @@ from peers import KINDS, PEERS, SHARES, SPACES, TITLES, local_outlier_factor  # 
 from run import digits_task  # noqa: E402
 
 from datasetequity.clustering import cluster_points  # noqa: E402
-from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.fit_options import OPTIONS_BY_NAME  # noqa: E402
 from datasetequity.likelihood import GLOBAL_SHARE, cluster_likelihood, mutual_groups  # noqa: E402
 from datasetequity.projection import fit_pca, project  # noqa: E402

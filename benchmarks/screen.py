@@ -36,7 +36,7 @@ from _common import RESULTS, machine, write_results  # noqa: E402
 from peers import KINDS, PEERS, SHARES, SPACES, TITLES  # noqa: E402
 from run import digits_task  # noqa: E402
 
-from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.projection import fit_pca  # noqa: E402
 from datasetequity.weights import generalized_focal_weight  # noqa: E402
 

@@ -43,7 +43,7 @@ from peers import local_outlier_factor  # noqa: E402
 from peers_why import cells, lowered_by_lof  # noqa: E402
 from run import DRIVING_STYLES, digits_task, train_and_test  # noqa: E402
 
-from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.fit_options import OPTIONS_BY_NAME  # noqa: E402
 from datasetequity.projection import fit_pca  # noqa: E402
 from datasetequity.weights import DEFAULT_ETA, DEFAULT_GAMMA, eta_for_tail_share, generalized_focal_weight  # noqa: E402

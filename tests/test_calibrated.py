@@ -10,7 +10,7 @@ from sklearn.neighbors import LocalOutlierFactor, NearestNeighbors
 
 from datasetequity import DatasetEquity
 from datasetequity.calibration import calibrated_likelihood, tail_probability
-from datasetequity.estimators import ESTIMATORS, neighbourhood_likelihoods
+from datasetequity.likelihood_estimators import ESTIMATORS, neighbourhood_likelihoods
 from datasetequity.fit_options import OPTIONS_BY_NAME
 from datasetequity.projection import pca
 

@@ -15,7 +15,7 @@ from sklearn.datasets import load_digits
 
 from datasetequity import DatasetEquity, LikelihoodBank
 from datasetequity.cli import main
-from datasetequity.estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
+from datasetequity.likelihood_estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from datasetequity.fit_options import resolve_clusters
 
 NEIGHBOURHOOD = [name for name in LIKELIHOOD_ESTIMATORS if not reads_clusters(name)]

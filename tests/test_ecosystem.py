@@ -382,7 +382,7 @@ def test_the_functions_defaults_are_the_estimators():
 
     from datasetequity import DatasetEquity
     from datasetequity.clustering import cluster_points
-    from datasetequity.estimators import neighbourhood_likelihoods
+    from datasetequity.likelihood_estimators import neighbourhood_likelihoods
     from datasetequity.projection import project
 
     estimator = DatasetEquity()

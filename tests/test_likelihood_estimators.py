@@ -11,8 +11,8 @@ from sklearn.metrics import roc_auc_score
 from sklearn.neighbors import NearestNeighbors
 
 from datasetequity import DatasetEquity, LikelihoodBank
-from datasetequity.estimators import LIKELIHOOD_ESTIMATORS
-from datasetequity.estimators import neighbourhood_likelihoods
+from datasetequity.likelihood_estimators import LIKELIHOOD_ESTIMATORS
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods
 from datasetequity.likelihood import density_likelihood, group_likelihood, multiscale_likelihood, mutual_groups
 from datasetequity.knn import knn
 from datasetequity.projection import pca
@@ -293,9 +293,10 @@ def test_the_estimator_registry_is_the_one_list(planted, monkeypatch):
     # Every name, column, meaning and lower-of comes from estimators.ESTIMATORS; an entry added
     # there is computed without another edit: a lower-of by every_likelihood, a measured one (its
     # class: parameters, neighbours needed, what it reads) by the one neighbour search.
-    from datasetequity import estimators
+    from datasetequity import likelihood_estimators as estimators
+    from datasetequity._registry import Registry
     from datasetequity.bank import ESTIMATOR_COLUMNS
-    from datasetequity.estimators import neighbourhood_likelihoods
+    from datasetequity.likelihood_estimators import neighbourhood_likelihoods
 
     assert estimators.LIKELIHOOD_ESTIMATORS == tuple(estimators.ESTIMATORS)
     assert ESTIMATOR_COLUMNS == tuple(f"likelihood_{name}" for name in estimators.ESTIMATORS)
@@ -320,9 +321,10 @@ def test_the_estimator_registry_is_the_one_list(planted, monkeypatch):
             typical = float(np.median(reference.distances[:, :4].mean(1)))
             return estimators.Measurement(lambda chunk: {self.name: np.minimum(1, typical / chunk.distances[:, :4].mean(1))}, {})
 
-    added = {**estimators.ESTIMATORS, "density_groups": estimators.LowerOf("density_groups", ("density", "groups"),
-                                                                           "the lower of density and groups"),
-             "mean_distance": MeanDistance()}
+    added = Registry("likelihood estimator")  # the registry grown by two, through register
+    for name, estimator in [*estimators.ESTIMATORS.items(), ("density_groups", estimators.LowerOf(
+            "density_groups", ("density", "groups"), "the lower of density and groups")), ("mean_distance", MeanDistance())]:
+        added.register(name, estimator)
     monkeypatch.setattr(estimators, "ESTIMATORS", added)
     from sklearn.neighbors import NearestNeighbors
 

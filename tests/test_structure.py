@@ -173,7 +173,7 @@ def test_every_registry_is_one_registry_type_and_takes_entries_only_through_regi
 
     import datasetequity.embedding as embedding
     import datasetequity.engines as engines
-    import datasetequity.estimators as estimators
+    import datasetequity.likelihood_estimators as estimators
     import datasetequity.export as export
     import datasetequity.sources as sources
     from datasetequity._registry import Registry
@@ -193,3 +193,17 @@ def test_every_registry_is_one_registry_type_and_takes_entries_only_through_regi
     for path in PACKAGE.rglob("*.py"):
         if path.name != "_registry.py":
             assert "._registered" not in path.read_text(encoding="utf-8"), path
+
+
+def test_the_old_module_name_of_the_likelihood_estimators_still_imports_and_warns():
+    import importlib
+    import sys
+
+    import pytest
+
+    import datasetequity.likelihood_estimators as current
+
+    sys.modules.pop("datasetequity.estimators", None)
+    with pytest.warns(DeprecationWarning, match="datasetequity.estimators is now datasetequity.likelihood_estimators"):
+        old = importlib.import_module("datasetequity.estimators")
+    assert old.ESTIMATORS is current.ESTIMATORS and old.every_likelihood is current.every_likelihood

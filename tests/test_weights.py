@@ -92,7 +92,7 @@ def _digit_likelihoods():
     """The default likelihood of real digits with 2% of them inverted (the weight-strength benchmark's task)."""
     from sklearn.datasets import load_digits
 
-    from datasetequity.estimators import neighbourhood_likelihoods
+    from datasetequity.likelihood_estimators import neighbourhood_likelihoods
     from datasetequity.projection import fit_pca
 
     X, _ = load_digits(return_X_y=True)

@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _common import RESULTS, machine, markdown_table  # noqa: E402
 
 from datasetequity import DatasetEquity, generalized_focal_weight  # noqa: E402
-from datasetequity.estimators import neighbourhood_likelihoods  # noqa: E402
+from datasetequity.likelihood_estimators import neighbourhood_likelihoods  # noqa: E402
 from datasetequity.projection import fit_pca  # noqa: E402
 from datasetequity.torch import EquitySampler, EquityWeightedLoss  # noqa: E402
 
@@ -367,7 +367,7 @@ def methods(task, likelihood: np.ndarray, quick: bool, others: dict | None = Non
 def estimator_label(name: str) -> str:
     """An estimator's name in the tables: '(auto)' marks the columns made from the default fit's
     clusters (its t-SNE picture, --cluster auto), which the paper's DBSCAN rows are not."""
-    from datasetequity.estimators import reads_clusters
+    from datasetequity.likelihood_estimators import reads_clusters
 
     return f"{name} (auto)" if reads_clusters(name) else name
 

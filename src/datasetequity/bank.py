@@ -18,7 +18,7 @@ import pandas as pd
 
 from ._io import atomic_path, file_blake2b, write_json_atomic
 from ._validation import check_probability_array
-from .estimators import ESTIMATOR_COLUMNS
+from .likelihood_estimators import ESTIMATOR_COLUMNS
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, eta_for_tail_share, generalized_focal_weight, tail_share
 
 __all__ = ["BANK_COLUMNS", "BANK_FORMAT_VERSION", "CORE_COLUMNS", "BankMeta", "LikelihoodBank", "resolve_bank_folder"]

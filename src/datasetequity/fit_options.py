@@ -22,7 +22,7 @@ import numpy as np
 
 from ._validation import InvalidOptionError, check_positive_int, flag_name
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
-from .estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
+from .likelihood_estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from .knn import KNN_BACKENDS
 from .likelihood import DENSITY_K, NOISE_POLICIES
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, check_backend,

@@ -49,7 +49,7 @@ def class_likelihoods(estimator, embeddings: np.ndarray, classes, overall: np.nd
     """
     from sklearn.base import clone
 
-    from .estimators import reads_clusters
+    from .likelihood_estimators import reads_clusters
 
     # Only each class's likelihood is kept: its t-SNE and clusters are fitted only where the likelihood is made from them.
     per_class = clone(estimator) if reads_clusters(estimator.likelihood) else clone(estimator).set_params(clusters="skip")

@@ -51,7 +51,7 @@ def test_report_data_holds_every_section(analyzed):
 
 
 def test_the_report_speaks_of_the_chosen_likelihood(analyzed):
-    from datasetequity.estimators import ESTIMATOR_MEANINGS
+    from datasetequity.likelihood_estimators import ESTIMATOR_MEANINGS
     from datasetequity.report import render_report
 
     bank = analyzed.bank

@@ -14,7 +14,7 @@ from sklearn.base import BaseEstimator, ClusterMixin
 from .._validation import check_embeddings, check_sample_ids, checked_once, sample_id_list
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
-from ..estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters, with_cluster_likelihood
+from ..likelihood_estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters, with_cluster_likelihood
 from ..fit_options import FitParams, check_fit_options, parameters_doc, resolve_clusters
 from ..likelihood import cluster_likelihood, place_samples
 from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, add_tsne, project, unit_rows

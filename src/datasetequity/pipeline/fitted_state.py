@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
-from ..estimators import LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
+from ..likelihood_estimators import LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
 from ..projection import PCAFit
 
 __all__ = ["CLUSTER_ATTRIBUTES", "fitted_arrays", "forget_clusters", "keep_clusters", "load_estimator"]

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
-from ..estimators import ESTIMATOR_MEANINGS
+from ..likelihood_estimators import ESTIMATOR_MEANINGS
 from ..objects import is_object_bank
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
@@ -94,7 +94,7 @@ def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float 
     """Where the computed estimators disagree: samples one calls rare (its lowest
     ``rare_share``) and another calls common (at or above its median), rarest first."""
     from ..bank import ESTIMATOR_COLUMNS
-    from ..estimators import LOWER_OF
+    from ..likelihood_estimators import LOWER_OF
 
     names = [c[len("likelihood_"):] for c in ESTIMATOR_COLUMNS if c in table]
     out = {"computed": names, "groups": []}
