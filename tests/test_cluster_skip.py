@@ -158,7 +158,7 @@ def test_new_samples_are_placed_with_the_same_likelihoods(fits, digits):
 
 
 def test_within_class_likelihoods_are_unchanged_by_fitting_each_class_without_its_clusters(digits):
-    from datasetequity.objects import class_likelihoods
+    from datasetequity.object_likelihoods import class_likelihoods
 
     X, y = digits
     X, y = X[y < 4], y[y < 4]

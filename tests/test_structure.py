@@ -207,3 +207,18 @@ def test_the_old_module_name_of_the_likelihood_estimators_still_imports_and_warn
     with pytest.warns(DeprecationWarning, match="datasetequity.estimators is now datasetequity.likelihood_estimators"):
         old = importlib.import_module("datasetequity.estimators")
     assert old.ESTIMATORS is current.ESTIMATORS and old.every_likelihood is current.every_likelihood
+
+
+def test_the_old_module_name_of_the_object_likelihoods_still_imports_and_warns():
+    import importlib
+    import sys
+
+    import pytest
+
+    import datasetequity.object_likelihoods as current
+
+    sys.modules.pop("datasetequity.objects", None)
+    with pytest.warns(DeprecationWarning, match="datasetequity.objects is now datasetequity.object_likelihoods"):
+        old = importlib.import_module("datasetequity.objects")
+    assert old.class_likelihoods is current.class_likelihoods and old.frame_summary is current.frame_summary
+

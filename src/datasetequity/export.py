@@ -17,7 +17,7 @@ import pandas as pd
 from ._io import atomic_path, write_json_atomic
 from ._registry import Registry
 from .bank import LikelihoodBank
-from .objects import frame_summary, is_object_bank
+from .object_likelihoods import frame_summary, is_object_bank
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
 __all__ = ["EXPORTERS", "EXPORT_FORMATS", "EXPORT_OPTIONS", "FILL_MISSING", "available", "export_options", "register_export", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]

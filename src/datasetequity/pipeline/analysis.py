@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import __version__
 from ..bank import LikelihoodBank
-from ..objects import class_likelihoods, frame_summary, has_object_columns
+from ..object_likelihoods import class_likelihoods, frame_summary, has_object_columns
 from ..embed_config import DEPRECATED_NAMES, EmbedConfig
 from ..fit_options import resolve_clusters
 from .estimator import DatasetEquity

@@ -12,7 +12,7 @@ import pandas as pd
 
 from ..bank import CORE_COLUMNS, LikelihoodBank
 from ..likelihood_estimators import ESTIMATOR_MEANINGS
-from ..objects import is_object_bank
+from ..object_likelihoods import is_object_bank
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
 __all__ = ["ReportLimits", "load_thumbnail", "report_data"]
