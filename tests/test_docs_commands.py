@@ -103,3 +103,4 @@ def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_p
     assert len(given["scored"]) == 3 and "weight" in given["scored"]  # the three night crops
     assert "weight" in __import__("pandas").read_csv(tmp_path / "runs" / "bank.csv").columns
     assert (tmp_path / "runs" / "sample" / "report.html").stat().st_size > 10_000
+    assert len(__import__("pandas").read_csv(tmp_path / "runs" / "bank.tsv", sep="\t")) == 45
