@@ -20,13 +20,12 @@ from .bank import LikelihoodBank
 from .object_likelihoods import frame_summary, is_object_bank
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
-__all__ = ["EXPORTERS", "EXPORT_FORMATS", "EXPORT_OPTIONS", "FILL_MISSING", "available", "export_options", "register_export", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
+__all__ = ["EXPORTERS", "EXPORT_FORMATS", "FILL_MISSING", "available", "export_options", "register_export", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
 
 # Every export format: register(name, writer(bank, out, **its options) -> summary dict) adds one.
 EXPORTERS = Registry("export format")
 register_export = EXPORTERS.register
 available = EXPORTERS.available
-EXPORT_FORMATS = ("dd3d", "bevformer", "coco", "csv", "json", "parquet")  # the built-in ones, in the CLI's order
 # What the dd3d export does with ids of the split that are not in the bank (skipped images).
 FILL_MISSING = ("refuse", "common")
 # The forks run Python 3.8 with numpy 1.x: protocol 3, and numpy's module paths of 1.x.
@@ -188,7 +187,7 @@ def _untrusted(path: Path, trust_pickle: bool):
 def export_bank(bank: LikelihoodBank, fmt: str, out, **options) -> dict:
     """Write ``bank`` as ``fmt`` to ``out``; return a summary of what was written.
 
-    Each format takes its own keyword options (:data:`EXPORT_OPTIONS`); one it does not take is
+    Each format takes its own keyword options (:func:`export_options`); one it does not take is
     refused by name, never ignored.
 
     Formats
@@ -243,13 +242,12 @@ def _export_dd3d(bank: LikelihoodBank, out: Path, split_ids=None, fill_missing: 
     return {"format": "dd3d", "samples": len(info), "filled": len(filled), "out": str(out)}
 
 
-def weight_columns(bank: LikelihoodBank, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
-    """The tabular exports' weight columns, in the bank's row order: ``weight`` (GFL of
-    ``likelihood``) and, for an object bank, ``weight_in_class``."""
+def weight_columns(table: pd.DataFrame, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
+    """The tabular exports' weight columns for a bank's table, in its row order: ``weight`` (GFL
+    of ``likelihood``) and, for an object bank, ``weight_in_class``."""
     from .weights import check_gfl_parameters, generalized_focal_weight
 
     eta, gamma = check_gfl_parameters(eta, gamma)
-    table = bank.to_pandas()
     columns = {"weight": generalized_focal_weight(table["likelihood"].to_numpy(dtype=np.float64), eta=eta, gamma=gamma)}
     if "likelihood_in_class" in table:
         columns["weight_in_class"] = generalized_focal_weight(table["likelihood_in_class"].to_numpy(dtype=np.float64), eta=eta, gamma=gamma)
@@ -257,7 +255,8 @@ def weight_columns(bank: LikelihoodBank, eta: float = DEFAULT_ETA, gamma: float 
 
 
 def _export_csv(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
-    table = bank.to_pandas().assign(**weight_columns(bank, eta, gamma))
+    table = bank.to_pandas()
+    table = table.assign(**weight_columns(table, eta, gamma))
     with atomic_path(out) as tmp:
         table.to_csv(tmp, index=False)
     return {"format": "csv", "samples": len(table), "out": str(out)}
@@ -268,7 +267,7 @@ def _export_parquet(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, g
     import pyarrow.parquet as pq
 
     table = bank.to_arrow()
-    for name, values in weight_columns(bank, eta, gamma).items():
+    for name, values in weight_columns(bank.to_pandas(), eta, gamma).items():
         table = table.append_column(name, pa.array(values, type=pa.float64()))
     with atomic_path(out) as tmp:
         pq.write_table(table, tmp)
@@ -277,7 +276,7 @@ def _export_parquet(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, g
 
 def _export_json(bank: LikelihoodBank, out: Path, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> dict:
     table = bank.to_pandas()
-    weight = weight_columns(bank, eta, gamma)["weight"]
+    weight = weight_columns(table, eta, gamma)["weight"]
     records = {}
     for row, row_weight in zip(table.itertuples(index=False), weight):
         size = getattr(row, "cluster_size")
@@ -428,4 +427,4 @@ def export_options(fmt: str) -> tuple[str, ...]:
     return tuple(inspect.signature(EXPORTERS.get_entry(fmt)).parameters)[2:]
 
 
-EXPORT_OPTIONS = {name: export_options(name) for name in EXPORTERS}
+EXPORT_FORMATS = tuple(EXPORTERS)  # the built-in formats, in the CLI's order

@@ -114,20 +114,29 @@ class Measurement:
     record: dict
 
 
-class Density(NeighbourhoodEstimator):
-    name = "density"
-    meaning = ("how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in the PCA "
-               "space; 1 at or above the median density): low where a sample has few close neighbours")
+class KNeighbourEstimator(NeighbourhoodEstimator):
+    """A neighbourhood estimator of one neighbour count ``k``, set by the fit option ``option``
+    (default ``default_k``): it needs the ``k`` nearest references."""
 
-    def __init__(self, k: int = DENSITY_K):
-        self.k = int(k)
+    option: str
+    default_k: int
+
+    def __init__(self, k: int | None = None):
+        self.k = int(self.default_k if k is None else k)
 
     @classmethod
-    def from_options(cls, options: dict) -> "Density":
-        return cls(options.get("density_k", DENSITY_K))
+    def from_options(cls, options: dict) -> "KNeighbourEstimator":
+        return cls(options.get(cls.option, cls.default_k))
 
     def neighbours(self, n_reference: int) -> int:
         return self.k
+
+
+class Density(KNeighbourEstimator):
+    name = "density"
+    meaning = ("how close the sample's k-th nearest neighbour is, against the median sample's (k-NN distance in the PCA "
+               "space; 1 at or above the median density): low where a sample has few close neighbours")
+    option, default_k = "density_k", DENSITY_K
 
     def prepare(self, reference: ReferenceNeighbours) -> Measurement:
         k = min(self.k, reference.k)
@@ -200,20 +209,11 @@ class Groups(NeighbourhoodEstimator):
                                                 "groups_of_min_size": int(np.sum(group_sizes >= self.min_group))}})
 
 
-class LocalOutlier(NeighbourhoodEstimator):
+class LocalOutlier(KNeighbourEstimator):
     name = "lof"
     meaning = ("min(1, 1/LOF): the density of the sample's neighbours over its own (scikit-learn's local outlier factor, "
                f"k = {LOF_K}); low for an image unlike its own neighbours, such as glare on one digit")
-
-    def __init__(self, k: int = LOF_K):
-        self.k = int(k)
-
-    @classmethod
-    def from_options(cls, options: dict) -> "LocalOutlier":
-        return cls(options.get("lof_k", LOF_K))
-
-    def neighbours(self, n_reference: int) -> int:
-        return self.k
+    option, default_k = "lof_k", LOF_K
 
     def prepare(self, reference: ReferenceNeighbours) -> Measurement:
         k = min(self.k, reference.k)

@@ -163,9 +163,9 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         self.pca_ = projected.pca
         self.space_ = projected.space
         self.likelihood_ = self.likelihoods_[self.likelihood]
-        self._neighbourhood_params = dict(neighbourhood.params)
         self._keep_clusters(clustering, result, X.shape[0])
-        self._record(projected, clustering)
+        self._record(projected, clustering, {"density": {"k": neighbourhood.params.get("density_k")}, **{
+            k: v for k, v in neighbourhood.params.items() if k != "density_k"}})
         # "auto" skipped them: kept to fit them, from this PCA space, when something reads them
         self._unclustered = projected if clusters == "skip" and self.clusters == "auto" else None
         return self
@@ -181,8 +181,9 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
                  clustering.n_clusters, 100 * clustering.noise_fraction, self.timings_["cluster"])
         return clustering, result
 
-    def _record(self, projected, clustering) -> None:
-        """``coordinates_`` (where the projection made points) and ``params_``, the bank's record."""
+    def _record(self, projected, clustering, estimators: dict) -> None:
+        """``coordinates_`` (where the projection made points) and ``params_``, the bank's record
+        (``estimators``: what each likelihood estimator used)."""
         if projected.points is not None:  # the PCA's or the t-SNE's points
             self.coordinates_ = projected.points
         self.params_ = {
@@ -190,8 +191,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
             "clusters": "skip" if clustering is None else "fit",
             **({"cluster": self.cluster, **clustering.params, "noise_policy": self.noise_policy} if clustering is not None else {}),
             "likelihood": self.likelihood,
-            "likelihood_estimators": {"density": {"k": self._neighbourhood_params.get("density_k")}, **{
-                k: v for k, v in self._neighbourhood_params.items() if k != "density_k"}},
+            "likelihood_estimators": estimators,
             "density_k": self.density_k,
             "knn_backend": self.knn_backend,
             "seed": self.seed,
@@ -202,7 +202,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         reads them: on the fitted PCA space, with the fit's settings, so every attribute is what
         ``clusters="fit"`` gives. The other likelihoods and the chosen one do not change."""
         projected = self.__dict__.pop("_unclustered")
-        log.info("fitting the t-SNE and the clusters that the fit skipped (%s was read)", "a cluster attribute")
+        log.info("fitting the t-SNE and the clusters that the fit skipped: a cluster attribute was read")
         if projected.points is None:
             start = time.perf_counter()
             projected = add_tsne(projected, self.projection, perplexity=self.perplexity, seed=self.seed, n_jobs=self.n_jobs,
@@ -211,7 +211,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         clustering, result = self._clusters_of(projected)
         self.likelihoods_ = with_cluster_likelihood(self.likelihoods_, result.likelihood)
         self._keep_clusters(clustering, result, len(self.space_))
-        self._record(projected, clustering)
+        self._record(projected, clustering, self.params_["likelihood_estimators"])
 
     def _keep_clusters(self, clustering, result, count: int) -> None:
         """The clustering's attributes; without clusters the ids are -1 and the cluster-made
