@@ -171,3 +171,27 @@ def test_the_screening_scripts_global_term_and_tail_probability_are_what_they_sa
     assert screen.tail_probability(values).tolist() == [0.5, 0.75, 0.5, 1.0]  # the share at least as rare
     peers = screen.best_peers()
     assert len(peers) == 3 * 24 and all(0 <= v <= 1 for v in peers.values())
+
+
+def test_the_weight_screens_frequency_is_the_librarys_and_its_bar_counts_harm():
+    """weight_screen.py's candidate frequencies: at the shipped scale, the library's own values
+    (within the one count float32 round-off moves); the lowest over more scales never above it.
+    Its bar: where the oracle gains, weight_strength's; elsewhere a rare loss of 2 points fails."""
+    import numpy as np
+    from sklearn.datasets import load_digits
+
+    from datasetequity.likelihood import FREQUENCY_SHARES
+    from datasetequity.likelihood_estimators import neighbourhood_likelihoods
+    from datasetequity.projection import pca
+
+    screen = _benchmark_module("weight_screen")
+    space = pca(load_digits().data[:400].astype(np.float32), 20)
+    library = neighbourhood_likelihoods(space, backend="sklearn")
+    shipped = screen.frequency_at(space, FREQUENCY_SHARES)
+    one_count = 1 / (1 + library.params["frequency"]["typical_count"][0])
+    assert np.abs(shipped - library.frequency).max() <= 2 * one_count and np.mean(np.abs(shipped - library.frequency) > one_count) < 0.01
+    assert (screen.frequency_at(space, (0.03, *FREQUENCY_SHARES)) <= shipped + 1e-12).all()
+    assert screen.SHIPPED == (f"{FREQUENCY_SHARES[0]:.0%}", 8.0)
+    row = {"oracle_gain": -0.05, "common_delta": 0.0, "rare_delta": -0.02, "gain_share": float("nan"), "auroc": 0.99}
+    assert not screen.passes(row) and screen.passes({**row, "rare_delta": -0.005})
+    assert screen.passes({**row, "oracle_gain": 0.2, "gain_share": 0.6, "common_delta": -0.01})
