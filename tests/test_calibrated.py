@@ -12,6 +12,7 @@ from datasetequity import DatasetEquity
 from datasetequity.calibration import calibrated_likelihood, tail_probability
 from datasetequity.likelihood_estimators import ESTIMATORS, neighbourhood_likelihoods
 from datasetequity.fit_options import OPTIONS_BY_NAME
+from datasetequity.likelihood import FREQUENCY_SHARES
 from datasetequity.projection import pca
 
 
@@ -56,14 +57,20 @@ def test_global_and_frequency_are_their_formulas_by_brute_force(digits_space):
     found = neighbourhood_likelihoods(space, backend="sklearn")
     distances, _ = NearestNeighbors(n_neighbors=n).fit(space).kneighbors(space)
     distances = distances[:, 1:]  # itself left out
-    k, k_frequency = round(0.15 * n), round(0.3 * n)
+    k = round(0.15 * n)
     d_k = distances[:, k - 1]
     np.testing.assert_allclose(found.values["global"], np.minimum(1.0, np.median(d_k) / (0.7 * d_k)), rtol=1e-4)
-    radius = np.median(distances[:, k_frequency - 1])
-    count = (distances <= radius).sum(axis=1)
-    expected = np.minimum(1.0, (1 + count) / (1 + np.median(count)))
-    assert np.mean(np.abs(found.frequency - expected) > 1e-9) < 0.01  # float32 round-off at the radius moves a few counts by one
-    np.testing.assert_allclose(found.frequency, expected, atol=2 / (1 + np.median(count)))
+    per_scale, typical = [], []
+    for share in FREQUENCY_SHARES:  # at each scale: the samples within the median distance to the share-th neighbour
+        count = (distances <= np.median(distances[:, round(share * n) - 1])).sum(axis=1)
+        per_scale.append(np.minimum(1.0, (1 + count) / (1 + np.median(count))))
+        typical.append(np.median(count))
+    expected = np.min(per_scale, axis=0)  # the lowest over the scales
+    # float32 round-off at a radius moves a few counts (or the median count) by one, never more
+    one_count = 1 / (1 + min(typical))
+    assert np.mean(np.abs(found.frequency - expected) > one_count) < 0.01
+    np.testing.assert_allclose(found.frequency, expected, atol=2 * one_count)
+    assert found.params["frequency"]["shares"] == list(FREQUENCY_SHARES)
 
 
 def test_calibrated_orders_as_the_lowest_tail_probability_and_reads_as_a_frequency(digits_space):
@@ -128,3 +135,27 @@ def test_the_bank_keeps_every_terms_column_and_says_what_it_means(digits_space):
     frame = model.to_bank().to_pandas()
     assert {"likelihood_lof", "likelihood_global", "likelihood_frequency", "likelihood_calibrated"} <= set(frame.columns)
     assert "look like this one" in model.to_bank().meta["likelihood_meaning"]["meaning"]
+
+
+def test_new_samples_are_refused_when_the_bank_was_measured_with_other_settings(digits_space):
+    """A bank fitted by a release whose frequency read other scales: new images would be measured
+    on another scale than its samples, so place() refuses and says how to rebuild it. The record a
+    release before the multi-scale frequency wrote (one share, one k) reads as the same settings."""
+    import copy
+
+    space, _ = digits_space
+    model = DatasetEquity(clusters="skip", seed=0).fit(space[:600])
+    recorded = model.params_["likelihood_estimators"]
+    older = copy.deepcopy(recorded)
+    shares = recorded["frequency"]["shares"]
+    if len(shares) == 1:  # a one-scale record as the earlier release spelled it: accepted
+        older["frequency"] = {**older["frequency"], "share": shares[0], "k": recorded["frequency"]["k"][0]}
+        del older["frequency"]["shares"]
+        model.params_["likelihood_estimators"] = older
+        assert len(model.place(space[600:620])) == 20
+    model.params_["likelihood_estimators"] = {**copy.deepcopy(recorded),
+                                              "frequency": {**recorded["frequency"], "shares": [0.5], "k": [300]}}
+    with pytest.raises(ValueError, match="frequency likelihood was measured with .*Run analyze"):
+        model.place(space[600:620])
+    model.params_["likelihood_estimators"] = recorded
+    assert len(model.place(space[600:620])) == 20

@@ -352,7 +352,9 @@ def linked_group_sizes(distances: np.ndarray, indices: np.ndarray, radius: np.nd
 
 LOF_K = 10
 GLOBAL_SHARE, GLOBAL_SCALE = 0.15, 0.7
-FREQUENCY_SHARE = 0.3
+# The scales the frequency counts at (shares of the data): a sample's count is read at each, against
+# the typical sample's there, and the lowest ratio kept (docs/method.md#frequency).
+FREQUENCY_SHARES = (0.3,)
 
 
 def reference_reachability_density(distances: np.ndarray, indices: np.ndarray, k: int = LOF_K) -> np.ndarray:
@@ -402,28 +404,34 @@ def far_likelihood(kth_distance: np.ndarray, typical: float, scale: float = GLOB
     return np.minimum(1.0, typical / (scale * np.maximum(kth_distance, typical * 1e-12)))
 
 
-def frequency_likelihood(count: np.ndarray, typical_count: float) -> np.ndarray:
+def frequency_likelihood(count: np.ndarray, typical_count) -> np.ndarray:
     r"""How many samples share the sample's appearance, against the typical sample, in (0, 1].
 
-    .. math:: F_i = \min\left(1, \frac{1 + |\{j \in R : d(i, j) \le r\}|}{1 + \operatorname{median}_{j \in R} |\{\ldots\}|}\right)
+    .. math:: F_i = \min_s \min\left(1, \frac{1 + |\{j \in R : d(i, j) \le r_s\}|}{1 + \operatorname{median}_{j \in R} |\{\ldots\}|}\right)
 
-    with ``r`` the median reference sample's distance to its ``K``-th nearest reference at
-    :data:`FREQUENCY_SHARE` of the data: the number of samples that look like it (the references
-    within that radius, and itself) over the median reference sample's number. ``F = 0.3`` reads
-    "30% as many samples look like it as look like a typical sample"; it is the count the
-    calibrated likelihood's values estimate.
+    with ``r_s`` the median reference sample's distance to its ``K``-th nearest reference at the
+    share ``s`` of the data, for each share of :data:`FREQUENCY_SHARES`: the number of samples that
+    look like it (the references within that radius, and itself) over the median reference
+    sample's number, at the scale where it is lowest. ``F = 0.3`` reads "30% as many samples look
+    like it as look like a typical sample"; it is the count the calibrated likelihood's values
+    estimate. ``count`` holds one column per scale (or is one scale's counts), ``typical_count``
+    the median count at each.
 
     >>> frequency_likelihood(np.array([0, 29, 99, 400]), 99).tolist()
     [0.01, 0.3, 1.0, 1.0]
+    >>> frequency_likelihood(np.array([[9, 400], [99, 90]]), [9, 99]).tolist()
+    [1.0, 0.91]
     """
     count = np.asarray(count, dtype=np.float64)
-    return np.minimum(1.0, (1.0 + count) / (1.0 + max(0.0, float(typical_count))))
+    typical = np.maximum(0.0, np.asarray(typical_count, dtype=np.float64))
+    ratio = np.minimum(1.0, (1.0 + count) / (1.0 + typical))
+    return ratio.min(axis=1) if ratio.ndim == 2 else ratio
 
 
-def distance_summary(queries: np.ndarray, references: np.ndarray, own: np.ndarray, ks: tuple[int, ...], radius: float | None = None,
+def distance_summary(queries: np.ndarray, references: np.ndarray, own: np.ndarray, ks: tuple[int, ...], radii: tuple[float, ...] = (),
                      block: int = 256) -> tuple[np.ndarray, np.ndarray | None]:
     """Each query's distance to its ``k``-th nearest reference for each ``k`` of ``ks`` (columns)
-    and, with ``radius``, its number of references within it; its own entry left out (``own[i]``:
+    and its number of references within each radius of ``radii`` (columns; None without radii); its own entry left out (``own[i]``:
     query i's index among the references, -1 for none). In blocks of ``block`` queries, one
     partition per block and no neighbour list kept, so memory stays ``block x len(references)``
     at any N. In float32, as the neighbour search: half the time of float64 (the partition and the
@@ -433,7 +441,7 @@ def distance_summary(queries: np.ndarray, references: np.ndarray, own: np.ndarra
     squared = np.einsum("ij,ij->i", references, references)
     positions = [k - 1 for k in ks]
     kth = np.empty((len(queries), len(ks)))
-    count = None if radius is None else np.empty(len(queries), dtype=np.int64)
+    count = np.empty((len(queries), len(radii)), dtype=np.int64) if radii else None
     for start in range(0, len(queries), block):
         rows = slice(start, min(len(queries), start + block))
         q = np.asarray(queries[rows], dtype=np.float32)
@@ -441,6 +449,6 @@ def distance_summary(queries: np.ndarray, references: np.ndarray, own: np.ndarra
         mine = np.flatnonzero(own[rows] >= 0)
         d2[mine, own[rows][mine]] = np.inf  # a reference sample is not its own neighbour
         kth[rows] = np.sqrt(np.partition(d2, positions, axis=1)[:, positions], dtype=np.float64)
-        if count is not None:
-            count[rows] = np.count_nonzero(d2 <= radius * radius, axis=1)
+        for column, radius in enumerate(radii):
+            count[rows, column] = np.count_nonzero(d2 <= np.float32(radius) * np.float32(radius), axis=1)
     return kth, count

@@ -20,7 +20,7 @@ import numpy as np
 
 from ._registry import Registry
 from .calibration import calibrated_likelihood
-from .likelihood import (DENSITY_K, FREQUENCY_SHARE, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, LOF_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood,
+from .likelihood import (DENSITY_K, FREQUENCY_SHARES, GLOBAL_SCALE, GLOBAL_SHARE, GROUP_K, LOF_K, MIN_GROUP, MULTISCALE_SHARES, density_likelihood,
                          distance_summary, far_likelihood, frequency_likelihood, group_likelihood, linked_group_sizes,
                          local_outlier_likelihood, multiscale_likelihood, mutual_groups, reference_reachability_density)
 
@@ -231,8 +231,9 @@ class Global(NeighbourhoodEstimator):
     meaning = ("how far the sample's K-th nearest neighbour is (K = 15% of the samples), against the median sample's "
                "(1 up to 1.43 times the median): low for a group of its own holding up to a tenth of the data, such as night frames")
 
-    def __init__(self, share: float = GLOBAL_SHARE, scale: float = GLOBAL_SCALE, frequency_share: float = FREQUENCY_SHARE):
-        self.share, self.scale, self.frequency_share = float(share), float(scale), float(frequency_share)
+    def __init__(self, share: float = GLOBAL_SHARE, scale: float = GLOBAL_SCALE, frequency_shares: tuple[float, ...] = FREQUENCY_SHARES):
+        self.share, self.scale = float(share), float(scale)
+        self.frequency_shares = tuple(float(s) for s in frequency_shares)
 
     def neighbours(self, n_reference: int) -> int:
         return 1  # it reads distances to every reference, not the shared neighbour lists
@@ -242,26 +243,26 @@ class Global(NeighbourhoodEstimator):
 
     def prepare(self, reference: ReferenceNeighbours) -> Measurement:
         m = reference.count
-        k, k_frequency = (max(1, min(m - 1, round(share * m))) for share in (self.share, self.frequency_share))
+        k, *k_frequency = (max(1, min(m - 1, round(share * m))) for share in (self.share, *self.frequency_shares))
         own = np.arange(m)
-        kth, _ = distance_summary(reference.points, reference.points, own, (k, k_frequency))
-        typical, radius = float(np.median(kth[:, 0])), float(np.median(kth[:, 1]))
-        far, count = distance_summary(reference.points, reference.points, own, (k,), radius)
-        typical_count = float(np.median(count))
+        kth, _ = distance_summary(reference.points, reference.points, own, (k, *k_frequency))
+        typical, radii = float(np.median(kth[:, 0])), tuple(float(r) for r in np.median(kth[:, 1:], axis=0))
+        far, count = distance_summary(reference.points, reference.points, own, (k,), radii)
+        typical_count = np.median(count, axis=0)
         kept = {"far": far[:, 0], "count": count}
 
         def measure(chunk):
-            far, count = np.empty(len(chunk.own)), np.empty(len(chunk.own), dtype=np.int64)
+            far, count = np.empty(len(chunk.own)), np.empty((len(chunk.own), len(radii)), dtype=np.int64)
             mine = chunk.own >= 0  # a fitted reference sample: measured above
             far[mine], count[mine] = kept["far"][chunk.own[mine]], kept["count"][chunk.own[mine]]
             if not mine.all():
-                others, others_count = distance_summary(chunk.points[~mine], reference.points, chunk.own[~mine], (k,), radius)
+                others, others_count = distance_summary(chunk.points[~mine], reference.points, chunk.own[~mine], (k,), radii)
                 far[~mine], count[~mine] = others[:, 0], others_count
             return {self.name: far_likelihood(far, typical, self.scale), "frequency": frequency_likelihood(count, typical_count)}
 
         return Measurement(measure, {"global": {"k": k, "share": self.share, "scale": self.scale, "typical_distance": typical},
-                                     "frequency": {"k": k_frequency, "share": self.frequency_share, "radius": radius,
-                                                   "typical_count": typical_count}})
+                                     "frequency": {"k": list(k_frequency), "shares": list(self.frequency_shares), "radius": list(radii),
+                                                   "typical_count": typical_count.tolist()}})
 
 
 class MeasuredWith(Estimator):

@@ -19,7 +19,7 @@ from ..fit_options import FitParams, check_fit_options, parameters_doc, resolve_
 from ..likelihood import cluster_likelihood, place_samples
 from ..projection import DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PICTURE_THETA, add_tsne, project, unit_rows
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
-from .fitted_state import CLUSTER_ATTRIBUTES, fitted_arrays as state_arrays, forget_clusters, keep_clusters, load_estimator
+from .fitted_state import CLUSTER_ATTRIBUTES, check_measured_alike, fitted_arrays as state_arrays, forget_clusters, keep_clusters, load_estimator
 
 log = logging.getLogger(__name__)
 
@@ -318,6 +318,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"] if clustered else np.ones(len(self.space_)),
                                space, k=k, novelty_quantile=novelty_quantile)
         neighbourhood = self.neighbourhoods(self.space_, queries=space)
+        check_measured_alike(self.params_.get("likelihood_estimators"), neighbourhood.params)
         likelihoods = every_likelihood(placed.likelihood if clustered else None, neighbourhood)
         # A fitted image scored again (its nearest fitted sample within float round-off of PCA's
         # transform) is that sample: it keeps its fitted likelihoods. Measured as new, it would

@@ -12,7 +12,7 @@ from ..bank import FITTED_FILE, LikelihoodBank, file_digest as _file_digest
 from ..likelihood_estimators import LIKELIHOOD_ESTIMATORS, every_likelihood, reads_clusters
 from ..projection import PCAFit
 
-__all__ = ["CLUSTER_ATTRIBUTES", "fitted_arrays", "forget_clusters", "keep_clusters", "load_estimator"]
+__all__ = ["CLUSTER_ATTRIBUTES", "check_measured_alike", "fitted_arrays", "forget_clusters", "keep_clusters", "load_estimator"]
 
 # What the t-SNE and the clustering make: absent after a fit that skipped them, and refused by name.
 CLUSTER_ATTRIBUTES = ("coordinates_", "labels_", "is_noise_", "cluster_size_", "largest_cluster_size_", "probability_",
@@ -111,6 +111,42 @@ def load_estimator(cls, folder):
         model.likelihoods_.update({name: every[name] for name in missing})
     model.params_ = dict(params)
     return model
+
+
+# What each neighbourhood estimator was told (its scales, shares, neighbour counts, terms), not
+# what it measured (median distances, counts): these must match for new samples to be measured on
+# the fitted samples' scale.
+_SETTINGS = ("k", "share", "scale", "scales", "min_group", "terms", "discounts", "tie_break")
+
+
+def _settings(record: dict) -> dict:
+    """An estimator record's settings, one spelling for all: ``share`` as ``shares``, a number as a list."""
+    out = {}
+    for key, value in record.items():
+        if key in _SETTINGS or key == "shares":
+            out["shares" if key == "share" else key] = value if isinstance(value, (list, tuple, dict)) else [value]
+    return {key: list(value) if isinstance(value, tuple) else value for key, value in out.items()}
+
+
+def check_measured_alike(recorded: dict | None, measured: dict) -> None:
+    """Refuse to measure new samples with other estimator settings than the fitted ones had.
+
+    ``recorded``: ``params_["likelihood_estimators"]`` of the fit (None for a bank older than
+    that record: nothing to compare); ``measured``: the settings the new samples were just measured
+    with. A bank fitted by a release whose estimators read other scales (frequency at 30% only,
+    before the lowest over several) would otherwise give new images likelihoods on another scale
+    than its own samples'.
+    """
+    if not recorded:
+        return
+    for name, settings in measured.items():
+        if not isinstance(settings, dict) or not isinstance(recorded.get(name), dict):
+            continue
+        then, now = _settings(recorded[name]), _settings(settings)
+        if then != now:
+            raise ValueError(f"the bank's {name} likelihood was measured with {then}, this release of datasetequity measures it "
+                             f"with {now}: new samples would get values on another scale than the bank's. Run analyze on the "
+                             "bank's folder again (its embeddings are reused from the store) to score against it")
 
 
 def _canonical_json(value) -> str:
