@@ -199,13 +199,38 @@ def test_cluster_with_landmarks_and_hdbscan_backend_flags(tmp_path):
 def test_embedding_flags_come_from_embed_config():
     from dataclasses import fields
 
-    from datasetequity.embed_config import EmbedConfig
+    from datasetequity.embed_config import EMBED_OPTIONS, EmbedConfig
 
     parser = build_parser()
-    dests = parser.commands["analyze"].options
-    for spec in fields(EmbedConfig):
-        assert spec.name in dests, spec.name
-        assert spec.metadata["help"].split(" (default")[0].split("}")[-1][-20:] in dests[spec.name].help, spec.name
+    analyze = parser.commands["analyze"]
+    assert [o.name for o in EMBED_OPTIONS] == [f.name for f in fields(EmbedConfig)]
+    for option in EMBED_OPTIONS:
+        assert analyze.declared[option.name] is option, option.name
+        assert option.help.split("{models}")[-1][-20:].replace("%", "%%") in analyze.options[option.name].help, option.name
+
+
+def undeclared_flags(parser) -> list[str]:
+    """Every command's flags that no datasetequity.options.Option added (-h and --version aside)."""
+    return [f"{name} {action.option_strings}" for name, command in parser.commands.items()
+            for dest, action in command.options.items()
+            if action.option_strings and dest != "help" and command.declared.get(dest) is None]
+
+
+def test_every_flag_of_every_command_is_declared_by_an_option(tmp_path):
+    """One way to declare an option: a flag added to the parser by hand fails this test."""
+    parser = build_parser()
+    assert undeclared_flags(parser) == []
+    declared = sum(len(command.declared) for command in parser.commands.values())
+    assert declared > 150  # every command's flags: measured 202 over 12 commands
+    parser.commands["score"].add_argument("--by-hand", default=None, help="added outside the mechanism")
+    assert undeclared_flags(parser) == ["score ['--by-hand']"]
+    # Each option's help says its default, as --help shows it, and the reference lists every table.
+    from datasetequity.cli.reference import SECTIONS, options_markdown
+
+    text = options_markdown()
+    for _, _, options, _ in SECTIONS:
+        for option in options:
+            assert f"| `{option.name}` | `{option.cli_flag}` |" in text, option.name
 
 
 def test_bad_options_are_refused_before_any_image_is_read(sample_folder, tmp_path, capsys):

@@ -151,7 +151,7 @@ def test_every_fit_parameter_has_a_flag_and_a_toml_key_with_the_estimators_defau
 
 
 def test_docs_options_is_the_option_table():
-    from datasetequity.fit_options import options_markdown
+    from datasetequity.cli.reference import options_markdown
 
     written = (Path(__file__).resolve().parents[1] / "docs" / "options.md").read_text(encoding="utf-8")
     assert written == options_markdown(), "docs/options.md is stale: rewrite it with the command at its top"

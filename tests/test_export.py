@@ -74,7 +74,7 @@ def test_table_exports(bank, tmp_path):
     with pytest.raises(ValueError, match="needs the info pickle"):
         export_bank(bank, "bevformer", tmp_path / "b.pkl")
     # an option the format does not take is refused by name, with the formats that take it
-    with pytest.raises(TypeError, match=r"the dd3d export takes split_ids, fill_missing, not eta \(the coco, csv, json, parquet exports\)"):
+    with pytest.raises(TypeError, match=r"the dd3d export takes split_ids, split_file, folder, fill_missing, not eta \(the coco, csv, json, parquet exports\)"):
         export_bank(bank, "dd3d", tmp_path / "b.pkl", eta=0.5)
     with pytest.raises(TypeError, match=r"not infos \(the bevformer export\)"):
         export_bank(bank, "csv", tmp_path / "b.csv", infos=tmp_path / "infos.pkl")
@@ -164,3 +164,20 @@ def test_pickles_load_in_a_real_numpy_1_environment(bank, tmp_path):
     original = subprocess.run([python, "-c", "import pickle, sys; pickle.load(open(sys.argv[1], 'rb'))", str(tmp_path / "infos.pkl")],
                               capture_output=True, text=True)
     assert original.returncode != 0 and "numpy._core" in original.stderr
+
+
+def test_the_dd3d_split_from_python_is_the_command_lines(bank, tmp_path):
+    """export_bank(..., folder=) reads the skipped ids from the run's errors.csv as the CLI does,
+    so the pickle a Python user writes covers the same split; without a folder, the bank's ids."""
+    from datasetequity.export import dd3d_split_ids, export_bank
+
+    (tmp_path / "bank" / "errors.csv").write_text("sample_id,path,stage,reason\n000009,a.png,decode,truncated\n")
+    assert dd3d_split_ids(bank) == bank.sample_ids
+    assert dd3d_split_ids(bank, tmp_path / "bank") == bank.sample_ids + ["000009"]
+    with pytest.raises(ValueError, match="1 id\\(s\\) of the split are not in the bank"):
+        export_bank(bank, "dd3d", tmp_path / "a.pkl", folder=tmp_path / "bank")
+    export_bank(bank, "dd3d", tmp_path / "a.pkl", folder=tmp_path / "bank", fill_missing="common")
+    with open(tmp_path / "a.pkl", "rb") as handle:
+        assert set(pickle.load(handle)) == set(bank.sample_ids) | {"000009"}
+    with pytest.raises(ValueError, match="split_ids or split_file, not both"):
+        export_bank(bank, "dd3d", tmp_path / "b.pkl", split_ids=["x"], split_file=tmp_path / "t.txt")

@@ -18,9 +18,10 @@ from ._io import atomic_path, write_json_atomic
 from ._registry import Registry
 from .bank import LikelihoodBank
 from .object_likelihoods import frame_summary, is_object_bank
+from .options import Option
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA
 
-__all__ = ["EXPORTERS", "EXPORT_FORMATS", "FILL_MISSING", "available", "export_options", "register_export", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
+__all__ = ["EXPORTERS", "EXPORT_FLAG_OPTIONS", "EXPORT_FORMATS", "dd3d_split_ids", "write_weights", "FILL_MISSING", "available", "export_options", "register_export", "cluster_info", "export_bank", "import_authors_pickle", "pickle_globals", "weight_columns"]
 
 # Every export format: register(name, writer(bank, out, **its options) -> summary dict) adds one.
 EXPORTERS = Registry("export format")
@@ -192,11 +193,12 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, **options) -> dict:
 
     Formats
     -------
-    dd3d (``split_ids``, ``fill_missing``)
+    dd3d (``split_ids``, ``split_file``, ``folder``, ``fill_missing``)
         ``{id: {'cluster_id', 'cluster_size', 'largest_cluster_size'}}`` pickle, as the
         DD3D fork reads ``<KITTI3D root>/kitti_training_cluster_info.pkl``. It must cover
-        every id of the training split (``split_ids``: the split file's ids, or the bank's
-        plus the skipped ones), since the fork looks every frame up: ``fill_missing``
+        every id of the training split (``split_ids``, or those of ``split_file``, else the
+        bank's plus those its run skipped, from ``errors.csv`` in the bank's ``folder``:
+        :func:`dd3d_split_ids`), since the fork looks every frame up: ``fill_missing``
         ``"refuse"`` (default) names the missing ids, ``"common"`` gives them likelihood 1.
     bevformer (``infos``, ``trust_pickle``)
         A copy of the mmdetection3d/BEVFormer info pickle ``infos`` in which every info
@@ -234,8 +236,57 @@ def export_bank(bank: LikelihoodBank, fmt: str, out, **options) -> dict:
     return EXPORTERS[fmt](bank, out, **options)
 
 
-def _export_dd3d(bank: LikelihoodBank, out: Path, split_ids=None, fill_missing: str = "refuse") -> dict:
-    info, filled = _fill_missing(cluster_info(bank), split_ids if split_ids is not None else [], fill_missing)
+def write_weights(bank: LikelihoodBank, out, *, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA) -> pd.DataFrame:
+    """Write ``sample_id, likelihood, weight`` (the GFL weight at ``eta``, ``gamma``) to ``out``:
+    Parquet for a ``.parquet`` name, else CSV; return the table. What ``datasetequity weights``
+    writes."""
+    table = bank.to_pandas()[["sample_id", "likelihood"]]
+    table["weight"] = bank.weights(table["sample_id"], eta=eta, gamma=gamma)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        if out.suffix.lower() == ".parquet":
+            table.to_parquet(tmp, index=False)
+        else:
+            table.to_csv(tmp, index=False)
+    return table
+
+
+def dd3d_split_ids(bank: LikelihoodBank, folder=None, split_file=None) -> list[str]:
+    """The ids a dd3d export must cover (the fork looks every training frame up): the split
+    file's, else the bank's and those the run that made it skipped, from ``errors.csv`` in its
+    ``folder`` (refused when that file is not the one the run wrote). An object bank's export is
+    keyed by frame: its frames, and the frames of the boxes it skipped."""
+    import csv
+
+    from .bank import file_digest
+    from .sources.base import read_split_file
+
+    if split_file is not None:
+        return read_split_file(split_file)
+    table = bank.to_pandas()
+    objects = bank.unit == "object"
+    ids = list(dict.fromkeys(table["frame_id"].astype(str))) if objects else list(bank.sample_ids)
+    if folder is None:
+        return ids
+    errors = Path(folder) / "errors.csv"
+    recorded = (bank.meta.get("files") or {}).get("errors.csv")
+    if recorded is not None and (not errors.is_file() or file_digest(errors) != recorded):
+        raise ValueError(f"{errors} is not the errors.csv the run that made this bank wrote (missing, or replaced by another "
+                         "run): the ids it skipped cannot be known. Run analyze again, or pass --split-file")
+    if errors.is_file():
+        with open(errors, newline="", encoding="utf-8") as handle:
+            skipped = [row["sample_id"] for row in csv.DictReader(handle)]
+        ids += [sid.split(":", 1)[0] for sid in skipped] if objects else skipped
+    return list(dict.fromkeys(ids))
+
+
+def _export_dd3d(bank: LikelihoodBank, out: Path, split_ids=None, split_file=None, folder=None, fill_missing: str = "refuse") -> dict:
+    if split_ids is not None and split_file is not None:
+        raise ValueError("give split_ids or split_file, not both")
+    if split_ids is None:
+        split_ids = dd3d_split_ids(bank, folder, split_file)
+    info, filled = _fill_missing(cluster_info(bank), split_ids, fill_missing)
     data = _dumps_for_numpy1(info)
     with atomic_path(out) as tmp:
         Path(tmp).write_bytes(data)
@@ -428,3 +479,18 @@ def export_options(fmt: str) -> tuple[str, ...]:
 
 
 EXPORT_FORMATS = tuple(EXPORTERS)  # the built-in formats, in the CLI's order
+
+# The export command's options: the format, and each writer's own (export_options(fmt) says which
+# format takes which). trust_pickle is also import-pkl's.
+EXPORT_FLAG_OPTIONS = (
+    Option("fmt", None, "str", "output format", choices=EXPORT_FORMATS, flag="--format", required=True),
+    Option("infos", None, "path", "bevformer: the info pkl to annotate (a pickle: needs --trust-pickle)", parse=Path),
+    Option("trust_pickle", False, "bool", "allow reading a pickle (pickles can run code when loaded)", switch="on"),
+    Option("split_file", None, "path", "dd3d: the training split's ids (e.g. mv3d_kitti_splits/train.txt), every one of which "
+           "must be in the export", parse=Path, default_text="the bank's ids and the ids it skipped, from errors.csv beside it"),
+    Option("fill_missing", "refuse", "str", "dd3d, coco: ids of the split (or images of the annotation file) that are not in the "
+           "bank (skipped images): refuse and name them, or give them likelihood 1, the lowest weight, as the authors' code "
+           "does for unknown samples", choices=FILL_MISSING),
+    Option("annotations", None, "path", "coco: the annotation file to copy, each image gaining datasetequity.likelihood and "
+           ".weight", parse=Path),
+)

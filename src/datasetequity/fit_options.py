@@ -4,74 +4,33 @@ Each option's name, default, check, help text and command-line flag. From this t
 :class:`~datasetequity.DatasetEquity`'s parameters (:class:`FitParams`, which it inherits: the
 ``__init__``, its defaults and the docstring's parameter list), their validation
 (:func:`check_fit_options`), the command line's flags (``cli/parser.py``), the TOML keys of
-``--config`` files (the options' names) and ``docs/options.md`` (:func:`options_markdown`), as
-:class:`~datasetequity.EmbedConfig` does for the embedding options.
+``--config`` files (the options' names) and ``docs/options.md`` (``cli/reference.py``), as every
+other option table does (:mod:`datasetequity.options`).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import re
 import textwrap
-from dataclasses import dataclass
 from numbers import Real
-from typing import Callable
 
 import numpy as np
 
-from ._validation import InvalidOptionError, check_positive_int, flag_name
+from ._validation import check_positive_int
 from .clustering import CLUSTER_METHODS, EPS_METHODS, HDBSCAN_BACKENDS
 from .likelihood_estimators import LIKELIHOOD_ESTIMATORS, reads_clusters
 from .knn import KNN_BACKENDS
+from .options import Option
 from .likelihood import DENSITY_K, NOISE_POLICIES
 from .projection import (DEFAULT_MAX_SAMPLES, PICTURE_MAX_SAMPLES, PROJECTIONS, TSNE_BACKENDS, TSNE_DIMS, check_backend,
                          check_max_samples, check_theta, resolve_dof)
 
-__all__ = ["CLUSTER_STAGES", "FIT_OPTIONS", "FitOption", "FitParams", "check_fit_options", "options_markdown", "parameters_doc",
-           "resolve_clusters", "write_options_markdown"]
+__all__ = ["CLUSTER_STAGES", "FIT_OPTIONS", "FitOption", "FitParams", "check_fit_options", "parameters_doc", "resolve_clusters"]
 
 
-@dataclass(frozen=True)
-class FitOption:
-    """One fit option. ``check`` raises ValueError/TypeError naming the option (without one, a
-    value outside ``choices`` is refused); ``parse`` turns the flag's text into a value (argparse
-    ``type``); ``flag_help`` is the flag's text where the flag takes another unit than the
-    parameter; ``default_text`` says what the default means where its value does not."""
-
-    name: str
-    default: object
-    kind: str
-    help: str
-    choices: tuple | None = None
-    check: Callable | None = None
-    parse: Callable | None = None
-    flag: str | None = None
-    flag_help: str | None = None
-    default_text: str | None = None
-
-    @property
-    def cli_flag(self) -> str:
-        return self.flag or flag_name(self.name)
-
-    def described_default(self) -> str:
-        if self.default_text is not None:
-            return self.default_text
-        if isinstance(self.default, bool):
-            return "on" if self.default else "off"
-        return str(self.default)
-
-    def check_value(self, value) -> None:
-        """Refuse a value with :class:`InvalidOptionError`, whatever the check raised."""
-        try:
-            if self.check is not None:
-                self.check(value)
-            elif self.choices is not None and value not in self.choices:
-                raise InvalidOptionError(f"{self.name} must be one of {self.choices}, got {value!r}")
-        except InvalidOptionError:
-            raise
-        except (ValueError, TypeError) as error:
-            raise InvalidOptionError(str(error)) from None
+# The fit options are :class:`~datasetequity.options.Option` s, as every other option is.
+FitOption = Option
 
 
 def _auto_or(convert, expected: str):
@@ -279,39 +238,3 @@ def parameters_doc(indent: str = "    ") -> str:
             text += f" Default: {option.default_text}."
         lines += textwrap.wrap(text, 100, initial_indent=indent * 2, subsequent_indent=indent * 2)
     return "\n".join(lines)
-
-
-def options_markdown() -> str:
-    """docs/options.md: every fit and embedding option, its flag, TOML key and default."""
-    from dataclasses import fields
-
-    from .embed_config import EmbedConfig
-
-    def cell(text: str) -> str:
-        return str(text).replace("|", "\\|")
-
-    lines = ["# Options", "", "Generated from `datasetequity.fit_options.FIT_OPTIONS` and `datasetequity.EmbedConfig` "
-             "(tests/test_ecosystem.py fails when this file differs: rewrite it with "
-             "`python -c 'from datasetequity.fit_options import write_options_markdown as w; w(\"docs/options.md\")'`). "
-             "A Python parameter is also the key in a `--config` ""TOML file.", "", "## Fitting (`DatasetEquity`, `analyze`, `cluster`)", "",
-             "| parameter / TOML key | flag | default | what it does |", "|---|---|---|---|"]
-    for option in FIT_OPTIONS:
-        lines.append(f"| `{option.name}` | `{option.cli_flag}` | {cell(option.described_default())} | "
-                     f"{cell(option.flag_help or option.help)} |")
-    lines += ["", "## Embedding (`EmbedConfig`, `analyze`, `embed`)", "", "| parameter / TOML key | flag | default | what it does |",
-              "|---|---|---|---|"]
-    for spec in fields(EmbedConfig):
-        flag = spec.metadata.get("flag") or flag_name(spec.name)
-        text = spec.metadata["help"].replace("{models}", "the registered backends").replace("%(default)s", str(spec.default))
-        stated = re.search(r" \(default: ((?:[^()]|\([^()]*\))*)\)", text)  # the help's own words for the default
-        default = stated.group(1) if stated else {True: "on", None: "not set"}.get(spec.default, spec.default)
-        text = text.replace(stated.group(0), "") if stated else text
-        lines.append(f"| `{spec.name}` | `{flag}` | {cell(default)} | {cell(text)} |")
-    return "\n".join(lines) + "\n"
-
-
-def write_options_markdown(path) -> None:
-    """Write :func:`options_markdown` to ``path`` (docs/options.md)."""
-    from pathlib import Path
-
-    Path(path).write_text(options_markdown(), encoding="utf-8")

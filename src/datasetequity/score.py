@@ -20,9 +20,25 @@ import pandas as pd
 
 from ._validation import check_positive_int, flag_name
 from .bank import LikelihoodBank, resolve_bank_folder
+from .options import Option
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
-__all__ = ["bank_embeddings", "check_k", "score", "source_options_for_scoring"]
+__all__ = ["SCORE_OPTIONS", "bank_embeddings", "check_k", "score", "source_options_for_scoring"]
+
+
+def _check_quantile(value) -> None:
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value <= 1):
+        raise ValueError(f"novelty_quantile must be in (0, 1], got {value!r}")
+
+
+# score's own options (beside the weight's, the embedding options that leave an embedding
+# unchanged, and the source's, which default to the bank's).
+SCORE_OPTIONS = (
+    Option("k", 5, "int", "training neighbours that vote on the cluster", parse=int, check=lambda value: check_k(value)),
+    Option("novelty_quantile", 0.99, "float", "novel = nearest training distance above this quantile of the training samples' own",
+           parse=float, check=_check_quantile),
+    Option("model", None, "str", "refuse to run unless this is the bank's model", default_text="the bank's, whatever it is"),
+)
 
 
 def bank_embeddings(bank: LikelihoodBank, folder) -> np.ndarray:
@@ -40,7 +56,7 @@ def bank_embeddings(bank: LikelihoodBank, folder) -> np.ndarray:
 
 
 def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, eta: float = DEFAULT_ETA, gamma: float = DEFAULT_GAMMA,
-          batch_size: int | None = None, workers=None, device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
+          batch_size: int | str = "auto", workers: int | str = "auto", device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
           model: str | None = None, max_pixels: int | None = None, shard_size: int = 1024) -> pd.DataFrame:
     """Embed ``source`` with the bank's own model and place every image in the bank.
 
@@ -59,9 +75,8 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     from .weights import check_gfl_parameters
 
     check_gfl_parameters(eta, gamma)
-    check_k(k)
-    if not (isinstance(novelty_quantile, (int, float)) and 0 < novelty_quantile <= 1):
-        raise ValueError(f"novelty_quantile must be in (0, 1], got {novelty_quantile!r}")
+    for option, value in zip(SCORE_OPTIONS, (k, novelty_quantile)):
+        option.check_value(value)
     folder = resolve_bank_folder(bank_folder)
     bank = LikelihoodBank.load(folder)
     info = bank.meta.get("model") or {}

@@ -9,8 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from ._validation import check_nonnegative, check_probability_array
+from .options import Option
 
-__all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "EASIEST_ETA", "PAPER_ETA", "PAPER_GAMMA", "TAIL_BELOW", "TAIL_SHARE", "check_gfl_parameters",
+__all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "EASIEST_ETA", "PAPER_ETA", "PAPER_GAMMA", "TAIL_BELOW", "TAIL_SHARE", "TAIL_SHARE_OPTION", "WEIGHT_OPTIONS", "check_gfl_parameters",
            "eta_for_tail_share", "generalized_focal_weight", "tail_share",
            "weight_bounds"]
 
@@ -24,6 +25,18 @@ DEFAULT_GAMMA = 8.0
 # The paper's values (``--preset paper``).
 PAPER_ETA = 1.0
 PAPER_GAMMA = 5.0
+
+# The weight's options, for every command that makes weights ({what}: which weight they set).
+WEIGHT_OPTIONS = (
+    Option("eta", DEFAULT_ETA, "float", "GFL η of {what}: the floor, W >= η/(η+1); 0 gives the focal form", parse=float,
+           check=lambda value: check_nonnegative(value, "eta")),
+    Option("gamma", DEFAULT_GAMMA, "float", "GFL γ of {what}: larger weighs common samples down harder", parse=float,
+           check=lambda value: check_nonnegative(value, "gamma")),
+)
+TAIL_SHARE_OPTION = Option(
+    "tail_share", None, "float", "lower η (from --eta, never below 0.01) until the samples with L < 0.5 hold this share of the "
+    "total weight; stronger rare weights at a cost in common accuracy (benchmarks/results/weight_strength.md); prints the η "
+    "to pass to score and export", parse=float, metavar="S", default_text="the η given")
 
 
 def _is_torch_tensor(x) -> bool:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -143,24 +142,15 @@ def _run_cluster(args) -> int:
 
 
 def _run_weights(args) -> int:
-
     from ..bank import LikelihoodBank
+    from ..export import write_weights
 
     bank = LikelihoodBank.load(args.bank)
-    table = bank.to_pandas()[["sample_id", "likelihood"]]
     chosen = ""
     if args.tail_share is not None:
         args.eta = bank.eta_for_tail_share(args.tail_share, gamma=args.gamma, eta_max=args.eta)
         chosen = f" (chosen for a {args.tail_share:g} tail share; pass --eta {args.eta:.6g} to score and export for the same curve)"
-    table["weight"] = bank.weights(table["sample_id"], eta=args.eta, gamma=args.gamma)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    from .._io import atomic_path
-
-    with atomic_path(args.out) as tmp:
-        if args.out.suffix.lower() == ".parquet":
-            table.to_parquet(tmp, index=False)
-        else:
-            table.to_csv(tmp, index=False)
+    table = write_weights(bank, args.out, eta=args.eta, gamma=args.gamma)
     spread = f"; range {table['weight'].min():.4f}-{table['weight'].max():.4f}" if len(table) else "; the bank is empty"
     tail = bank.tail_share(eta=args.eta, gamma=args.gamma)
     below = int((table["likelihood"] < TAIL_BELOW).sum())
@@ -174,12 +164,9 @@ def _run_export(args) -> int:
     from ..export import export_bank
 
     bank = LikelihoodBank.load(args.bank)
-    split_ids = None
-    if args.fmt == "dd3d":
-        split_ids = _split_ids(args.split_file, resolve_bank_folder(args.bank), bank)
-    elif args.split_file is not None:
+    if args.fmt != "dd3d" and args.split_file is not None:
         raise ValueError("--split-file applies to --format dd3d only")
-    elif args.fill_missing != "refuse" and args.fmt != "coco":
+    elif args.fill_missing != "refuse" and args.fmt not in ("dd3d", "coco"):
         raise ValueError("--fill-missing applies to --format dd3d and coco only")
     if args.annotations is not None and args.fmt != "coco":
         raise ValueError("--annotations applies to --format coco only")
@@ -191,38 +178,13 @@ def _run_export(args) -> int:
         flags = ", ".join(flag_name(name) for name in given)
         raise ValueError(f"{flags} {'does' if len(given) == 1 else 'do'} not apply to --format {args.fmt} (--eta and --gamma make the weight of "
                          "--format coco, csv, json and parquet; --infos and --trust-pickle read the info pkl of --format bevformer); drop them")
-    values = {"infos": args.infos, "trust_pickle": args.trust_pickle, "split_ids": split_ids, "fill_missing": args.fill_missing,
+    values = {"infos": args.infos, "trust_pickle": args.trust_pickle, "split_ids": None, "split_file": args.split_file,
+              "folder": resolve_bank_folder(args.bank), "fill_missing": args.fill_missing,
               "annotations": args.annotations, "eta": args.eta, "gamma": args.gamma}
     summary = export_bank(bank, args.fmt, args.out, **{name: values[name] for name in accepted})
     details = ", ".join(f"{k} {v}" for k, v in summary.items() if k not in ("format", "out"))
     print(f"wrote {args.fmt} export to {args.out} ({details})")
     return 0
-
-
-def _split_ids(split_file, folder: Path, bank) -> list[str]:
-    """The ids a dd3d export must cover: the split file's, else the bank's and those it skipped."""
-    import csv
-
-    from ..sources.base import read_split_file
-
-    if split_file is not None:
-        return read_split_file(split_file)
-    from ..bank import file_digest
-
-    table = bank.to_pandas()
-    objects = bank.unit == "object"
-    # An object bank's export is keyed by frame: its frames, and the frames of the boxes it skipped.
-    ids = list(dict.fromkeys(table["frame_id"].astype(str))) if objects else list(bank.sample_ids)
-    errors = folder / "errors.csv"
-    recorded = (bank.meta.get("files") or {}).get("errors.csv")
-    if recorded is not None and (not errors.is_file() or file_digest(errors) != recorded):
-        raise ValueError(f"{errors} is not the errors.csv the run that made this bank wrote (missing, or replaced by another "
-                         "run): the ids it skipped cannot be known. Run analyze again, or pass --split-file")
-    if errors.is_file():
-        with open(errors, newline="", encoding="utf-8") as handle:
-            skipped = [row["sample_id"] for row in csv.DictReader(handle)]
-        ids += [sid.split(":", 1)[0] for sid in skipped] if objects else skipped
-    return list(dict.fromkeys(ids))
 
 
 def _run_import(args) -> int:

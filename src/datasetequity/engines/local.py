@@ -70,7 +70,7 @@ def loader_workers(count: int, batch_size: int, device) -> int:
 def local_batches(items, backend, config, max_pixels: int):
     """Yield ``(indices, vectors, bad)`` per batch, in item order."""
     batch_size = config.resolved_batch_size()
-    if config.workers is None and str(backend.device).startswith("cpu"):
+    if config.workers == "auto" and str(backend.device).startswith("cpu"):
         yield from pipelined_batches(items, backend, batch_size, max_pixels, pipeline_threads())
         return
     yield from _loader_batches(items, backend, batch_size, max_pixels, config.workers)
@@ -129,7 +129,7 @@ def _loader_batches(items, backend, batch_size: int, max_pixels: int, workers):
     """Decode in DataLoader worker processes, embed here."""
     from torch.utils.data import DataLoader
 
-    if workers is None:
+    if workers in (None, "auto"):
         workers = loader_workers(len(items), batch_size, backend.device)
     cuda = str(backend.device).startswith("cuda")
     loader = DataLoader(

@@ -90,7 +90,7 @@ def _resume_arithmetic(out: Path, config: EmbedConfig, backend):
     """The config and backend to embed with: the runtime and precision the folder's embeddings
     were made with, for those the user left to their defaults. A bank never mixes two, and
     embedding everything again because a default changed would lose hours."""
-    free = [name for name in _ARITHMETIC if getattr(config, name) is None]
+    free = [name for name in _ARITHMETIC if getattr(config, name) == "auto"]
     earlier = _arithmetic_the_folder_was_made_with(out / "store", backend, free) if free else None
     change = {name: earlier[name] for name in free if earlier and earlier[name] != getattr(backend, name)}
     if not change:

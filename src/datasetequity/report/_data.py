@@ -10,14 +10,31 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .._validation import check_positive_int
 from ..bank import CORE_COLUMNS, LikelihoodBank
 from ..likelihood_estimators import ESTIMATOR_MEANINGS
 from ..object_likelihoods import is_object_bank
+from ..options import Option
 from ..weights import DEFAULT_ETA, DEFAULT_GAMMA, TAIL_BELOW, generalized_focal_weight, tail_share
 
-__all__ = ["ReportLimits", "load_thumbnail", "report_data"]
+__all__ = ["REPORT_OPTIONS", "ReportLimits", "load_thumbnail", "report_data"]
 
 STANDARD_CURVES = [(0.0, 2.0), (0.5, 2.0), (1.0, 5.0), (3.0, 5.0)]
+
+
+def _check_count(name: str):
+    def check(value) -> None:
+        check_positive_int(value, name, minimum=0)
+
+    return check
+
+
+# The report's own options (beside the weight's, whose curve it highlights).
+REPORT_OPTIONS = (
+    Option("max_points", 20_000, "int", "most points drawn in the scatter; the rarest are always kept", parse=int,
+           check=_check_count("max_points")),
+    Option("thumbnails", 400, "int", "most scatter points with a hover thumbnail", parse=int, check=_check_count("thumbnails")),
+)
 
 
 class ReportLimits:
