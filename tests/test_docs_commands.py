@@ -96,11 +96,17 @@ def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_p
     embeddings = np.load(analyzed.out / "fitted.npz")["space"].astype(np.float32)  # the sample's PCA space: embeddings of its own
     given = {"embeddings": embeddings, "ids": [f"s{i}" for i in range(len(embeddings))],
              "new_embeddings": embeddings[:5] + 0.01, "likelihoods": np.array([0.1, 0.5, 1.0])}
+    import pandas as pd
+
+    bank_ids = pd.read_parquet(analyzed.out / "bank.parquet")["sample_id"]  # a model's results on the sample: night ones wrong
+    given["results"] = pd.DataFrame({"sample_id": bank_ids, "correct": (~bank_ids.str.startswith("night/")).astype(int)})
     block = _python_block()
     assert "score(" in block and "de.InvalidOptionError" in block
     exec(compile(block, "README.md ## Python", "exec"), given)
     assert "min_samples must be an integer >= 1, got 0" in capsys.readouterr().out
     assert len(given["scored"]) == 3 and "weight" in given["scored"]  # the three night crops
+    rarity = given["rarity"].set_index("slice")
+    assert rarity.loc["all", "n"] == 45 and rarity.loc["L < 0.5", "value"] < rarity.loc["L >= 0.5", "value"]
     assert "weight" in __import__("pandas").read_csv(tmp_path / "runs" / "bank.csv").columns
     assert (tmp_path / "runs" / "sample" / "report.html").stat().st_size > 10_000
     assert len(__import__("pandas").read_csv(tmp_path / "runs" / "bank.tsv", sep="\t")) == 45

@@ -35,6 +35,7 @@ _EXPORTS = {
     "cluster_likelihood": ".likelihood",
     "cluster_points": ".clustering",
     "embed_source": ".pipeline",
+    "evaluate": ".evaluation",
     "export_bank": ".export",
     "fit_bank": ".pipeline",
     "generalized_focal_weight": ".weights",

@@ -292,8 +292,29 @@ def _run_sample(args) -> int:
     return 0
 
 
+def _run_evaluate(args) -> int:
+    from .._io import atomic_path
+    from ..evaluation import evaluate
+
+    table = evaluate(args.likelihoods, args.predictions, compare=args.compare, metric=args.metric, by=args.by, bins=args.bins,
+                     tail=args.tail, bootstrap=args.bootstrap, seed=args.seed)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.out) as tmp:
+        if args.out.suffix.lower() == ".json":
+            table.to_json(tmp, orient="records", indent=1)
+        else:
+            table.to_csv(tmp, index=False)
+    shown = ["slice", "n", "value", "ci_low", "ci_high"] + (["compare", "difference", "difference_ci_low", "difference_ci_high"]
+                                                             if args.compare is not None else [])
+    print(table[shown].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    unmatched = table.attrs["without_results"]
+    print(f"mean {table.attrs['metric']} per slice written to {args.out}" +
+          (f"; {unmatched} sample(s) of the likelihoods have no result (not evaluated)" if unmatched else ""))
+    return 0
+
+
 COMMANDS = {
     "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,
     "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "report": _run_report,
-    "score": _run_score, "quality": _run_quality, "figures": _run_figures, "sample": _run_sample,
+    "score": _run_score, "quality": _run_quality, "evaluate": _run_evaluate, "figures": _run_figures, "sample": _run_sample,
 }

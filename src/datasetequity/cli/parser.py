@@ -176,6 +176,7 @@ def build_parser() -> OptionsParser:
     _add_bank_commands(sub)
     _add_export_commands(sub)
     _add_scoring_commands(sub)
+    _add_evaluation_command(sub)
     _add_view_commands(sub)
     for command in parser.commands.values():
         COMMAND_OPTIONS["verbose"].add_to(command)
@@ -284,6 +285,21 @@ def _add_scoring_commands(sub) -> None:
     p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze, or its bank.parquet")
     COMMAND_OPTIONS["by"].add_to(p, what="(timeofday, weather, location, ...)")
     _QUALITY_K.add_to(p)
+
+
+def _add_evaluation_command(sub) -> None:
+    """evaluate: a model's metric by appearance rarity."""
+    from ..evaluation import EVALUATE_OPTIONS
+
+    p = sub.add_parser("evaluate", help="a model's metric per likelihood slice: the rare tail, rarity bins, classes",
+                       description="Join a model's per-sample results (correct, loss or score per sample id) to the likelihoods "
+                                   "of LIKELIHOODS (a run folder, its bank.parquet, or the table 'score' writes for new images) "
+                                   "and give the metric over all samples, the tail (L < 0.5) against the rest, each rarity bin "
+                                   "and each class, with 95% bootstrap intervals; --compare puts a second run (trained with the "
+                                   "weights) beside it, with the paired difference.")
+    p.add_argument("likelihoods", metavar="LIKELIHOODS", type=Path, help="run folder, bank.parquet, or a score table (.parquet/.csv)")
+    _add(p, EVALUATE_OPTIONS)
+    _out(p, "the table to write (.csv, or .json for records)")
 
 
 def _add_view_commands(sub) -> None:

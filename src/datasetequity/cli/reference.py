@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..embed_config import EMBED_OPTIONS
+from ..evaluation import EVALUATE_OPTIONS
 from ..export import EXPORT_FLAG_OPTIONS
 from ..fit_options import FIT_OPTIONS
 from ..options import options_table
@@ -32,6 +33,7 @@ SECTIONS = (
     ("Report (`analyze`, `report`)", "datasetequity.report.REPORT_OPTIONS", REPORT_OPTIONS, {}),
     ("Export (`export`; `trust_pickle` also `import-pkl`)", "datasetequity.export.EXPORT_FLAG_OPTIONS", EXPORT_FLAG_OPTIONS, {}),
     ("Scoring (`score`)", "datasetequity.score.SCORE_OPTIONS", SCORE_OPTIONS, {}),
+    ("Evaluation (`evaluate`, `datasetequity.evaluate`)", "datasetequity.evaluation.EVALUATE_OPTIONS", EVALUATE_OPTIONS, {}),
     ("The commands' own (`--out` says what each command writes)", "datasetequity.cli.parser.COMMAND_OPTIONS",
      tuple(o for o in COMMAND_OPTIONS.values() if o.name != "weights"), {"what": "what the command writes (see its --help)"}),
 )
