@@ -305,7 +305,10 @@ def class_balanced_weights(y: np.ndarray, beta: float = 0.999) -> np.ndarray:
     return w / w.mean()
 
 
-def train_and_test(task, method: str, weights: np.ndarray | None, seed: int, epochs: int, sampler_weights=None, focal=False) -> dict:
+def train_and_test(task, method: str, weights: np.ndarray | None, seed: int, epochs: int, sampler_weights=None, focal=False,
+                   per_sample: bool = False) -> dict:
+    """Train the small CNN and test it: common and rare accuracy (and, with ``per_sample``, the
+    test images' correctness, ``correct``)."""
     torch.manual_seed(seed)
     Xtr, ytr = task["train"]
     Xte, yte = task["test"]
@@ -337,7 +340,8 @@ def train_and_test(task, method: str, weights: np.ndarray | None, seed: int, epo
         correct = (net(Xte).argmax(1) == yte).numpy()
     rare = task["rare_test"]
     common_acc, rare_acc = float(correct[~rare].mean()), float(correct[rare].mean())
-    return {"method": method, "seed": seed, "common": common_acc, "rare": rare_acc, "worst": min(common_acc, rare_acc)}
+    result = {"method": method, "seed": seed, "common": common_acc, "rare": rare_acc, "worst": min(common_acc, rare_acc)}
+    return {**result, "correct": correct.astype(int)} if per_sample else result
 
 
 # GFL on the other estimators' likelihoods: the paper's setting, and stronger ones (a lower eta

@@ -22,7 +22,7 @@ __all__ = ["DEFAULT_ETA", "DEFAULT_GAMMA", "EASIEST_ETA", "PAPER_ETA", "PAPER_GA
 # (benchmarks/results/weight_strength_gfl.md: 4 of 5 training tasks meet the bar, gamma 2: 2 of 5).
 DEFAULT_ETA = 0.1
 DEFAULT_GAMMA = 8.0
-# The paper's values (``--preset paper``).
+# The paper's values (``--defaults paper``, ``DatasetEquity.from_preset("paper")``).
 PAPER_ETA = 1.0
 PAPER_GAMMA = 5.0
 
