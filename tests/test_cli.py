@@ -221,7 +221,7 @@ def test_every_flag_of_every_command_is_declared_by_an_option(tmp_path):
     parser = build_parser()
     assert undeclared_flags(parser) == []
     declared = sum(len(command.declared) for command in parser.commands.values())
-    assert declared > 150  # every command's flags: measured 212 over 13 commands
+    assert declared > 150  # every command's flags: measured 239 over 14 commands
     parser.commands["score"].add_argument("--by-hand", default=None, help="added outside the mechanism")
     assert undeclared_flags(parser) == ["score ['--by-hand']"]
     # Each option's help says its default, as --help shows it, and the reference lists every table.

@@ -40,6 +40,7 @@ _EXPORTS = {
     "fit_bank": ".pipeline",
     "generalized_focal_weight": ".weights",
     "project": ".projection",
+    "select": ".selection",
     "write_report": ".report",
 }
 

@@ -23,7 +23,7 @@ from .bank import LikelihoodBank, resolve_bank_folder
 from .options import Option
 from .weights import DEFAULT_ETA, DEFAULT_GAMMA, generalized_focal_weight
 
-__all__ = ["SCORE_OPTIONS", "bank_embeddings", "check_k", "score", "source_options_for_scoring"]
+__all__ = ["SCORE_OPTIONS", "bank_embeddings", "check_k", "place_source", "score", "source_options_for_scoring"]
 
 
 def _check_quantile(value) -> None:
@@ -70,11 +70,30 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     leave an embedding unchanged. Returns the table also written to ``out`` (Parquet) when
     given, with ``path`` and ``weight`` added.
     """
-    from .embed_config import EmbedConfig
-    from .pipeline import DatasetEquity, embed_source
     from .weights import check_gfl_parameters
 
     check_gfl_parameters(eta, gamma)
+    table, _, _ = place_source(bank_folder, source, out, k=k, novelty_quantile=novelty_quantile, batch_size=batch_size, workers=workers,
+                               device=device, progress=progress, dataset_options=dataset_options, model=model, max_pixels=max_pixels,
+                               shard_size=shard_size)
+    table["weight"] = generalized_focal_weight(table["likelihood"].to_numpy(), eta=eta, gamma=gamma)
+    if out is not None:
+        from ._io import atomic_path
+
+        with atomic_path(out) as tmp:
+            table.to_parquet(tmp, index=False)
+    return table
+
+
+def place_source(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, batch_size: int | str = "auto",
+                 workers: int | str = "auto", device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
+                 model: str | None = None, max_pixels: int | None = None, shard_size: int = 1024):
+    """:func:`score`'s work without the weight: ``(table, embeddings, fitted)``, the placed table
+    (with ``path``), the new images' embeddings in its row order, and the bank's fitted estimator.
+    ``out`` only says where the work folder goes when the bank's folder is read-only."""
+    from .embed_config import EmbedConfig
+    from .pipeline import DatasetEquity, embed_source
+
     for option, value in zip(SCORE_OPTIONS, (k, novelty_quantile)):
         option.check_value(value)
     folder = resolve_bank_folder(bank_folder)
@@ -105,13 +124,7 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
         raise ValueError(f"no new image could be embedded; see {work / 'score_errors.csv'}")
     table = fitted.place(new, k=k, novelty_quantile=novelty_quantile, sample_ids=[s.sample_id for s in samples])
     table.insert(1, "path", [s.relpath for s in samples])
-    table["weight"] = generalized_focal_weight(table["likelihood"].to_numpy(), eta=eta, gamma=gamma)
-    if out is not None:
-        from ._io import atomic_path
-
-        with atomic_path(out) as tmp:
-            table.to_parquet(tmp, index=False)
-    return table
+    return table, new, fitted
 
 
 # Options that choose the same thing together: one given means the other is not taken from the bank.

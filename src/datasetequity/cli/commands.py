@@ -313,8 +313,32 @@ def _run_evaluate(args) -> int:
     return 0
 
 
+def _run_select(args) -> int:
+    from .._io import atomic_path
+    from ..selection import select
+
+    picks = select(args.bank, args.pool, args.budget, radius=args.radius, k=args.k, novelty_quantile=args.novelty_quantile,
+                   progress=not args.quiet, dataset_options=_dataset_options(args, needs_dataset=False), **_run_options(args))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.out) as tmp:
+        if args.out.suffix.lower() == ".json":
+            picks.replace({np.inf: None}).to_json(tmp, orient="records", indent=1)
+        else:
+            picks.to_csv(tmp, index=False)
+    if args.gallery is not None:
+        from ..report import write_selection_gallery
+
+        write_selection_gallery(picks, args.gallery, pool_root=args.pool, bank=args.bank)
+    if not args.quiet:
+        rare = int((picks["likelihood"] < TAIL_BELOW).sum())
+        print(f"picked {len(picks)} of {picks.attrs['pool_size']} pool images ({rare} in rare regions, L < {TAIL_BELOW:g}; "
+              f"{int(picks['novel'].sum())} novel); radius {picks.attrs['radius']:.4g}; wrote {args.out}" +
+              (f" and {args.gallery}" if args.gallery is not None else ""))
+    return 0
+
+
 COMMANDS = {
     "analyze": _run_analyze, "embed": _run_embed, "cluster": _run_cluster, "weights": _run_weights,
     "export": _run_export, "import-pkl": _run_import, "explain": _run_explain, "report": _run_report,
-    "score": _run_score, "quality": _run_quality, "evaluate": _run_evaluate, "figures": _run_figures, "sample": _run_sample,
+    "score": _run_score, "quality": _run_quality, "evaluate": _run_evaluate, "select": _run_select, "figures": _run_figures, "sample": _run_sample,
 }

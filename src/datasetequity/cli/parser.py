@@ -38,6 +38,8 @@ COMMAND_OPTIONS = {option.name: option for option in (
     Option("export", None, "path", "also write the embeddings as Parquet (sample_id, path, embedding)", parse=Path),
     Option("ids", None, "path", "for .npy: text file with one sample id per line", parse=Path, default_text="row numbers"),
     Option("by", None, "str", "metadata column {what}", required=True),
+    Option("gallery", None, "path", "also write an HTML page of the picks (thumbnails, reasons, nearest training image)",
+           parse=Path, default_text="none"),
     Option("bands", "0.1,0.25,0.5", "str", "band edges in (0, 1), comma-separated"),
     Option("seed", 0, "int", "seed of the random crops", parse=int),
     Option("weights", None, "str", "deprecated: --checkpoint", flag="--weights"),
@@ -177,6 +179,7 @@ def build_parser() -> OptionsParser:
     _add_export_commands(sub)
     _add_scoring_commands(sub)
     _add_evaluation_command(sub)
+    _add_selection_command(sub)
     _add_view_commands(sub)
     for command in parser.commands.values():
         COMMAND_OPTIONS["verbose"].add_to(command)
@@ -253,6 +256,16 @@ def _add_export_commands(sub) -> None:
     _out(p, "also write the table as CSV", optional_default="no file")
 
 
+def _add_new_image_flags(parser) -> None:
+    """How score and select embed and read new images: only the embedding options that leave an
+    embedding unchanged (the rest are the bank's own), and the source flags (defaulting to the bank's)."""
+    from ..embed_config import RUN_FIELDS, EmbedConfig
+
+    EmbedConfig.add_arguments(parser.add_argument_group("embedding"), only=RUN_FIELDS)
+    _add_source_flags(parser)
+    COMMAND_OPTIONS["quiet"].add_to(parser)
+
+
 def _add_scoring_commands(sub) -> None:
     """score and quality: new images against a bank, and how well its neighbourhoods follow metadata."""
     p = sub.add_parser("score", help="score new images against a bank without refitting",
@@ -272,12 +285,7 @@ def _add_scoring_commands(sub) -> None:
     _add_weight_flags(p, "the weight column")
     _add_preset_flag(p)
     SCORE_OPTIONS[2].add_to(p)
-    from ..embed_config import RUN_FIELDS, EmbedConfig
-
-    # Only the embedding options that leave an embedding unchanged: the rest are the bank's own.
-    EmbedConfig.add_arguments(p.add_argument_group("embedding"), only=RUN_FIELDS)
-    _add_source_flags(p)
-    COMMAND_OPTIONS["quiet"].add_to(p)
+    _add_new_image_flags(p)
 
     p = sub.add_parser("quality", help="how well embedding neighbourhoods agree with a metadata column",
                        description="kNN agreement: the mean share of each sample's k nearest neighbours (in embedding space) that "
@@ -300,6 +308,27 @@ def _add_evaluation_command(sub) -> None:
     p.add_argument("likelihoods", metavar="LIKELIHOODS", type=Path, help="run folder, bank.parquet, or a score table (.parquet/.csv)")
     _add(p, EVALUATE_OPTIONS)
     _out(p, "the table to write (.csv, or .json for records)")
+
+
+def _add_selection_command(sub) -> None:
+    """select: pool images to label next."""
+    from ..score import SCORE_OPTIONS
+    from ..selection import SELECT_OPTIONS
+
+    p = sub.add_parser("select", help="pick pool images to label next: rare in the bank, novel, not near-duplicates",
+                       description="Embed POOL with the bank's own model and place it in the bank (as score does, no refit), "
+                                   "then pick --budget images greedily: each candidate counts for its rarity (1 - L) or its "
+                                   "novelty, times its distance to the nearest earlier pick over --radius (capped at 1), so "
+                                   "the picks fill the rare regions without repeating one scene. Writes the picks in order "
+                                   "with the reason for each (a CSV or JSON manifest of ids and paths for a labelling tool) "
+                                   "and, with --gallery, an HTML page of them beside their nearest training image.")
+    p.add_argument("bank", metavar="BANK", type=Path, help="run folder written by analyze (it holds the embedding store), or its bank.parquet")
+    p.add_argument("pool", metavar="POOL", help="folder of unlabeled images, a manifest, or a dataset root (read as the bank's source was)")
+    _add(p, SELECT_OPTIONS)
+    _add(p, SCORE_OPTIONS[:2])
+    _out(p, "the manifest of picks to write (.csv, or .json for records)")
+    COMMAND_OPTIONS["gallery"].add_to(p)
+    _add_new_image_flags(p)
 
 
 def _add_view_commands(sub) -> None:

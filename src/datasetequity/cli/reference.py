@@ -15,6 +15,7 @@ from ..fit_options import FIT_OPTIONS
 from ..options import options_table
 from ..report import REPORT_OPTIONS
 from ..score import SCORE_OPTIONS
+from ..selection import SELECT_OPTIONS
 from ..sources.source_options import SOURCE_OPTIONS
 from ..weights import TAIL_SHARE_OPTION, WEIGHT_OPTIONS
 from .parser import COMMAND_OPTIONS
@@ -24,16 +25,17 @@ __all__ = ["SECTIONS", "options_markdown", "write_options_markdown"]
 # (title, the table it is made from, its options, the words their help takes)
 SECTIONS = (
     ("Fitting (`DatasetEquity`, `analyze`, `cluster`)", "datasetequity.fit_options.FIT_OPTIONS", FIT_OPTIONS, {}),
-    ("Embedding (`EmbedConfig`, `analyze`, `embed`; `score` takes the options that leave an embedding unchanged)",
+    ("Embedding (`EmbedConfig`, `analyze`, `embed`; `score` and `select` take the options that leave an embedding unchanged)",
      "datasetequity.embed_config.EMBED_OPTIONS", EMBED_OPTIONS, {"models": "the registered backends"}),
-    ("Input (`analyze`, `embed`, `score`, `dataset_options=` in Python)", "datasetequity.sources.source_options.SOURCE_OPTIONS",
+    ("Input (`analyze`, `embed`, `score`, `select`, `dataset_options=` in Python)", "datasetequity.sources.source_options.SOURCE_OPTIONS",
      SOURCE_OPTIONS, {}),
     ("Weights (`weights`, `export`, `score`, `report`, `figures`)", "datasetequity.weights.WEIGHT_OPTIONS",
      (*WEIGHT_OPTIONS, TAIL_SHARE_OPTION), {"what": "the weight"}),
     ("Report (`analyze`, `report`)", "datasetequity.report.REPORT_OPTIONS", REPORT_OPTIONS, {}),
     ("Export (`export`; `trust_pickle` also `import-pkl`)", "datasetequity.export.EXPORT_FLAG_OPTIONS", EXPORT_FLAG_OPTIONS, {}),
-    ("Scoring (`score`)", "datasetequity.score.SCORE_OPTIONS", SCORE_OPTIONS, {}),
+    ("Scoring (`score`, `select`)", "datasetequity.score.SCORE_OPTIONS", SCORE_OPTIONS, {}),
     ("Evaluation (`evaluate`, `datasetequity.evaluate`)", "datasetequity.evaluation.EVALUATE_OPTIONS", EVALUATE_OPTIONS, {}),
+    ("Selection (`select`, `datasetequity.select`)", "datasetequity.selection.SELECT_OPTIONS", SELECT_OPTIONS, {}),
     ("The commands' own (`--out` says what each command writes)", "datasetequity.cli.parser.COMMAND_OPTIONS",
      tuple(o for o in COMMAND_OPTIONS.values() if o.name != "weights"), {"what": "what the command writes (see its --help)"}),
 )

@@ -284,6 +284,18 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         if not hasattr(self, "likelihood_"):
             raise ValueError("this DatasetEquity is not fitted yet: call fit() first (or DatasetEquity.load(folder))")
 
+    def space_of(self, X_new, *, sample_ids=None) -> np.ndarray:
+        """New embeddings in the fitted space the likelihoods are measured in (the fitted PCA's,
+        or the normalised embeddings with ``projection="none"``), shape (n, ``space_.shape[1]``)."""
+        self._check_fitted()
+        X_new = check_embeddings(X_new, "new embeddings", ids=None if sample_ids is None else sample_id_list(sample_ids))
+        n_features = self.pca_.mean.shape[0] if self.pca_ is not None else self.space_.shape[1]
+        if X_new.shape[1] != n_features:
+            raise ValueError(f"new embeddings have {X_new.shape[1]} features, the fitted ones {n_features}: not the same model")
+        if self.pca_ is not None:
+            return self.pca_.transform(X_new)
+        return unit_rows(X_new) if self.params_.get("normalize_embeddings", False) else X_new.astype(np.float32)
+
     def place(self, X_new, *, k: int = 5, novelty_quantile: float = 0.99, sample_ids=None) -> pd.DataFrame:
         """Place new samples among the fitted ones, without refitting.
 
@@ -306,14 +318,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         ids = None if sample_ids is None else sample_id_list(sample_ids)
         if ids is not None and len(ids) != np.shape(X_new)[0]:
             raise ValueError(f"place() got {len(ids)} sample ids for {np.shape(X_new)[0]} new embeddings: one id per row")
-        X_new = check_embeddings(X_new, "new embeddings", ids=ids)
-        n_features = self.pca_.mean.shape[0] if self.pca_ is not None else self.space_.shape[1]
-        if X_new.shape[1] != n_features:
-            raise ValueError(f"new embeddings have {X_new.shape[1]} features, the fitted ones {n_features}: not the same model")
-        if self.pca_ is not None:
-            space = self.pca_.transform(X_new)
-        else:
-            space = unit_rows(X_new) if self.params_.get("normalize_embeddings", False) else X_new.astype(np.float32)
+        space = self.space_of(X_new, sample_ids=ids)
         clustered = "cluster" in self.likelihoods_  # not with clusters="skip": no cluster to vote for, no cluster likelihood
         placed = place_samples(self.space_, self.cluster_id_, self.likelihoods_["cluster"] if clustered else np.ones(len(self.space_)),
                                space, k=k, novelty_quantile=novelty_quantile)

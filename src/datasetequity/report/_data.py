@@ -56,7 +56,7 @@ class ReportLimits:
         self.gallery_clusters, self.gallery_images = gallery_clusters, gallery_images
 
 
-def _image_root(bank: LikelihoodBank) -> Path | None:
+def image_root(bank: LikelihoodBank) -> Path | None:
     root = (bank.meta.get("source") or {}).get("root")
     return Path(root) if root else None
 
@@ -130,7 +130,7 @@ def _disagreements(table: pd.DataFrame, root, per_group: int, rare_share: float 
             chosen = chosen[np.argsort(values[a][chosen], kind="stable")]
             images = [{"id": str(table["sample_id"].iloc[i]),
                        "values": {name: round(float(values[name][i]), 4) for name in names},
-                       "src": _data_uri(_row_thumbnail(root, table, i, 112)) if per_group else None}
+                       "src": data_uri(_row_thumbnail(root, table, i, 112)) if per_group else None}
                       for i in chosen[: max(per_group, 8)]]
             out["groups"].append({"rare_by": a, "common_by": b, "count": int(chosen.size), "images": images})
     return out
@@ -157,8 +157,8 @@ def _objects(table, root, limits: ReportLimits, thumbnails: bool) -> dict | None
         for i in (table.index.get_loc(k) for k in rows.index):
             objects.append({"id": str(table["sample_id"].iloc[i]), "frame_id": str(table["frame_id"].iloc[i]),
                             "likelihood": float(table["likelihood"].iloc[i]), "likelihood_in_class": float(table[column].iloc[i]),
-                            "src": _data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None,
-                            "frame_src": _data_uri(_row_thumbnail(root, table, i, 160, whole_frame=True)) if thumbnails else None})
+                            "src": data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None,
+                            "frame_src": data_uri(_row_thumbnail(root, table, i, 160, whole_frame=True)) if thumbnails else None})
         classes.append({"class": str(name), "count": int(counts[name]), "objects": objects})
     return {"column": column, "classes": classes, "frames": int(table["frame_id"].nunique()), "shown": len(classes),
             "all_classes": int(len(counts))}
@@ -171,7 +171,7 @@ def _member(table, i: int):
     return None if pd.isna(group) or pd.isna(row) else (int(group), int(row))
 
 
-def _data_uri(data: bytes | None) -> str | None:
+def data_uri(data: bytes | None) -> str | None:
     return None if data is None else "data:image/jpeg;base64," + base64.b64encode(data).decode()
 
 
@@ -230,7 +230,7 @@ def _scatter(table, root, limits: ReportLimits, seed: int, thumbnails: bool) -> 
     for i in keep.tolist():
         thumb = -1
         if thumbnails and i in hover:
-            uri = _data_uri(_row_thumbnail(root, table, i, 64))
+            uri = data_uri(_row_thumbnail(root, table, i, 64))
             if uri:
                 thumb = len(thumbs)
                 thumbs.append(uri)
@@ -251,7 +251,7 @@ def _galleries(bank: LikelihoodBank, table, root, limits: ReportLimits, thumbnai
             images = []
             for i in members.head(limits.gallery_images).index:
                 images.append({"id": str(table["sample_id"].iloc[i]), "likelihood": float(table["likelihood"].iloc[i]),
-                               "src": _data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None})
+                               "src": data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None})
             out.append({"cluster": cluster_id, "size": int(size), "likelihood": float(likelihood), "label": label, "images": images})
         return out
     rare_rows = [(int(r.cluster_id), int(r.size), float(r.likelihood)) for r in clusters.head(limits.gallery_clusters).itertuples()]
@@ -261,7 +261,7 @@ def _galleries(bank: LikelihoodBank, table, root, limits: ReportLimits, thumbnai
     rarest = table.nsmallest(limits.gallery_images * 2, "likelihood", keep="first")
     galleries["rarest_samples"] = [{"id": str(table["sample_id"].iloc[i]), "likelihood": float(table["likelihood"].iloc[i]),
                                     "cluster": int(table["cluster_id"].iloc[i]),
-                                    "src": _data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None}
+                                    "src": data_uri(_row_thumbnail(root, table, i, 112)) if thumbnails else None}
                                    for i in (table.index.get_loc(k) for k in rarest.index)]
     if len(noise):
         galleries["noise"] = gallery([(None, len(noise), float(noise["likelihood"].mean()))], "noise")
@@ -279,7 +279,7 @@ def report_data(bank: LikelihoodBank, *, folder: Path | None = None, limits: Rep
     table = bank.to_pandas()
     table.attrs["context_margin"] = float((bank.meta.get("source") or {}).get("context_margin") or 0.0)
     n = len(table)
-    root = _image_root(bank)
+    root = image_root(bank)
     counts = bank.counts()
     params = bank.meta.get("parameters", {})
 
