@@ -107,6 +107,8 @@ def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_p
     assert len(given["scored"]) == 3 and "weight" in given["scored"]  # the three night crops
     rarity = given["rarity"].set_index("slice")
     assert rarity.loc["all", "n"] == 45 and rarity.loc["L < 0.5", "value"] < rarity.loc["L >= 0.5", "value"]
+    assert len(given["model_picks"]) == 2 and given["model_picks"]["sample_id"].isin([str(i) for i in range(5)]).all()
+    assert given["picks"]["path"].str.startswith("temple_night_").all() and len(given["picks"]) == 2
     assert "weight" in __import__("pandas").read_csv(tmp_path / "runs" / "bank.csv").columns
     assert (tmp_path / "runs" / "sample" / "report.html").stat().st_size > 10_000
     assert len(__import__("pandas").read_csv(tmp_path / "runs" / "bank.tsv", sep="\t")) == 45
