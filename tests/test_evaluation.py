@@ -102,3 +102,111 @@ def test_the_command_writes_the_table_for_a_run_folder(digits_bank, tmp_path, ca
     assert main(["evaluate", str(tmp_path / "run"), "--predictions", str(tmp_path / "plain.csv"), "--tail", "1.5",
                  "--out", str(tmp_path / "x.csv")]) == 2
     assert "tail must be a number in (0, 1)" in capsys.readouterr().err
+
+
+# -- detection: COCO AP per rarity slice, against COCOeval run on the same images ----------------
+
+def _coco_fixture(tmp_path):
+    """A COCO ground truth of 24 images (1-3 boxes of 2 categories each) and two detectors' results:
+    each box found with jitter and a score, some missed, some false alarms; the second detector
+    better on the rare half of the images."""
+    rng = np.random.default_rng(0)
+    images, annotations, detections, better = [], [], [], []
+    for image_id in range(1, 25):
+        images.append({"id": image_id, "file_name": f"{image_id:04d}.jpg", "width": 640, "height": 480})
+        for _ in range(int(rng.integers(1, 4))):
+            x, y, w, h = (float(v) for v in (rng.uniform(0, 400), rng.uniform(0, 300), rng.uniform(30, 200), rng.uniform(30, 150)))
+            category = int(rng.integers(1, 3))
+            annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": category, "bbox": [x, y, w, h],
+                                "area": w * h, "iscrowd": 0})
+            for results, noise in ((detections, 14.0 if image_id <= 12 else 4.0), (better, 4.0)):
+                if rng.random() < 0.85:
+                    jitter = rng.normal(0, noise, 4)
+                    results.append({"image_id": image_id, "category_id": category, "bbox": [x + jitter[0], y + jitter[1],
+                                    max(5.0, w + jitter[2]), max(5.0, h + jitter[3])], "score": float(rng.uniform(0.3, 1.0))})
+        for results in (detections, better):
+            if rng.random() < 0.5:
+                results.append({"image_id": image_id, "category_id": int(rng.integers(1, 3)), "bbox": [10.0, 10.0, 50.0, 40.0],
+                                "score": float(rng.uniform(0.1, 0.9))})
+    ground_truth = tmp_path / "instances.json"
+    ground_truth.write_text(json.dumps({"images": images, "annotations": annotations,
+                                        "categories": [{"id": 1, "name": "car"}, {"id": 2, "name": "person"}]}))
+    (tmp_path / "detections.json").write_text(json.dumps(detections))
+    (tmp_path / "better.json").write_text(json.dumps(better))
+    # Images 1-12 are the rare ones (likelihood below 0.5), the rest common.
+    likelihood = np.r_[np.linspace(0.05, 0.45, 12), np.linspace(0.55, 1.0, 12)]
+    table = pd.DataFrame({"sample_id": [str(i) for i in range(1, 25)], "likelihood": likelihood})
+    return ground_truth, table
+
+
+def _cocoeval_ap(ground_truth, results_file, image_ids):
+    import contextlib
+    import io
+
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco = COCO(str(ground_truth))
+        evaluator = COCOeval(coco, coco.loadRes(str(results_file)), "bbox")
+        evaluator.params.imgIds = image_ids
+        evaluator.evaluate()
+        evaluator.accumulate()
+        evaluator.summarize()
+    return evaluator.stats[0], evaluator.stats[1]
+
+
+def test_detection_ap_per_slice_is_cocoevals_on_the_slices_images(tmp_path):
+    pytest.importorskip("pycocotools", reason="the dev extra installs pycocotools")
+    ground_truth, table = _coco_fixture(tmp_path)
+    table.to_csv(tmp_path / "likelihoods.csv", index=False)
+    out = evaluate(tmp_path / "likelihoods.csv", tmp_path / "detections.json", ground_truth=ground_truth,
+                   compare=tmp_path / "better.json", bins=4).set_index("slice")
+    expected = {"all": list(range(1, 25)), "L < 0.5": list(range(1, 13)), "L >= 0.5": list(range(13, 25))}
+    bins = [name for name in out.index if name.startswith("bin ")]
+    assert len(bins) == 4
+    for number, name in enumerate(bins):
+        expected[name] = list(range(1 + 6 * number, 7 + 6 * number))
+    for name, image_ids in expected.items():
+        ap, ap50 = _cocoeval_ap(ground_truth, tmp_path / "detections.json", image_ids)
+        assert out.loc[name, "value"] == ap and out.loc[name, "ap50"] == ap50, name
+        assert out.loc[name, "compare"] == _cocoeval_ap(ground_truth, tmp_path / "better.json", image_ids)[0], name
+        assert out.loc[name, "n"] == len(image_ids)
+    # The first detector's boxes are looser on the rare images: the slices show it, the better one closes it.
+    assert out.loc["L < 0.5", "value"] < out.loc["L >= 0.5", "value"] - 0.1
+    assert out.loc["L < 0.5", "difference"] > 0.1
+    assert out.loc["all", "boxes"] == len(json.loads(ground_truth.read_text())["annotations"])
+
+
+def test_detection_evaluation_refuses_by_name(tmp_path):
+    pytest.importorskip("pycocotools", reason="the dev extra installs pycocotools")
+    ground_truth, table = _coco_fixture(tmp_path)
+    with pytest.raises(ValueError, match=r"2 ground-truth image id\(s\) have no likelihood, e.g. \['23', '24'\]"):
+        evaluate(table.iloc[:22], tmp_path / "detections.json", ground_truth=ground_truth)
+    stray = json.loads((tmp_path / "detections.json").read_text()) + [{"image_id": 99, "category_id": 1, "bbox": [0, 0, 9, 9],
+                                                                       "score": 0.5}]
+    (tmp_path / "stray.json").write_text(json.dumps(stray))
+    with pytest.raises(ValueError, match=r"names 1 image id\(s\) that the ground truth does not hold, e.g. \['99'\]"):
+        evaluate(table, tmp_path / "stray.json", ground_truth=ground_truth)
+    stray[-1] = {"image_id": 1, "category_id": 1, "bbox": [0, 0, 9, 9], "score": float("nan")}
+    with pytest.raises(ValueError, match=r"score must be a finite number, got nan"):
+        evaluate(table, stray, ground_truth=ground_truth)
+    with pytest.raises(ValueError, match="metric= and by="):
+        evaluate(table, tmp_path / "detections.json", ground_truth=ground_truth, by="class")
+    # Extra likelihood rows (images the ground truth lacks) are counted, not evaluated.
+    extra = pd.concat([table, pd.DataFrame({"sample_id": ["500"], "likelihood": [0.3]})])
+    assert evaluate(extra, tmp_path / "detections.json", ground_truth=ground_truth).attrs["without_results"] == 1
+
+
+def test_evaluate_command_gives_coco_ap_by_rarity(tmp_path, capsys):
+    pytest.importorskip("pycocotools", reason="the dev extra installs pycocotools")
+    ground_truth, table = _coco_fixture(tmp_path)
+    table.to_csv(tmp_path / "likelihoods.csv", index=False)
+    assert main(["evaluate", str(tmp_path / "likelihoods.csv"), "--predictions", str(tmp_path / "detections.json"),
+                 "--ground-truth", str(ground_truth), "--compare", str(tmp_path / "better.json"), "--bins", "2",
+                 "--out", str(tmp_path / "ap.csv")]) == 0
+    written = pd.read_csv(tmp_path / "ap.csv").set_index("slice")
+    assert written.loc["L < 0.5", "value"] == pytest.approx(_cocoeval_ap(ground_truth, tmp_path / "detections.json",
+                                                                         list(range(1, 13)))[0], abs=1e-12)
+    shown = capsys.readouterr().out
+    assert "ap50" in shown and "boxes" in shown and "COCO AP (bbox)" in shown

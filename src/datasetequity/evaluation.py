@@ -5,20 +5,25 @@ id) to the samples' likelihoods (a bank, or a ``score`` table of new images plac
 gives the metric over all samples, the rare tail (L below 0.5) against the rest, each rarity bin
 (equal counts, rarest first) and, with ``by``, each class and its tail; with ``compare``, a second
 run on the same ids (plain against weighted training) beside it, with the paired difference.
+For a detector, :func:`evaluate_detections` gives each slice pycocotools' COCOeval AP on its images.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from ._optional import require
 from ._validation import check_positive_int
 from .options import Option
 from .weights import TAIL_BELOW
 
-__all__ = ["EVALUATE_OPTIONS", "METRIC_COLUMNS", "evaluate", "read_table"]
+__all__ = ["EVALUATE_OPTIONS", "METRIC_COLUMNS", "evaluate", "evaluate_detections", "likelihood_table", "rarity_slices", "read_table"]
 
 # The per-sample columns a results file may hold, in the order one is chosen when it holds several.
 METRIC_COLUMNS = ("correct", "loss", "score")
@@ -34,8 +39,9 @@ def _check_bootstrap(value) -> None:
 
 
 EVALUATE_OPTIONS = (
-    Option("predictions", None, "path", "the model's per-sample results: CSV, Parquet or JSON lines with sample_id and a "
-           "correct, loss or score column (object banks: the object ids)", parse=Path, required=True),
+    Option("predictions", None, "path", "the model's results: per sample, CSV, Parquet or JSON lines with sample_id and a "
+           "correct, loss or score column (object banks: the object ids); with --ground-truth a COCO results JSON", parse=Path,
+           required=True),
     Option("compare", None, "path", "a second run's results on the same ids (e.g. trained with the weights): shown beside the "
            "first, with the difference (compare minus predictions) per slice", parse=Path, default_text="none"),
     Option("metric", None, "str", "the results column to average", default_text="the first of correct, loss, score present"),
@@ -46,6 +52,9 @@ EVALUATE_OPTIONS = (
     Option("tail", TAIL_BELOW, "float", "the rare tail: samples with likelihood below this", parse=float, check=_check_tail),
     Option("bootstrap", 1000, "int", "bootstrap resamples for the 95% intervals (0: none)", parse=int, check=_check_bootstrap),
     Option("seed", 0, "int", "seed of the bootstrap", parse=int, check=lambda value: check_positive_int(value, "seed", minimum=0)),
+    Option("ground_truth", None, "path", "a COCO annotation file: --predictions (and --compare) are then COCO results files and "
+           "each slice's metric is pycocotools' COCOeval AP on its images (pip install 'datasetequity[coco]')", parse=Path,
+           default_text="none: per-sample results"),
 )
 
 
@@ -69,7 +78,9 @@ def read_table(path) -> pd.DataFrame:
     return table
 
 
-def _likelihood_table(likelihoods) -> pd.DataFrame:
+def likelihood_table(likelihoods) -> pd.DataFrame:
+    """The ``sample_id``/``likelihood`` table of a bank (object, folder or bank.parquet), a DataFrame
+    or a table file (a ``score`` output), ids as text."""
     from .bank import LikelihoodBank
 
     if isinstance(likelihoods, LikelihoodBank):
@@ -115,7 +126,7 @@ def _interval(values: np.ndarray, resamples: int, rng: np.random.Generator) -> t
     return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
-def _slices(table: pd.DataFrame, bins: int, tail: float, by: str | None) -> list[tuple[str, str, np.ndarray]]:
+def rarity_slices(table: pd.DataFrame, bins: int, tail: float, by: str | None) -> list[tuple[str, str, np.ndarray]]:
     """(kind, name, row mask) for every slice: all, the tail and the rest, the rarity bins, each class."""
     likelihood = table["likelihood"].to_numpy(dtype=np.float64)
     rank = np.argsort(np.argsort(likelihood, kind="stable"), kind="stable")  # rarest first
@@ -134,7 +145,7 @@ def _slices(table: pd.DataFrame, bins: int, tail: float, by: str | None) -> list
 
 
 def evaluate(likelihoods, predictions, *, compare=None, metric: str | None = None, by: str | None = None, bins: int = 10,
-             tail: float = TAIL_BELOW, bootstrap: int = 1000, seed: int = 0) -> pd.DataFrame:
+             tail: float = TAIL_BELOW, bootstrap: int = 1000, seed: int = 0, ground_truth=None) -> pd.DataFrame:
     """A model's metric per slice of appearance rarity.
 
     Parameters
@@ -155,10 +166,19 @@ def evaluate(likelihoods, predictions, *, compare=None, metric: str | None = Non
     of the metric) and its ``ci_low``/``ci_high``; with ``compare`` also ``compare`` and its
     interval, and ``difference`` (compare minus value) with its paired interval.
     ``attrs``: the metric, and ``without_results``, the number of likelihood rows no result names.
+
+    With ``ground_truth`` (a COCO annotation file), ``predictions`` and ``compare`` are COCO
+    results files and each slice's value is COCOeval's AP on its images:
+    :func:`evaluate_detections`.
     """
+    if ground_truth is not None:
+        if metric is not None or by is not None:
+            raise ValueError("with ground_truth the metric is COCO AP on the whole image set of each slice; metric= and by= "
+                             "(per-class slices) are for per-sample results")
+        return evaluate_detections(likelihoods, predictions, ground_truth, compare=compare, bins=bins, tail=tail)
     for option, value in zip(EVALUATE_OPTIONS[4:], (bins, tail, bootstrap, seed)):
         option.check_value(value)
-    known = _likelihood_table(likelihoods)
+    known = likelihood_table(likelihoods)
     results, metric = _results(predictions, "predictions", metric)
     unknown = sorted(set(results["sample_id"]) - set(known["sample_id"]))
     if unknown:
@@ -177,7 +197,7 @@ def evaluate(likelihoods, predictions, *, compare=None, metric: str | None = Non
         raise ValueError(f"no column {by!r} in the predictions or the likelihoods; columns: {sorted(table.columns)}")
     rng = np.random.default_rng(seed)
     rows = []
-    for kind, name, mask in _slices(table, bins, tail, by):
+    for kind, name, mask in rarity_slices(table, bins, tail, by):
         values = table.loc[mask, metric].to_numpy(dtype=np.float64)
         row = {"kind": kind, "slice": name, "n": int(mask.sum()), "value": float(values.mean()) if len(values) else float("nan")}
         row["ci_low"], row["ci_high"] = _interval(values, bootstrap, rng)
@@ -190,4 +210,112 @@ def evaluate(likelihoods, predictions, *, compare=None, metric: str | None = Non
         rows.append(row)
     out = pd.DataFrame(rows)
     out.attrs.update(metric=metric, without_results=int(len(known) - len(table)), tail=tail)
+    return out
+
+
+# -- detection: COCO AP per slice ------------------------------------------------------------------
+# COCOeval takes each image once (it de-duplicates params.imgIds), so a slice's AP has no bootstrap
+# interval here: a resample with repeats would be evaluated as the set of its distinct images.
+
+def _coco(ground_truth):
+    """A pycocotools COCO of ``ground_truth`` (a path or a COCO object), built quietly."""
+    coco_module = require("pycocotools.coco", "coco")
+    if isinstance(ground_truth, coco_module.COCO):
+        return ground_truth
+    path = Path(ground_truth)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such COCO annotation file: {path}")
+    with contextlib.redirect_stdout(io.StringIO()):
+        return coco_module.COCO(str(path))
+
+
+def _coco_results(coco, detections, name: str):
+    """``detections`` (a COCO results file or list) loaded against ``coco``; ids it names that the
+    ground truth lacks are refused by name."""
+    if isinstance(detections, (str, Path)):
+        path = Path(detections)
+        if not path.is_file():
+            raise FileNotFoundError(f"no such COCO results file: {path}")
+        detections = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(detections, list) or not all(isinstance(d, dict) for d in detections):
+        raise ValueError(f"{name}: expected a COCO results list of {{image_id, category_id, bbox, score}}")
+    for position, detection in enumerate(detections):
+        score = detection.get("score")
+        if not isinstance(score, (int, float)) or not np.isfinite(score):
+            raise ValueError(f"{name}[{position}]: score must be a finite number, got {score!r}")
+    unknown = sorted({str(d.get("image_id")) for d in detections} - {str(i) for i in coco.getImgIds()})
+    if unknown:
+        raise ValueError(f"{name} names {len(unknown)} image id(s) that the ground truth does not hold, e.g. {unknown[:3]}")
+    if not detections:
+        return None
+    with contextlib.redirect_stdout(io.StringIO()):
+        return coco.loadRes(detections)
+
+
+def _average_precision(coco, results, image_ids: list, iou_type: str) -> tuple[float, float]:
+    """COCOeval's AP (IoU 0.50:0.95) and AP50 on ``image_ids``; nan where the slice has no ground truth."""
+    from pycocotools.cocoeval import COCOeval
+
+    if results is None:  # no detection at all: nothing found, AP 0 where there is something to find
+        return (0.0, 0.0) if coco.getAnnIds(imgIds=image_ids) else (float("nan"), float("nan"))
+    evaluator = COCOeval(coco, results, iou_type)
+    evaluator.params.imgIds = image_ids
+    with contextlib.redirect_stdout(io.StringIO()):
+        evaluator.evaluate()
+        evaluator.accumulate()
+        evaluator.summarize()
+    ap, ap50 = evaluator.stats[0], evaluator.stats[1]
+    return (float("nan") if ap < 0 else float(ap)), (float("nan") if ap50 < 0 else float(ap50))
+
+
+def evaluate_detections(likelihoods, detections, ground_truth, *, compare=None, bins: int = 10, tail: float = 0.5,
+                        iou_type: str = "bbox") -> pd.DataFrame:
+    """A detector's COCO AP per slice of appearance rarity.
+
+    Parameters
+    ----------
+    likelihoods : a frame bank (folder, ``LikelihoodBank``) or table of the COCO images, its
+        ``sample_id`` the COCO image id as text (what ``--dataset coco`` gives).
+    detections : a COCO results file (JSON list of ``image_id, category_id, bbox, score``) or list.
+    ground_truth : the COCO annotation file the detections are scored against (or a ``COCO``).
+    compare : a second detector's results on the same ground truth (e.g. trained with the weights).
+    bins, tail : as in :func:`~datasetequity.evaluation.evaluate`.
+    iou_type : ``"bbox"`` or ``"segm"``, COCOeval's.
+
+    Returns
+    -------
+    One row per slice: ``kind``, ``slice``, ``n`` (images), ``boxes`` (ground-truth boxes),
+    ``value`` (AP at IoU 0.50:0.95, COCOeval's ``stats[0]``) and ``ap50``; with ``compare`` also
+    ``compare``, ``compare_ap50`` and ``difference`` (compare minus value). Every ground-truth image
+    needs a likelihood (one without is refused by name); ``attrs["without_results"]`` counts the
+    likelihood rows the ground truth does not hold.
+    """
+    if iou_type not in ("bbox", "segm"):
+        raise ValueError(f"iou_type must be 'bbox' or 'segm', got {iou_type!r}")
+    for option, value in zip(EVALUATE_OPTIONS[4:6], (bins, tail)):
+        option.check_value(value)
+    known = likelihood_table(likelihoods)
+    if known.attrs.get("unit") == "object":
+        raise ValueError("these likelihoods are of objects (boxes); COCO AP by rarity slices images: evaluate it against a "
+                         "frame bank of the same images (analyze without --unit object)")
+    coco = _coco(ground_truth)
+    image_ids = {str(i): i for i in coco.getImgIds()}
+    missing = sorted(set(image_ids) - set(known["sample_id"]))
+    if missing:
+        raise ValueError(f"{len(missing)} ground-truth image id(s) have no likelihood, e.g. {missing[:3]}: the bank's sample ids "
+                         "must be the COCO image ids (as --dataset coco names them); score those images against the bank first")
+    table = known[known["sample_id"].isin(image_ids)].reset_index(drop=True)
+    mine = _coco_results(coco, detections, "detections")
+    theirs = _coco_results(coco, compare, "compare") if compare is not None else None
+    rows = []
+    for kind, name, mask in rarity_slices(table, bins, tail, None):
+        ids = [image_ids[s] for s in table.loc[mask, "sample_id"]]
+        row = {"kind": kind, "slice": name, "n": len(ids), "boxes": len(coco.getAnnIds(imgIds=ids)) if ids else 0}
+        row["value"], row["ap50"] = _average_precision(coco, mine, ids, iou_type) if ids else (float("nan"), float("nan"))
+        if compare is not None:
+            row["compare"], row["compare_ap50"] = _average_precision(coco, theirs, ids, iou_type) if ids else (float("nan"),) * 2
+            row["difference"] = row["compare"] - row["value"]
+        rows.append(row)
+    out = pd.DataFrame(rows)
+    out.attrs.update(metric=f"COCO AP ({iou_type})", without_results=int(len(known) - len(table)), tail=tail)
     return out

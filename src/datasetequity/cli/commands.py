@@ -297,15 +297,18 @@ def _run_evaluate(args) -> int:
     from ..evaluation import evaluate
 
     table = evaluate(args.likelihoods, args.predictions, compare=args.compare, metric=args.metric, by=args.by, bins=args.bins,
-                     tail=args.tail, bootstrap=args.bootstrap, seed=args.seed)
+                     tail=args.tail, bootstrap=args.bootstrap, seed=args.seed, ground_truth=args.ground_truth)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out) as tmp:
         if args.out.suffix.lower() == ".json":
             table.to_json(tmp, orient="records", indent=1)
         else:
             table.to_csv(tmp, index=False)
-    shown = ["slice", "n", "value", "ci_low", "ci_high"] + (["compare", "difference", "difference_ci_low", "difference_ci_high"]
-                                                             if args.compare is not None else [])
+    if args.ground_truth is not None:
+        shown = ["slice", "n", "boxes", "value", "ap50"] + (["compare", "difference"] if args.compare is not None else [])
+    else:
+        shown = ["slice", "n", "value", "ci_low", "ci_high"] + (["compare", "difference", "difference_ci_low", "difference_ci_high"]
+                                                                 if args.compare is not None else [])
     print(table[shown].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     unmatched = table.attrs["without_results"]
     print(f"mean {table.attrs['metric']} per slice written to {args.out}" +
