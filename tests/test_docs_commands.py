@@ -1,4 +1,4 @@
-"""The README's commands run as written: each command of its Datasets table, on a fake of that
+"""The docs' commands run as written: each command of the Datasets table (docs/guide/datasets.md), on a fake of that
 dataset's layout laid out where the command looks (``/data/...`` under a temporary folder, the
 command's relative paths in the working folder). A flag renamed or a required one left out (the
 table's commands once all lacked ``--out``) fails here."""
@@ -16,14 +16,14 @@ from fakes import make_bdd100k, make_coco, make_hf, make_kitti, make_nuscenes, m
 from datasetequity import LikelihoodBank
 from datasetequity.cli import main
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+DOCS = Path(__file__).resolve().parents[1] / "docs"
 # Added to every command: no report and a PCA picture keep each run to seconds; nothing else changes.
 QUICK = ["--quiet", "--no-report", "--projection", "pca"]
 
 
 def datasets_table_commands() -> dict[str, str]:
     """The Datasets table's command of each dataset, its optional ``[...]`` parts left out."""
-    section = README.read_text(encoding="utf-8").split("### Datasets", 1)[1].split("\n### ", 1)[0]
+    section = (DOCS / "guide" / "datasets.md").read_text(encoding="utf-8")
     commands = {}
     for line in section.splitlines():
         cells = [cell.strip() for cell in line.strip().strip("|").split(" | ")]
@@ -78,12 +78,12 @@ def test_each_datasets_table_command_runs_as_written(dataset, layouts, monkeypat
 
 
 def _python_block() -> str:
-    section = README.read_text(encoding="utf-8").split("\n## Python\n", 1)[1]
+    section = (DOCS / "guide" / "python.md").read_text(encoding="utf-8")
     return section.split("```python\n", 1)[1].split("\n```", 1)[0]
 
 
 def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_path, monkeypatch, capsys):
-    """Every line of README "## Python", run in a folder where `datasetequity sample data/sample`
+    """Every line of docs/guide/python.md's block, run in a folder where `datasetequity sample data/sample`
     and the first analyze have run (the shared run: its embeddings are reused). The names the
     block takes from the reader (embeddings of their own) are real embeddings of the sample."""
     import shutil
@@ -102,7 +102,7 @@ def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_p
     given["results"] = pd.DataFrame({"sample_id": bank_ids, "correct": (~bank_ids.str.startswith("night/")).astype(int)})
     block = _python_block()
     assert "score(" in block and "de.InvalidOptionError" in block
-    exec(compile(block, "README.md ## Python", "exec"), given)
+    exec(compile(block, "docs/guide/python.md", "exec"), given)
     assert "min_samples must be an integer >= 1, got 0" in capsys.readouterr().out
     assert len(given["scored"]) == 3 and "weight" in given["scored"]  # the three night crops
     rarity = given["rarity"].set_index("slice")

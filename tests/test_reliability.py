@@ -2,8 +2,8 @@
 
 Each test generates one kind of fault (folders that cannot be listed, content changed under
 a kept mtime, hostile names, process-group signals, kills at write boundaries, degenerate
-data, wrong-type configuration) and checks what the README's "Bad inputs, kills and
-concurrent runs" section promises for it: nothing left out without a word, no traceback for
+data, wrong-type configuration) and checks what docs/guide/reliability.md ("Bad inputs, kills
+and concurrent runs") promises for it: nothing left out without a word, no traceback for
 bad input, outputs that other users can read.
 """
 
@@ -639,4 +639,4 @@ def test_the_coco_export_never_overwrites_its_annotation_file(tmp_path, photos, 
         assert main(["export", str(tmp_path / "bank"), "--format", "coco", "--annotations", str(annotations), "--out", str(out),
                      "--fill-missing", "common"]) == 2
         assert "is the annotation file itself" in capsys.readouterr().err
-    assert annotations.read_bytes() == before  # the README's promise: the original is never touched
+    assert annotations.read_bytes() == before  # the docs' promise: the original is never touched

@@ -112,5 +112,8 @@ def options_table(options, **words) -> list[str]:
     lines = ["| parameter / TOML key | flag | default | what it does |", "|---|---|---|---|"]
     for option in options:
         default = "required" if option.required else option.described_default().format(**words)
-        lines.append(f"| `{option.name}` | `{option.cli_flag}` | {cell(default)} | {cell((option.flag_help or option.help).format(**words))} |")
+        flags = f"`{option.cli_flag}`"
+        if option.switch is None and isinstance(option.default, bool):  # a BooleanOptionalAction: both spellings
+            flags += f" / `{flag_name(f'no_{option.name}')}`"
+        lines.append(f"| `{option.name}` | {flags} | {cell(default)} | {cell((option.flag_help or option.help).format(**words))} |")
     return lines

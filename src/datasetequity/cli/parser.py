@@ -76,13 +76,18 @@ def preset_flags(name: str) -> str:
     return " ".join(words)
 
 
-def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
+def defaults_option() -> Option:
+    """--defaults: a named set of defaults (its help says what each sets, read from the table)."""
     from ..presets import PRESETS
 
     # Not --preset: that flag is resnet101's preprocessing preset (EmbedConfig).
-    Option("defaults", None, "str", f"a named set of defaults (datasetequity.presets): paper is the paper's {preset_flags('paper')}; "
-           "flags and config keys given explicitly win", choices=tuple(PRESETS),
-           default_text=f"tuned, {preset_flags('tuned')}, chosen by the benchmarks: docs/method.md#defaults").add_to(parser, unset=True)
+    return Option("defaults", None, "str", f"a named set of defaults (datasetequity.presets): paper is the paper's "
+                  f"{preset_flags('paper')}; flags and config keys given explicitly win", choices=tuple(PRESETS),
+                  default_text=f"tuned, {preset_flags('tuned')}, chosen by the benchmarks: docs/method.md#defaults")
+
+
+def _add_preset_flag(parser: argparse.ArgumentParser) -> None:
+    defaults_option().add_to(parser, unset=True)
 
 
 def _add_source_flags(parser: argparse.ArgumentParser) -> None:

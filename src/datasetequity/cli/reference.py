@@ -18,7 +18,7 @@ from ..score import SCORE_OPTIONS
 from ..selection import SELECT_OPTIONS
 from ..sources.source_options import SOURCE_OPTIONS
 from ..weights import TAIL_SHARE_OPTION, WEIGHT_OPTIONS
-from .parser import COMMAND_OPTIONS
+from .parser import COMMAND_OPTIONS, defaults_option
 
 __all__ = ["SECTIONS", "options_markdown", "write_options_markdown"]
 
@@ -37,7 +37,8 @@ SECTIONS = (
     ("Evaluation (`evaluate`, `datasetequity.evaluate`)", "datasetequity.evaluation.EVALUATE_OPTIONS", EVALUATE_OPTIONS, {}),
     ("Selection (`select`, `datasetequity.select`)", "datasetequity.selection.SELECT_OPTIONS", SELECT_OPTIONS, {}),
     ("The commands' own (`--out` says what each command writes)", "datasetequity.cli.parser.COMMAND_OPTIONS",
-     tuple(o for o in COMMAND_OPTIONS.values() if o.name != "weights"), {"what": "what the command writes (see its --help)"}),
+     (*(o for o in COMMAND_OPTIONS.values() if o.name != "weights"), defaults_option()),
+     {"what": "what the command writes (see its --help)"}),
 )
 
 

@@ -39,7 +39,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
 
     Parameters
     ----------
-    <the fit options>
+    **fit_options
+        One keyword per fit option of ``FIT_OPTIONS`` (docs/options.md); at run time this entry is the list of them.
 
     Attributes
     ----------
@@ -402,7 +403,9 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
 
 
 # The parameters' entries come from the option table, written once (fit_options.py).
-DatasetEquity.__doc__ = DatasetEquity.__doc__.replace("    <the fit options>", parameters_doc())
+DatasetEquity.__doc__ = DatasetEquity.__doc__.replace(
+    "    **fit_options\n        One keyword per fit option of ``FIT_OPTIONS`` (docs/options.md); at run time this entry is the list of "
+    "them.", parameters_doc())
 
 
 def _validate_data(estimator, X):
