@@ -104,7 +104,12 @@ def test_select_fills_rare_regions_without_repeating_a_burst(digits_pool):
     rare_rows = picks[picks["likelihood"] < 0.5]
     assert rare_rows["reason"].str.startswith("rare region").all() and len(rare_rows)
     assert all(row.nearest_id in row.reason for row in rare_rows.itertuples())
-    assert picks.attrs["radius"] == picks.attrs["novelty_threshold"] == placed.attrs["novelty_threshold"]
+    assert picks.attrs["radius"] == picks.attrs["fitted_spacing"] == placed.attrs["fitted_spacing"] > 0
+    assert picks.attrs["novelty_threshold"] == placed.attrs["novelty_threshold"] > picks.attrs["radius"]
+    from sklearn.neighbors import NearestNeighbors
+
+    own, _ = NearestNeighbors(n_neighbors=2).fit(fitted.space_).kneighbors(fitted.space_)
+    assert picks.attrs["fitted_spacing"] == pytest.approx(float(np.median(own[:, 1])), rel=1e-6)
     # Same inputs, same picks.
     assert select(fitted, pool_x, 40, sample_ids=ids)["sample_id"].tolist() == picks["sample_id"].tolist()
 

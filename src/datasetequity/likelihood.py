@@ -155,6 +155,8 @@ class Placement:
         Nearest fitted sample farther than ``threshold``.
     threshold : float
         The ``novelty_quantile`` of the fitted samples' own nearest-neighbour distances.
+    spacing : float
+        The median of those distances: how far apart the fitted samples typically lie.
     """
 
     nearest: np.ndarray
@@ -163,6 +165,7 @@ class Placement:
     likelihood: np.ndarray
     novel: np.ndarray
     threshold: float
+    spacing: float = 0.0
 
 
 def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int = 5, novelty_quantile: float = 0.99) -> Placement:
@@ -186,9 +189,9 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
     index = NearestNeighbors(n_neighbors=min(k + 1, n)).fit(fitted_points)
     if n > 1:
         own, _ = index.kneighbors(fitted_points, n_neighbors=2)
-        threshold = float(np.quantile(own[:, 1], novelty_quantile))
+        threshold, spacing = float(np.quantile(own[:, 1], novelty_quantile)), float(np.median(own[:, 1]))
     else:
-        threshold = 0.0
+        threshold = spacing = 0.0
     distances, nearest = index.kneighbors(new_points, n_neighbors=k)
     cluster_id = np.asarray(cluster_id)
     likelihood = np.asarray(likelihood, dtype=np.float64)
@@ -205,7 +208,7 @@ def place_samples(fitted_points, cluster_id, likelihood, new_points, *, k: int =
         members = nbr[cluster_id[nbr] == best]
         out_cluster[row] = best
         out_likelihood[row] = likelihood[members[0]]
-    return Placement(nearest, distances, out_cluster, out_likelihood, distances[:, 0] > threshold, threshold)
+    return Placement(nearest, distances, out_cluster, out_likelihood, distances[:, 0] > threshold, threshold, spacing)
 
 
 # -- likelihoods from neighbourhoods (no clustering) ---------------------------------------------

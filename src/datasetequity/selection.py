@@ -37,7 +37,7 @@ SELECT_OPTIONS = (
            check=lambda value: check_positive_int(value, "budget (--budget)")),
     Option("radius", None, "float", "near-duplicate distance in the fitted PCA space: a candidate closer than this to an "
            "earlier pick counts for that share of its rarity", parse=float, check=_check_radius,
-           default_text="the bank's novelty threshold, the 99th percentile of its samples' nearest-neighbour distances"),
+           default_text="the bank's spacing, the median of its samples' nearest-neighbour distances"),
 )
 
 
@@ -123,8 +123,8 @@ def select(bank, pool, budget: int, *, sample_ids=None, paths=None, radius: floa
         images, a manifest, a dataset root), which is embedded with the bank's own model and
         placed as :func:`~datasetequity.score.score` does (``score_options``: its options).
     budget : how many to pick, at most the pool's size.
-    radius : the near-duplicate distance in the fitted PCA space (default: the bank's novelty
-        threshold, the ``novelty_quantile`` of its samples' nearest-neighbour distances).
+    radius : the near-duplicate distance in the fitted PCA space (default: the bank's spacing, the
+        median of its samples' nearest-neighbour distances).
     k, novelty_quantile : as in :meth:`~datasetequity.DatasetEquity.place`.
     tail : a pick below this likelihood is said to fill a rare region.
 
@@ -164,7 +164,12 @@ def select(bank, pool, budget: int, *, sample_ids=None, paths=None, radius: floa
     if not finite_rows(space).all():
         raise ValueError("the pool's embeddings give non-finite coordinates in the bank's PCA space")
     threshold = float(placed.attrs["novelty_threshold"])
-    radius = threshold if radius is None else float(radius)
+    if radius is None:
+        # Closer than the bank's own samples typically lie to their nearest: a near-duplicate at the
+        # bank's density. The novelty threshold (a 99th percentile) as the radius cut the rare picks of
+        # a compact rare kind (night or blurred digits, a 5% budget) to about half (selection.md).
+        radius = float(placed.attrs["fitted_spacing"]) or threshold
+    radius = float(radius)
     priority = pick_priority(placed["likelihood"], placed["nn_distance"], threshold)
     order, spacing, nearest_pick = pick_spread(space, priority, budget, radius)
     ids = placed["sample_id"].to_numpy(dtype=object)
@@ -177,5 +182,5 @@ def select(bank, pool, budget: int, *, sample_ids=None, paths=None, radius: floa
     picks["pick_spacing"] = spacing
     picks["radius"] = radius
     picks["reason"] = _reasons(picks, threshold, tail)
-    picks.attrs.update(pool_size=len(placed), radius=radius, novelty_threshold=threshold)
+    picks.attrs.update(pool_size=len(placed), radius=radius, novelty_threshold=threshold, fitted_spacing=placed.attrs["fitted_spacing"])
     return picks

@@ -313,7 +313,8 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
 
         Returns one row per new sample: ``sample_id, nearest_id, nn_distance, novel,
         cluster_id, likelihood`` (the chosen estimator's), ``likelihood_<estimator>`` for
-        each estimator, ``x, y, z``; the threshold is in ``attrs["novelty_threshold"]``.
+        each estimator, ``x, y, z``; the threshold is in ``attrs["novelty_threshold"]``, the fitted
+        samples' median nearest-neighbour distance in ``attrs["fitted_spacing"]``.
         """
         self._check_fitted()
         ids = None if sample_ids is None else sample_id_list(sample_ids)
@@ -351,6 +352,7 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         for axis, name in enumerate("xyz"):
             table[name] = coords[:, axis].astype(np.float64) if coords.shape[1] > axis and self._dims() > axis else np.nan
         table.attrs["novelty_threshold"] = placed.threshold
+        table.attrs["fitted_spacing"] = placed.spacing
         return table
 
     def _dims(self) -> int:
