@@ -148,16 +148,21 @@ def passes(r: dict) -> bool:
     return r["rare_delta"] >= -NO_HARM and r["common_delta"] >= -NO_HARM
 
 
-def render(summary: list[dict], command: str, seconds: float, epochs: int, info: dict | None = None) -> str:
+ABOUT_VALUES = ("The likelihood is the default (calibrated) on EfficientNet-Lite0 embeddings, its values made from the "
+                "frequency at the scales named (the ranking is the same in every row); GFL η 0.1. ")
+
+
+def render(summary: list[dict], command: str, seconds: float, epochs: int, info: dict | None = None,
+           title: str = "Weight screen: frequency scales and GFL γ for the default's weights, by training",
+           about_values: str = ABOUT_VALUES) -> str:
     info = info or machine()
     fmt = lambda v, spec: "-" if v != v else format(v, spec)  # noqa: E731  (nan -> '-')
-    lines = ["# Weight screen: frequency scales and GFL γ for the default's weights, by training", "",
+    lines = [f"# {title}", "",
              f"Command: `{command}` on {info['date']}, {info['cpu_count']} cores; datasetequity {info['versions']['datasetequity']}, "
              f"torch {info['versions'].get('torch', '-')}. Time: {seconds:.0f} s.", "",
              "The equity benchmark's small CNN, " + f"{epochs} epochs, on each task (photos/night: 32x32 crops of six bundled photos, "
              "3% darkened; digits/KIND@SHARE: scikit-learn digits with the rare kind on that share of the training set); test sets "
-             "half rare. The likelihood is the default (calibrated) on EfficientNet-Lite0 embeddings, its values made from the "
-             "frequency at the scales named (the ranking is the same in every row); GFL η 0.1. 'share of gain': the rare-accuracy "
+             "half rare. " + about_values + "'share of gain': the rare-accuracy "
              "gain over plain training against the oracle's (inverse kind frequency; where the oracle gains); 'rare weight': the rare "
              "images' share of the total weight (the oracle: 50%); 'L rare': the rare images' median L; 'common < 0.5': the share of "
              "common images with L below 0.5. ✓/✗: the issue's bar (where the oracle gains at least 5 points and the ranking's AUROC "
