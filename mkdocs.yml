@@ -13,6 +13,7 @@ validation:
     unrecognized_links: warn
 nav:
   - Home: index.md
+  - Quickstart (KITTI, COCO): quickstart.md
   - User guide:
       - Concepts: guide/concepts.md
       - Command line: guide/command-line.md

@@ -6,7 +6,8 @@ benchmark's styles) on 1% of its images; an unlabeled pool drawn from the same d
 small CNN is trained on base + picks (plain cross-entropy, 20 epochs) and tested on held-out digits,
 half of them in the rare kind. Methods:
 
-- ``select`` (this library, the default bank fitted on the base, the pool placed in it);
+- ``select`` (this library, the default bank fitted on the base, the pool placed in it), and
+  ``select, radius q99`` with the radius at the bank's novelty threshold (its first default);
 - ``random``;
 - ``k-center`` greedy coreset on the same space (Lightly's method: each pick the pool image
   farthest from the base and the picks so far);
@@ -46,7 +47,7 @@ from datasetequity.selection import pick_spread  # noqa: E402
 
 KINDS = ("invert", "night", "blur")
 BUDGETS = (0.01, 0.05, 0.10)
-METHODS = ("select", "random", "k-center", "uniqueness", "oracle")
+METHODS = ("select", "select, radius q99", "random", "k-center", "uniqueness", "oracle")
 BASE_SHARE, POOL_SHARE = 0.01, 0.05
 
 
@@ -100,6 +101,9 @@ def choose(method: str, fitted, base_x, pool_x, rare_pool, budget: int, rng) -> 
     if method == "select":
         picks = select(fitted, pool_x, budget)
         return picks["sample_id"].astype(int).to_numpy()
+    if method == "select, radius q99":  # the first default radius, the bank's novelty threshold
+        threshold = select(fitted, pool_x, 1).attrs["novelty_threshold"]
+        return select(fitted, pool_x, budget, radius=threshold)["sample_id"].astype(int).to_numpy()
     if method == "random":
         return rng.choice(len(pool_x), budget, replace=False)
     if method == "oracle":
@@ -190,38 +194,50 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
-def verdicts(summary: list[dict]) -> list[dict]:
+def verdicts(summary: list[dict], rows: list[dict]) -> list[dict]:
     """Per kind, space and budget: does select beat random and k-center on rare accuracy by more
     than their seed-to-seed spread (the larger of the two standard deviations), at <= 1 point of
-    common accuracy against random?"""
+    common accuracy against random? Beside it the paired reading: the per-seed difference (the
+    same base, pool and test split in both) and its standard deviation."""
     out = []
     for entry in (e for e in summary if e["method"] == "select"):
-        same = {e["method"]: e for e in summary if (e["kind"], e["space"], e["budget_share"]) ==
-                (entry["kind"], entry["space"], entry["budget_share"])}
+        cell = (entry["kind"], entry["space"], entry["budget_share"])
+        same = {e["method"]: e for e in summary if (e["kind"], e["space"], e["budget_share"]) == cell}
+        mine = {r["seed"]: r["rare"] for r in rows if (r["kind"], r["space"], r["budget_share"]) == cell and r["method"] == "select"}
         margins = {m: entry["rare"] - same[m]["rare"] for m in ("random", "k-center")}
         spread = {m: max(entry["rare_sd"], same[m]["rare_sd"]) for m in ("random", "k-center")}
+        paired = {}
+        for m in ("random", "k-center"):
+            theirs = {r["seed"]: r["rare"] for r in rows if (r["kind"], r["space"], r["budget_share"]) == cell and r["method"] == m}
+            differences = np.array([mine[s] - theirs[s] for s in sorted(mine) if s in theirs])
+            paired[m] = float(differences.std(ddof=1)) if len(differences) > 1 else float("nan")
         common_cost = same["random"]["common"] - entry["common"]
         beats = all(margins[m] > spread[m] for m in margins) and common_cost <= 0.01
+        beats_paired = all(margins[m] > paired[m] for m in margins) and common_cost <= 0.01
         out.append({"kind": entry["kind"], "space": entry["space"], "budget_share": entry["budget_share"],
                     "margin_random": margins["random"], "margin_kcenter": margins["k-center"],
-                    "spread_random": spread["random"], "spread_kcenter": spread["k-center"], "common_cost": common_cost, "beats": beats})
+                    "spread_random": spread["random"], "spread_kcenter": spread["k-center"],
+                    "paired_sd_random": paired["random"], "paired_sd_kcenter": paired["k-center"],
+                    "common_cost": common_cost, "beats": beats, "beats_paired": beats_paired})
     return out
 
 
 def write(rows, seconds, args, timed) -> None:
     summary = summarise(rows)
-    verdict = verdicts(summary)
+    verdict = verdicts(summary, rows)
     seeds = sorted({r["seed"] for r in rows})
     lines = ["# Selection: which pool images to label next, judged by training on them", "",
              f"Command: `python benchmarks/selection.py --seeds {args.seeds} --epochs {args.epochs} --kinds {' '.join(args.kinds)}"
-             f"{' --timing' if args.timing else ''}` on {machine()['date']}, 2 cores. Time: {seconds:.0f} s.", "",
+             f"{' --timing' if args.timing and not (timed or {}).get('alone') else ''}`"
+             f"{', then `--timing-only` alone on the cores' if (timed or {}).get('alone') else ''} on {machine()['date']}, 2 cores. "
+             f"Time: {seconds:.0f} s.", "",
              f"Scikit-learn digits: a base set with the rare kind on {BASE_SHARE:.0%} of its images, an unlabeled pool from the same "
              f"digits with it on {POOL_SHARE:.0%}; each method picks a budget of pool images ({', '.join(f'{b:.0%}' for b in BUDGETS)} "
              "of the base), the equity benchmark's CNN is trained on base + picks (plain CE, "
              f"{args.epochs} epochs) and tested on held-out digits, half in the rare kind. Seeds {seeds}. 'rare picked': the rare "
              "kind's share of the picks; 'tail acc.': evaluate's accuracy on the test images the base bank calls rare (L < 0.5 "
              "when placed). ± the seed-to-seed standard deviation. select: the library's default bank on the base, its default "
-             "radius; k-center: greedy coreset on the same PCA space (Lightly); uniqueness: mean distance to the 3 nearest "
+             "radius (the bank's spacing); 'select, radius q99': the radius at the bank's novelty threshold instead; k-center: greedy coreset on the same PCA space (Lightly); uniqueness: mean distance to the 3 nearest "
              "base or pool images, highest first (FiftyOne Brain's idea); oracle: rare-kind images by their labels.", ""]
     for kind in args.kinds:
         for space in ("embeddings", "pixels"):
@@ -233,14 +249,18 @@ def write(rows, seconds, args, timed) -> None:
                       f"{e['common']:.3f} ± {e['common_sd']:.3f}", f"{e['rare_picked']:.0%}", f"{e['tail_accuracy']:.3f}"] for e in cell]
             lines += [markdown_table(["budget", "method", "rare acc.", "common acc.", "rare picked", "tail acc."], table)]
     lines += ["## Does select beat random and k-center?", "",
-              "By more than the seed-to-seed spread (the larger standard deviation of the two), at <= 1 point of common "
-              "accuracy against random.", ""]
-    table = [[v["kind"], v["space"], f"{v['budget_share']:.0%}", f"{v['margin_random']:+.3f} ({v['spread_random']:.3f})",
-              f"{v['margin_kcenter']:+.3f} ({v['spread_kcenter']:.3f})", f"{-v['common_cost'] * 100:+.1f}", "✓" if v["beats"] else "✗"]
-             for v in verdict]
-    lines += [markdown_table(["kind", "space", "budget", "rare vs random (spread)", "rare vs k-center (spread)",
-                              "common vs random (points)", "beats both"], table)]
-    lines += [f"select beats both in {sum(v['beats'] for v in verdict)} of {len(verdict)} cells.", ""]
+              "The issue's bar: rare accuracy ahead by more than the seed-to-seed spread (the larger standard deviation of the "
+              "two methods' results), at <= 1 point of common accuracy against random. 'paired sd': the standard deviation of "
+              "the per-seed difference (both methods on the same base, pool and test split), the spread of the comparison "
+              "itself; 'beats (paired)' reads the bar with it.", ""]
+    table = [[v["kind"], v["space"], f"{v['budget_share']:.0%}", f"{v['margin_random']:+.3f} ({v['spread_random']:.3f}; "
+              f"{v['paired_sd_random']:.3f})", f"{v['margin_kcenter']:+.3f} ({v['spread_kcenter']:.3f}; {v['paired_sd_kcenter']:.3f})",
+              f"{-v['common_cost'] * 100:+.1f}", "✓" if v["beats"] else "✗", "✓" if v["beats_paired"] else "✗"] for v in verdict]
+    lines += [markdown_table(["kind", "space", "budget", "rare vs random (spread; paired sd)", "rare vs k-center (spread; paired sd)",
+                              "common vs random (points)", "beats both", "beats both (paired)"], table)]
+    lines += [f"select beats both in {sum(v['beats'] for v in verdict)} of {len(verdict)} cells by the issue's bar, in "
+              f"{sum(v['beats_paired'] for v in verdict)} by the paired reading; it is ahead of random in "
+              f"{sum(v['margin_random'] > 0 for v in verdict)} and of k-center in {sum(v['margin_kcenter'] > 0 for v in verdict)}.", ""]
     if timed:
         lines += ["## Speed", "", f"select of {timed['budget']:,} from {timed['pool']:,} embeddings ({timed['features']:,} features) "
                   f"against a bank of {timed['bank']:,}, end to end (placing the pool, then picking): median "
@@ -258,16 +278,25 @@ def main() -> None:
     parser.add_argument("--kinds", nargs="+", default=list(KINDS))
     parser.add_argument("--spaces", nargs="+", default=["embeddings", "pixels"])
     parser.add_argument("--timing", action="store_true", help="also time select of 1,000 from 100,000")
+    parser.add_argument("--rewrite", action="store_true", help="measure nothing: write the Markdown again from the JSON")
     parser.add_argument("--timing-only", action="store_true",
                         help="time select alone (run it with nothing else on the cores) and add it to the results file's rows")
     args = parser.parse_args()
     started = time.perf_counter()
+    if args.rewrite:
+        import json
+
+        kept = json.loads((RESULTS / "selection.json").read_text())
+        args.seeds, args.epochs, args.kinds = kept["args"]["seeds"], kept["args"]["epochs"], kept["args"]["kinds"]
+        args.timing = kept["timing"] is not None
+        write(kept["rows"], kept["seconds"], args, kept["timing"])
+        return
     if args.timing_only:
         import json
 
         kept = json.loads((RESULTS / "selection.json").read_text())
         args.seeds, args.epochs, args.kinds, args.timing = kept["args"]["seeds"], kept["args"]["epochs"], kept["args"]["kinds"], True
-        write(kept["rows"], kept["seconds"], args, timing())
+        write(kept["rows"], kept["seconds"], args, {**timing(), "alone": True})
         return
     timed = timing() if args.timing else None
     if timed:

@@ -5,6 +5,7 @@ table's commands once all lacked ``--out``) fails here."""
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 import shutil
@@ -112,3 +113,30 @@ def test_the_readmes_python_block_runs_as_written(sample_folder, analyzed, tmp_p
     assert "weight" in __import__("pandas").read_csv(tmp_path / "runs" / "bank.csv").columns
     assert (tmp_path / "runs" / "sample" / "report.html").stat().st_size > 10_000
     assert len(__import__("pandas").read_csv(tmp_path / "runs" / "bank.tsv", sep="\t")) == 45
+
+
+def _blocks(text: str, language: str) -> list[str]:
+    return [block.split("\n```", 1)[0] for block in text.split(f"```{language}\n")[1:]]
+
+
+def test_the_quickstart_runs_as_written(layouts, monkeypatch, capsys):
+    """docs/quickstart.md, top to bottom: each shell command through the command line (with the
+    quick flags, as above), each Python block executed, the dataset under /data/ being the fake's."""
+    text = (DOCS / "quickstart.md").read_text(encoding="utf-8")
+    monkeypatch.chdir(layouts)
+    ran = 0
+    for position, kind, block in sorted([(text.index(b), "bash", b) for b in _blocks(text, "bash")] +
+                                        [(text.index(b), "python", b) for b in _blocks(text, "python")]):
+        if kind == "bash":
+            words = shlex.split(block)
+            assert words[0] == "datasetequity", block
+            args = [w.replace("/data/", f"{layouts}/data/", 1) if w.startswith("/data/") else w for w in words[1:]]
+            extra = QUICK if args[0] == "analyze" else []
+            assert main([*args, *extra]) == 0, block
+        else:
+            exec(compile(block.replace('"/data/', f'"{layouts}/data/'), "docs/quickstart.md", "exec"), {})
+        ran += 1
+    assert ran == 5
+    assert "sample_weight" not in capsys.readouterr().err
+    exported = json.loads((layouts / "runs" / "coco" / "instances_train2017_equity.json").read_text())
+    assert all("datasetequity" in image for image in exported["images"])
