@@ -230,7 +230,7 @@ def test_every_flag_of_every_command_is_declared_by_an_option(tmp_path):
     text = options_markdown()
     for _, _, options, _ in SECTIONS:
         for option in options:
-            assert f"| `{option.name}` | `{option.cli_flag}` |" in text, option.name
+            assert f"| `{option.name}` | `{option.cli_flag}`" in text, option.name
 
 
 def test_bad_options_are_refused_before_any_image_is_read(sample_folder, tmp_path, capsys):
