@@ -52,7 +52,26 @@ def options_markdown() -> str:
              "each command takes."]
     for title, _, options, words in SECTIONS:
         lines += ["", f"## {title}", "", *options_table(options, **words)]
+    lines += ["", *estimators_table()]
     return "\n".join(lines) + "\n"
+
+
+def estimators_table() -> list[str]:
+    """What `--likelihood` takes: each registered estimator, its bank column and what its L means
+    (the registry's own words, likelihood_estimators.ESTIMATORS), and whether it needs the clusters."""
+    from ..likelihood_estimators import ESTIMATORS, reads_clusters
+    from ..fit_options import FIT_OPTIONS
+
+    default = next(o.default for o in FIT_OPTIONS if o.name == "likelihood")
+    lines = ["## Likelihood estimators (`--likelihood`)", "",
+             f"Each is a column of every bank; `--likelihood` (default `{default}`) picks the one in the `likelihood` column. "
+             "From the registry (`datasetequity.likelihood_estimators.ESTIMATORS`); the formulas are in "
+             "[the method](method.md#likelihood-estimators).", "",
+             "| `--likelihood` | bank column | what its L means | needs the clusters |", "|---|---|---|---|"]
+    for name, estimator in ESTIMATORS.items():
+        lines.append(f"| `{name}` | `{estimator.column}` | {estimator.meaning.replace('|', chr(92) + '|')} | "
+                     f"{'yes' if reads_clusters(name) else 'no'} |")
+    return lines
 
 
 def write_options_markdown(path) -> None:
