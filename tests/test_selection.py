@@ -12,7 +12,7 @@ from sklearn.datasets import load_digits, make_blobs
 from datasetequity import DatasetEquity, select
 from datasetequity.cli import main
 from datasetequity.demo import make_sample_folder
-from datasetequity.selection import PRIORITY_FLOOR, pick_priority, pick_spread
+from datasetequity.selection import PRIORITY_FLOOR, class_budgets, pick_priority, pick_spread
 
 
 def _greedy_by_hand(space, priority, budget, radius):
@@ -155,3 +155,32 @@ def test_select_command_writes_a_manifest_and_a_gallery(analyzed, tmp_path, caps
     assert again[0]["pick_spacing"] is None  # inf has no JSON form
     assert main(["select", str(run), str(pool), "--budget", "500", "--out", str(tmp_path / "x.csv"), "--quiet"]) == 2
     assert "budget 500 is more than the pool's 45 images" in capsys.readouterr().err
+    # A folder's images carry no class: --per-class names what is missing.
+    assert main(["select", str(run), str(pool), "--budget", "5", "--per-class", "class", "--out", str(tmp_path / "x.csv"),
+                 "--quiet"]) == 2
+    assert "45 pool sample(s) have no 'class' to select per class by" in capsys.readouterr().err
+
+
+def test_per_class_picks_each_class_its_share_as_alone(digits_pool):
+    fitted, pool_x, rare, ids = digits_pool
+    classes = np.where(np.arange(len(ids)) % 3 == 0, "car", np.where(np.arange(len(ids)) % 3 == 1, "person", "bike"))
+    picks = select(fitted, pool_x, 20, sample_ids=ids, per_class=classes)
+    shares = class_budgets(classes, 20)
+    assert picks.attrs["class_budgets"] == shares and sum(shares.values()) == 20
+    assert picks["class"].value_counts().to_dict() == {c: n for c, n in shares.items() if n}
+    assert (np.diff(picks["gain"].to_numpy()) <= 0).all()  # across the classes, by gain
+    space = fitted.space_of(pool_x)
+    for name, count in shares.items():
+        members = np.flatnonzero(classes == name)
+        placed = fitted.place(pool_x, sample_ids=ids)
+        priority = pick_priority(placed["likelihood"], placed["nn_distance"], placed.attrs["novelty_threshold"])
+        alone, _, _ = pick_spread(space[members], priority[members], count, picks.attrs["radius"])
+        mine = picks[picks["class"] == name]
+        assert set(mine["sample_id"]) == {ids[m] for m in members[alone]}
+        assert set(mine["nearest_pick_id"]) - {""} <= set(mine["sample_id"])  # spacing is measured within the class
+    assert class_budgets(["a"] * 2 + ["b"] * 20, 10) == {"a": 1, "b": 9}
+    assert class_budgets(["a"] * 2 + ["b"] * 3, 5) == {"a": 2, "b": 3}
+    with pytest.raises(ValueError, match="3 classes for"):
+        select(fitted, pool_x, 2, per_class=["a", "b", "c"])
+    with pytest.raises(TypeError, match="per_class is a sequence"):
+        select(fitted, pool_x, 2, per_class="class")

@@ -73,7 +73,7 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
     from .weights import check_gfl_parameters
 
     check_gfl_parameters(eta, gamma)
-    table, _, _ = place_source(bank_folder, source, out, k=k, novelty_quantile=novelty_quantile, batch_size=batch_size, workers=workers,
+    table, *_ = place_source(bank_folder, source, out, k=k, novelty_quantile=novelty_quantile, batch_size=batch_size, workers=workers,
                                device=device, progress=progress, dataset_options=dataset_options, model=model, max_pixels=max_pixels,
                                shard_size=shard_size)
     table["weight"] = generalized_focal_weight(table["likelihood"].to_numpy(), eta=eta, gamma=gamma)
@@ -88,8 +88,9 @@ def score(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float 
 def place_source(bank_folder, source, out=None, *, k: int = 5, novelty_quantile: float = 0.99, batch_size: int | str = "auto",
                  workers: int | str = "auto", device: str = "cpu", progress: bool = True, dataset_options: dict | None = None,
                  model: str | None = None, max_pixels: int | None = None, shard_size: int = 1024):
-    """:func:`score`'s work without the weight: ``(table, embeddings, fitted)``, the placed table
-    (with ``path``), the new images' embeddings in its row order, and the bank's fitted estimator.
+    """:func:`score`'s work without the weight: ``(table, embeddings, fitted, samples)``, the placed
+    table (with ``path``), the new images' embeddings and samples (:class:`~datasetequity.sources.Sample`) in
+    its row order, and the bank's fitted estimator.
     ``out`` only says where the work folder goes when the bank's folder is read-only."""
     from .embed_config import EmbedConfig
     from .pipeline import DatasetEquity, embed_source
@@ -124,7 +125,7 @@ def place_source(bank_folder, source, out=None, *, k: int = 5, novelty_quantile:
         raise ValueError(f"no new image could be embedded; see {work / 'score_errors.csv'}")
     table = fitted.place(new, k=k, novelty_quantile=novelty_quantile, sample_ids=[s.sample_id for s in samples])
     table.insert(1, "path", [s.relpath for s in samples])
-    return table, new, fitted
+    return table, new, fitted, samples
 
 
 # Options that choose the same thing together: one given means the other is not taken from the bank.

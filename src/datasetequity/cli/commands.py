@@ -320,7 +320,8 @@ def _run_select(args) -> int:
     from .._io import atomic_path
     from ..selection import select
 
-    picks = select(args.bank, args.pool, args.budget, radius=args.radius, k=args.k, novelty_quantile=args.novelty_quantile,
+    picks = select(args.bank, args.pool, args.budget, radius=args.radius, per_class=args.per_class, k=args.k,
+                   novelty_quantile=args.novelty_quantile,
                    progress=not args.quiet, dataset_options=_dataset_options(args, needs_dataset=False), **_run_options(args))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out) as tmp:
