@@ -84,7 +84,9 @@ def make_task(name: str, seed: int) -> dict:
     return task
 
 
-def run_task(name: str, seed: int, epochs: int) -> list[dict]:
+def trained_baselines(name: str, seed: int, epochs: int):
+    """One task and seed: the task, the default model fitted on its embeddings, the row fields
+    every candidate shares, and the plain and oracle rows (trained)."""
     from sklearn.metrics import roc_auc_score
 
     task = make_task(name, seed)
@@ -92,14 +94,20 @@ def run_task(name: str, seed: int, epochs: int) -> list[dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = DatasetEquity(seed=seed).fit(task["embeddings"])
-    calibrated = ESTIMATORS["calibrated"]
-    terms = {t: model.likelihoods_[t] for t in calibrated.terms}
     base = {"task": name, "seed": seed, "n": int(len(rare)), "n_rare": int(rare.sum()),
             "auroc": float(roc_auc_score(rare, 1 - model.likelihood_))}
     oracle = np.where(rare, (~rare).sum() / max(rare.sum(), 1), 1.0)
     rows = [{**base, "method": "plain CE", **train_and_test(task, "plain CE", None, seed, epochs)},
             {**base, "method": "oracle", "rare_weight_share": float(oracle[rare].sum() / oracle.sum()),
              **train_and_test(task, "oracle", oracle / oracle.mean(), seed, epochs)}]
+    return task, model, base, rows
+
+
+def run_task(name: str, seed: int, epochs: int) -> list[dict]:
+    task, model, base, rows = trained_baselines(name, seed, epochs)
+    rare = task["rare_train"]
+    calibrated = ESTIMATORS["calibrated"]
+    terms = {t: model.likelihoods_[t] for t in calibrated.terms}
     for scale, shares in SCALES.items():
         likelihood, _ = calibrated_likelihood(terms, terms, calibrated.discounts, frequency_at(model.space_, shares))
         if scale == SHIPPED[0]:  # the shipped row is the shipped bank; the screen's formula (float64) is within round-off of it

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "equity"))
 from _common import machine, write_results  # noqa: E402
 from run import train_and_test  # noqa: E402
-from weight_screen import ETA, TASKS, make_task, render, summarise  # noqa: E402
+from weight_screen import ETA, TASKS, render, summarise, trained_baselines  # noqa: E402
 
-from datasetequity import DatasetEquity  # noqa: E402
 from datasetequity.weights import DEFAULT_GAMMA, generalized_focal_weight  # noqa: E402
 
 # (q0, gamma): None is the shipped weight of L alone.
@@ -48,19 +46,9 @@ def label(q0, gamma) -> str:
 
 
 def run_task(name: str, seed: int, epochs: int) -> list[dict]:
-    from sklearn.metrics import roc_auc_score
-
-    task = make_task(name, seed)
+    task, model, base, rows = trained_baselines(name, seed, epochs)
     rare = task["rare_train"]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = DatasetEquity(seed=seed).fit(task["embeddings"])
     likelihood = model.likelihood_
-    base = {"task": name, "seed": seed, "n": int(len(rare)), "n_rare": int(rare.sum()), "auroc": float(roc_auc_score(rare, 1 - likelihood))}
-    oracle = np.where(rare, (~rare).sum() / max(rare.sum(), 1), 1.0)
-    rows = [{**base, "method": "plain CE", **train_and_test(task, "plain CE", None, seed, epochs)},
-            {**base, "method": "oracle", "rare_weight_share": float(oracle[rare].sum() / oracle.sum()),
-             **train_and_test(task, "oracle", oracle / oracle.mean(), seed, epochs)}]
     q = rank_share(likelihood)
     for q0, gamma in CANDIDATES:
         value = likelihood if q0 is None else np.minimum(likelihood, q / q0)
