@@ -9,7 +9,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_path", "file_blake2b", "json_default", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "file_blake2b", "json_default", "release_pages", "write_json_atomic", "write_text_atomic"]
 
 
 def file_blake2b(path) -> str:
@@ -21,6 +21,36 @@ def file_blake2b(path) -> str:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def release_pages(block) -> None:
+    """Drop the pages of a memory-mapped file that ``block`` (a view of it) covers from this
+    process's resident set, once they have been read; anything else is left alone.
+
+    A pass over a memory-mapped matrix maps every page it reads, and the process's resident set
+    grows to the file's size (25 GB for 10,000,000 x 1280 float16) though the pages are clean
+    copies of the file. ``MADV_DONTNEED`` unmaps them; a later read maps them again from the page
+    cache or the disk, so nothing is lost. A copy-on-write map (``mmap_mode="c"``) is skipped:
+    there the call would discard the caller's changes.
+    """
+    import mmap
+
+    advice = getattr(mmap, "MADV_DONTNEED", None)
+    mapped, modes = getattr(block, "base", None), []
+    while mapped is not None and not isinstance(mapped, mmap.mmap):
+        modes.append(getattr(mapped, "mode", None))
+        mapped = getattr(mapped, "base", None)
+    modes.append(getattr(block, "mode", None))
+    if advice is None or mapped is None or "c" in modes or getattr(block, "nbytes", 0) == 0:
+        return
+    import numpy as np
+
+    start = np.frombuffer(mapped, dtype=np.uint8, count=1).ctypes.data
+    offset = block.ctypes.data - start
+    aligned = offset - offset % mmap.PAGESIZE
+    length = min(offset + block.nbytes, len(mapped)) - aligned
+    with contextlib.suppress(OSError, ValueError):
+        mapped.madvise(advice, aligned, length)
 
 
 def _fsync_dir(directory: Path) -> None:

@@ -14,6 +14,7 @@ __all__ = [
     "check_embeddings",
     "checked_once",
     "finite_rows",
+    "zero_rows",
     "flag_name",
     "check_nonnegative",
     "check_positive_int",
@@ -100,7 +101,12 @@ def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarr
         raise ValueError(f"Expected at least one feature in {name}, got shape {array.shape}")
     if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
         raise TypeError(f"Expected real-valued {name}, got dtype {array.dtype}")
-    array = array.astype(np.float32 if array.dtype == np.float16 else np.result_type(array.dtype, np.float32), copy=False)
+    if isinstance(embeddings, np.memmap) and array.dtype in (np.float16, np.float32, np.float64):
+        # A memory map is read as stored, block by block, where it is used: a float32 copy of a
+        # 10,000,000 x 1280 float16 file would be 51 GB.
+        array = embeddings
+    else:
+        array = array.astype(np.float32 if array.dtype == np.float16 else np.result_type(array.dtype, np.float32), copy=False)
     finite = finite_rows(array)
     if not finite.all():
         row = int(np.flatnonzero(~finite)[0])
@@ -114,7 +120,25 @@ def check_embeddings(embeddings, name: str = "embeddings", ids=None) -> np.ndarr
 def finite_rows(array: np.ndarray) -> np.ndarray:
     """Whether each row of ``array`` is finite, scanned in blocks: a boolean copy of a
     1,000,000 x 1280 (memory-mapped) matrix would be 1.3 GB."""
-    return np.concatenate([np.isfinite(array[i:i + 65536]).all(axis=1) for i in range(0, array.shape[0], 65536)])
+    return _row_test(array, lambda block: np.isfinite(block).all(axis=1))
+
+
+def zero_rows(array: np.ndarray) -> np.ndarray:
+    """Whether each row of ``array`` is all zeros, scanned in blocks as :func:`finite_rows`."""
+    return _row_test(array, lambda block: ~np.any(block != 0, axis=1))
+
+
+def _row_test(array: np.ndarray, test) -> np.ndarray:
+    """``test`` (a block of rows -> one bool per row) over every row; the pages of a memory map
+    are released as they are read (:func:`~datasetequity._io.release_pages`)."""
+    from ._io import release_pages
+
+    out = np.empty(array.shape[0], dtype=bool)
+    for start in range(0, array.shape[0], 65536):
+        block = array[start:start + 65536]
+        out[start:start + len(block)] = test(block)
+        release_pages(block)
+    return out
 
 
 def id_text(value, where: str) -> str:

@@ -64,7 +64,7 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
         matrix = column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), -1) if len(column) else np.empty((0, 0))
     elif suffix == ".npy":
         try:
-            matrix = np.load(path, allow_pickle=allow_pickle)
+            matrix = _load_npy(path, allow_pickle)
         except PermissionError:
             raise  # an input that cannot be read, said as such (not as a bad matrix)
         except (ValueError, OSError, EOFError) as error:
@@ -87,3 +87,15 @@ def load_precomputed(path, ids=None, *, allow_pickle: bool = False) -> tuple[lis
     matrix = check_embeddings(matrix, f"embeddings in {path.name}", ids=sample_ids if len(sample_ids) == len(matrix) else None)
     sample_ids = check_sample_ids(sample_ids, matrix.shape[0])
     return sample_ids, matrix
+
+
+def _load_npy(path: Path, allow_pickle: bool):
+    """The matrix of an .npy file, memory-mapped where its dtype allows (a 10,000,000 x 1280
+    float16 matrix is 25 GB: the fit reads it in blocks, never whole); an object array (which
+    needs ``allow_pickle``) is read into memory."""
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=allow_pickle)
+    except ValueError as error:
+        if "memory-mapped" not in str(error) and "memmap" not in str(error):
+            raise
+        return np.load(path, allow_pickle=allow_pickle)

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from sklearn.base import BaseEstimator, ClusterMixin
 
-from .._validation import check_embeddings, check_sample_ids, checked_once, sample_id_list
+from .._validation import check_embeddings, check_sample_ids, checked_once, sample_id_list, zero_rows
 from ..bank import LikelihoodBank
 from ..clustering import cluster_points
 from ..likelihood_estimators import ESTIMATOR_MEANINGS, every_likelihood, neighbourhood_likelihoods, reads_clusters, with_cluster_likelihood
@@ -123,10 +123,15 @@ class DatasetEquity(FitParams, ClusterMixin, BaseEstimator):
         self.validate()
         ids = None if sample_ids is None else sample_id_list(sample_ids)
         # scikit-learn's own input checks (sparse, complex, object and empty input refused in its
-        # words; n_features_in_ set), then ours (non-finite rows named by their sample id).
-        X = _validate_data(self, X)
-        X = check_embeddings(X, ids=ids)
-        zero = ~np.any(X != 0, axis=1)
+        # words; n_features_in_ set), then ours (non-finite rows named by their sample id). A memory
+        # map is read as stored, in blocks, by ours alone: scikit-learn's would copy it whole (a
+        # float16 one as float64, 100 GB at 10,000,000 x 1280).
+        if isinstance(X, np.memmap):
+            X = check_embeddings(X, ids=ids)
+            self.n_features_in_ = X.shape[1]
+        else:
+            X = check_embeddings(_validate_data(self, X), ids=ids)
+        zero = zero_rows(X)
         if zero.any() and self.normalize_embeddings:
             first = ids[int(np.flatnonzero(zero)[0])] if ids is not None else int(np.flatnonzero(zero)[0])
             warnings.warn(f"{int(zero.sum())} embedding(s) are all zeros (the first: {first!r}): they have no direction, so "

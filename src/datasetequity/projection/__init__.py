@@ -211,16 +211,17 @@ def _duplicate_rows(embeddings: np.ndarray, normalize: bool = False):
     """
     import hashlib
 
+    from .._io import release_pages
     from .pca import unit_rows
 
     n = embeddings.shape[0]
     digests = np.empty(n, dtype="S16")
     block_rows = 8192  # a 1280-d float32 block is 42 MB: the normalised copy adds little to the peak
     for start in range(0, n, block_rows):
-        block = np.ascontiguousarray(embeddings[start:start + block_rows])
-        if normalize:
-            block = np.ascontiguousarray(unit_rows(block))
+        rows = embeddings[start:start + block_rows]
+        block = np.ascontiguousarray(unit_rows(rows) if normalize else rows)
         digests[start:start + len(block)] = [hashlib.blake2b(row.tobytes(), digest_size=16).digest() for row in block]
+        release_pages(rows)
     _, first, inverse = np.unique(digests, return_index=True, return_inverse=True)
     if len(first) == n:
         return None, None
