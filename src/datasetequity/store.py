@@ -27,6 +27,9 @@ __all__ = ["STORE_FORMAT_VERSION", "EmbeddingStore", "FingerprintCache", "file_f
 
 STORE_FORMAT_VERSION = 1
 _DTYPES = ("float32", "float16")
+# Above this, :meth:`EmbeddingStore.combined` makes its matrix a memory-mapped file beside the
+# shards (10,000,000 x 1280 float32 is 51 GB): the fit reads it in blocks.
+IN_MEMORY_MAX_BYTES = 2 * 2**30
 
 
 def file_fingerprint(path) -> str:
@@ -115,7 +118,9 @@ class EmbeddingStore:
     config : dict, optional
         The model's config, recorded in ``store.json`` and checked on reopening.
     dtype : {"float32", "float16"}, default="float32"
-        Storage type; float16 halves the disk and memory at ~1e-3 relative error.
+        Storage type; float16 halves the disk at ~1e-3 relative error per value, which moves the
+        default likelihood by more than 1e-3 for about a third of the samples (its discrete
+        groups split; benchmarks/results/bank_scale.md): float32 is the default.
     shard_size : int, default=1024
         Embeddings per shard: the most work a kill can lose.
     """
@@ -177,12 +182,20 @@ class EmbeddingStore:
     def __len__(self) -> int:
         return len(self._load_index())
 
-    def get(self, fingerprints) -> np.ndarray:
-        """Embeddings (float32, shape (n, dim)) in the order of ``fingerprints``; KeyError if one is missing."""
+    def get(self, fingerprints, out: np.ndarray | None = None) -> np.ndarray:
+        """Embeddings (float32, shape (n, dim)) in the order of ``fingerprints``; KeyError if one is missing.
+
+        ``out``: an (n, dim) array (a memory map) to fill instead, one shard at a time, each
+        shard's written rows released from memory once written (so a matrix larger than memory
+        can be made).
+        """
         import pyarrow.parquet as pq
 
+        from ._io import release_pages
+
         index = self._load_index()
-        out = np.empty((len(fingerprints), self.dim), dtype=np.float32)
+        filled = out
+        out = np.empty((len(fingerprints), self.dim), dtype=np.float32) if out is None else out
         by_shard: dict[Path, list[tuple[int, int]]] = {}
         for position, fp in enumerate(fingerprints):
             try:
@@ -195,6 +208,8 @@ class EmbeddingStore:
             matrix = column.values.to_numpy(zero_copy_only=False).reshape(-1, self.dim)
             positions, rows = zip(*wanted)
             out[list(positions)] = matrix[list(rows)]
+            if filled is not None:
+                release_pages(out[min(positions):max(positions) + 1])
         return out
 
     # -- writing ------------------------------------------------------------------------
@@ -242,6 +257,9 @@ class EmbeddingStore:
         views = len(fingerprints[0])
         if any(len(fps) != views for fps in fingerprints):
             raise ValueError("every sample must have the same number of images to combine their embeddings")
+        width = self.dim * (views if how == "concat" else 1)
+        if len(fingerprints) * width * 4 > IN_MEMORY_MAX_BYTES:
+            return self._combined_on_disk(fingerprints, how, views, width)
         # One pass over the shards for every view of every sample: (n, views, dim).
         stacked = self.get([fp for fps in fingerprints for fp in fps]).reshape(len(fingerprints), views, self.dim)
         if views == 1:
@@ -249,3 +267,68 @@ class EmbeddingStore:
         if how == "mean":
             return stacked.mean(axis=1, dtype=np.float64).astype(np.float32)
         return stacked.reshape(len(fingerprints), views * self.dim)
+
+    def _combined_on_disk(self, fingerprints: list[list[str]], how: str, views: int, width: int) -> np.ndarray:
+        """:meth:`combined`'s matrix, too large for memory, as a memory-mapped ``.npy`` under
+        ``matrices/`` beside the shards, filled one shard at a time and read by the fit in blocks.
+
+        It is named by a digest of everything its values depend on (the fingerprints in order, how
+        the views combine, the store's dtype), so a rerun on the same samples reuses it and any
+        other sample list gets its own; it is written under a temporary name and renamed whole.
+        Single-view float16 stores keep float16 (their values exactly); a mean of views is float32,
+        as :meth:`combined` computes it in memory.
+        """
+        import hashlib
+
+        digest = hashlib.blake2b(digest_size=16)
+        digest.update(f"{how}|{self.dtype}|{views}\n".encode())
+        for fps in fingerprints:
+            digest.update(("\t".join(fps) + "\n").encode())
+        dtype = np.float16 if self.dtype == "float16" and views == 1 else np.float32
+        path = self.folder / "matrices" / f"{digest.hexdigest()}.npy"
+        if path.is_file():
+            try:
+                matrix = np.load(path, mmap_mode="r")
+            except (ValueError, OSError, EOFError):  # damaged: made again below
+                matrix = None
+            if matrix is not None and matrix.shape == (len(fingerprints) * (views if how == "concat" else 1), self.dim) \
+                    and matrix.dtype == dtype:
+                return matrix.reshape(len(fingerprints), width) if how == "concat" else matrix
+        path.parent.mkdir(exist_ok=True)
+        for stale in path.parent.glob("[!.]*.npy"):  # another sample list's: one matrix kept, the disk bounded
+            stale.unlink(missing_ok=True)  # (a name starting with "." is another process's, being written)
+        partial = path.with_name(f".{path.stem}-{uuid.uuid4().hex[:8]}.npy")
+        try:
+            every_view = [fp for fps in fingerprints for fp in fps]
+            if views == 1 or how == "concat":  # a sample's views side by side are its rows' bytes in order
+                matrix = np.lib.format.open_memmap(partial, mode="w+", dtype=dtype, shape=(len(every_view), self.dim))
+                self.get(every_view, out=matrix)
+            else:
+                matrix = self._mean_of_views_on_disk(every_view, views, partial)
+            matrix.flush()
+            del matrix
+            os.replace(partial, path)
+        finally:
+            partial.unlink(missing_ok=True)
+        matrix = np.load(path, mmap_mode="r")
+        return matrix.reshape(len(fingerprints), width) if how == "concat" else matrix
+
+    def _mean_of_views_on_disk(self, every_view: list[str], views: int, path: Path) -> np.ndarray:
+        """Each sample's mean view (float32, as in memory), from a scratch map of every view."""
+        from ._io import release_pages
+
+        scratch = path.with_name(path.stem + "-views.npy")
+        try:
+            rows = np.lib.format.open_memmap(scratch, mode="w+", dtype=np.float32, shape=(len(every_view), self.dim))
+            self.get(every_view, out=rows)
+            n = len(every_view) // views
+            mean = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(n, self.dim))
+            for start in range(0, n, 16384):
+                block = rows[start * views:(start + 16384) * views]
+                mean[start:start + 16384] = block.reshape(-1, views, self.dim).mean(axis=1, dtype=np.float64).astype(np.float32)
+                release_pages(block)
+                release_pages(mean[start:start + 16384])
+            del rows
+            return mean
+        finally:
+            scratch.unlink(missing_ok=True)
