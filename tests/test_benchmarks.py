@@ -195,3 +195,31 @@ def test_the_weight_screens_frequency_is_the_librarys_and_its_bar_counts_harm():
     row = {"oracle_gain": -0.05, "common_delta": 0.0, "rare_delta": -0.02, "gain_share": float("nan"), "auroc": 0.99}
     assert not screen.passes(row) and screen.passes({**row, "rare_delta": -0.005})
     assert screen.passes({**row, "oracle_gain": 0.2, "gain_share": 0.6, "common_delta": -0.01})
+
+
+def test_bank_scale_nests_its_sizes_in_one_population_and_tells_a_draw_from_n(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bank_scale
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    import numpy as np
+
+    monkeypatch.setattr(bank_scale, "CACHE", tmp_path)
+    monkeypatch.setattr(bank_scale, "FULL", 3000)
+    full, full_labels = bank_scale.points_file("nested", 3000)
+    part, part_labels = bank_scale.points_file("nested", 1000)  # the first rows of the full population
+    assert np.load(full).dtype == np.float16 and np.load(part).shape == (1000, bank_scale.DIM)
+    np.testing.assert_array_equal(np.load(part), np.load(full)[:1000])
+    np.testing.assert_array_equal(np.load(part_labels), np.load(full_labels)[:1000])
+
+    def run(n, seed, auroc):
+        return {"points": "nested", "n": n, "method": "skip", "seed": seed, "auroc": auroc, "seconds": 600.0, "peak_rss_gb": 5.0}
+
+    monkeypatch.setattr(bank_scale, "FULL", 10_000_000)
+    draws = [run(10_000_000, 0, 0.943), run(1_000_000, 0, 0.957), run(1_000_000, 1, 0.960)]
+    auroc_row = bank_scale.targets(draws)[-1]
+    assert auroc_row[2] == "missed" and auroc_row[3].endswith("more than the draws' spread: N itself")
+    auroc_row = bank_scale.targets(draws + [run(1_000_000, 2, 0.936)])[-1]
+    assert auroc_row[3].endswith("within one draw's spread: the reference draw, not N")
+    assert [row[2] for row in bank_scale.targets(draws)[:2]] == ["met", "met"]
