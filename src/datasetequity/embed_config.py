@@ -175,7 +175,9 @@ class EmbedConfig:
                                  check=_int_check("workers", 0, auto=True))
     max_pixels: int | None = _option(None, "int or None", "refuse images with more pixels", parse=int,
                                      check=_int_check("max_pixels", 1, optional=True), default_text="178,956,970, as Pillow")
-    store_dtype: str = _option("float32", "str", "embedding storage type", choices=STORE_DTYPES)
+    store_dtype: str = _option("float32", "str", "embedding storage type; float16 halves the disk and moves the default "
+                               "likelihood by more than 1e-3 for about a third of the samples (benchmarks/results/bank_scale.md)",
+                               choices=STORE_DTYPES)
     shard_size: int = _option(1024, "int", "embeddings per store shard, the most a kill can lose", parse=int,
                               check=_int_check("shard_size", 1))
     view_combine: str = _option("mean", "str", "how a sample's several camera embeddings become one: their mean, or "

@@ -136,6 +136,34 @@ def test_report_renders_in_headless_chromium(report_run):
     assert pixels[top : top + height, left : left + width].std() > 30
 
 
+@pytest.mark.subprocess
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (CI installs Debian's chromium; apt-get install chromium)")
+def test_a_report_of_100000_samples_stays_small_and_opens_in_chromium_in_under_10_s(tmp_path):
+    # #43: a fleet's bank is drawn from a seeded subset (the rarest always kept) while its counts
+    # cover every sample; the page a user opens must stay small and quick at any N.
+    import time
+
+    from sklearn.datasets import make_blobs
+
+    from datasetequity.pipeline import fit_bank
+
+    X, _ = make_blobs(n_samples=[60_000, 30_000, 9_000, 1_000], n_features=32, random_state=0)
+    fit_bank([f"frame-{i:06d}" for i in range(len(X))], X.astype(np.float32), tmp_path / "run", seed=0)
+    assert main(["report", str(tmp_path / "run")]) == 0
+    page = tmp_path / "run" / "report.html"
+    assert page.stat().st_size < 20e6
+    start = time.perf_counter()
+    dom = _chromium(["--window-size=1280,4200", "--dump-dom", page.as_uri()])
+    seconds = time.perf_counter() - start
+    body = re.search(r"<body([^>]*)>", dom.stdout)
+    assert body, dom.stderr[-2000:]
+    attrs = dict(re.findall(r'([\w-]+)="([^"]*)"', body.group(1)))
+    assert attrs.get("data-status") == "ok", attrs.get("data-error")
+    assert {"scatter", "histogram", "sizes", "weights"} <= set(attrs["data-drawn"].split(","))
+    assert "100,000" in dom.stdout or "100000" in dom.stdout  # the counts are over every sample, not the drawn subset
+    assert seconds < 10, f"the report took {seconds:.1f} s to open"
+
+
 def test_figures(analyzed, tmp_path):
     files = write_figures(analyzed.bank, tmp_path / "figs", folder=analyzed.out)
     names = {f.stem for f in files}
