@@ -283,7 +283,11 @@ def main() -> None:
     # Linux keeps a parent's peak RSS in a child it starts (getrusage's maxrss survives fork and exec), so the parent
     # never loads the embedding model: the photo crops are embedded in a process of their own.
     parser.add_argument("--cache-photos", help=argparse.SUPPRESS)
+    parser.add_argument("--cache-planted", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.cache_planted:
+        dataset("planted-mmap", *json.loads(args.cache_planted))
+        return
     if args.child:
         print(json.dumps(one_run(*json.loads(args.child))))
         return
@@ -320,8 +324,9 @@ def main() -> None:
                 write(runs, args.note, commands)
     for i, n in enumerate(args.large):
         kind = _large_kind(i, n, args.large)
-        if kind == "planted-mmap":
-            dataset(kind, n, 0)  # written here, so that the child's peak RSS holds only the pages the fit reads
+        if kind == "planted-mmap":  # written by a process of its own: writing through a memory map here would raise
+            # this process's RSS, and a child inherits its parent's peak (as the photos above)
+            subprocess.run([sys.executable, __file__, "--cache-planted", json.dumps([n, 0])], check=True)
         runs.append(child(kind, DEFAULT, n, 0, args.budget))
         print({k: runs[-1].get(k) for k in ("kind", "n", "seconds", "peak_rss_gb", "auroc", "ari", "error")}, flush=True)
         write(runs, args.note, commands)
