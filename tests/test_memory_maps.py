@@ -32,13 +32,18 @@ def _digits_file(tmp_path, dtype="float16"):
     return np.load(tmp_path / f"digits-{dtype}.npy", mmap_mode="r"), X.astype(np.float32)
 
 
+def _ones_map(path, rows: int) -> np.ndarray:
+    """A (rows, 1280) float16 .npy of ones written at ``path``, memory-mapped read-only."""
+    written = np.lib.format.open_memmap(path, mode="w+", dtype=np.float16, shape=(rows, 1280))
+    written[:] = 1
+    written.flush()
+    del written
+    return np.load(path, mmap_mode="r")
+
+
 @linux
 def test_a_pass_over_a_memory_map_releases_its_pages(tmp_path):
-    rows = np.lib.format.open_memmap(tmp_path / "big.npy", mode="w+", dtype=np.float16, shape=(50_000, 1280))  # 128 MB
-    rows[:] = 1
-    rows.flush()
-    del rows
-    mapped = np.load(tmp_path / "big.npy", mmap_mode="r")
+    mapped = _ones_map(tmp_path / "big.npy", 50_000)  # 128 MB
     before = _resident_mb()
     assert finite_rows(mapped).all() and not zero_rows(mapped).any()
     released = _resident_mb() - before
@@ -55,11 +60,7 @@ def test_the_pca_shift_reads_its_spread_rows_without_mapping_the_file_whole(tmp_
     import threading
     import time
 
-    rows = np.lib.format.open_memmap(tmp_path / "big.npy", mode="w+", dtype=np.float16, shape=(160_000, 1280))  # 410 MB
-    rows[:] = 1
-    rows.flush()
-    del rows
-    mapped = np.load(tmp_path / "big.npy", mmap_mode="r")
+    mapped = _ones_map(tmp_path / "big.npy", 160_000)  # 410 MB
     before, peak, done = _resident_mb(), [0.0], threading.Event()
 
     def watch():

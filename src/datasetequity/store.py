@@ -194,8 +194,8 @@ class EmbeddingStore:
         from ._io import release_pages
 
         index = self._load_index()
-        filled = out
-        out = np.empty((len(fingerprints), self.dim), dtype=np.float32) if out is None else out
+        given = out is not None
+        out = out if given else np.empty((len(fingerprints), self.dim), dtype=np.float32)
         by_shard: dict[Path, list[tuple[int, int]]] = {}
         for position, fp in enumerate(fingerprints):
             try:
@@ -208,7 +208,7 @@ class EmbeddingStore:
             matrix = column.values.to_numpy(zero_copy_only=False).reshape(-1, self.dim)
             positions, rows = zip(*wanted)
             out[list(positions)] = matrix[list(rows)]
-            if filled is not None:
+            if given:
                 release_pages(out[min(positions):max(positions) + 1])
         return out
 
@@ -285,23 +285,27 @@ class EmbeddingStore:
         for fps in fingerprints:
             digest.update(("\t".join(fps) + "\n").encode())
         dtype = np.float16 if self.dtype == "float16" and views == 1 else np.float32
+        every_view = [fp for fps in fingerprints for fp in fps]
+        stored_rows = len(every_view) if how == "concat" else len(fingerprints)  # concat: each view a row, in order
+
+        def as_samples(matrix: np.ndarray) -> np.ndarray:
+            return matrix.reshape(len(fingerprints), width) if how == "concat" else matrix
+
         path = self.folder / "matrices" / f"{digest.hexdigest()}.npy"
         if path.is_file():
             try:
                 matrix = np.load(path, mmap_mode="r")
             except (ValueError, OSError, EOFError):  # damaged: made again below
                 matrix = None
-            if matrix is not None and matrix.shape == (len(fingerprints) * (views if how == "concat" else 1), self.dim) \
-                    and matrix.dtype == dtype:
-                return matrix.reshape(len(fingerprints), width) if how == "concat" else matrix
+            if matrix is not None and matrix.shape == (stored_rows, self.dim) and matrix.dtype == dtype:
+                return as_samples(matrix)
         path.parent.mkdir(exist_ok=True)
         for stale in path.parent.glob("[!.]*.npy"):  # another sample list's: one matrix kept, the disk bounded
             stale.unlink(missing_ok=True)  # (a name starting with "." is another process's, being written)
         partial = path.with_name(f".{path.stem}-{uuid.uuid4().hex[:8]}.npy")
         try:
-            every_view = [fp for fps in fingerprints for fp in fps]
             if views == 1 or how == "concat":  # a sample's views side by side are its rows' bytes in order
-                matrix = np.lib.format.open_memmap(partial, mode="w+", dtype=dtype, shape=(len(every_view), self.dim))
+                matrix = np.lib.format.open_memmap(partial, mode="w+", dtype=dtype, shape=(stored_rows, self.dim))
                 self.get(every_view, out=matrix)
             else:
                 matrix = self._mean_of_views_on_disk(every_view, views, partial)
@@ -310,8 +314,7 @@ class EmbeddingStore:
             os.replace(partial, path)
         finally:
             partial.unlink(missing_ok=True)
-        matrix = np.load(path, mmap_mode="r")
-        return matrix.reshape(len(fingerprints), width) if how == "concat" else matrix
+        return as_samples(np.load(path, mmap_mode="r"))
 
     def _mean_of_views_on_disk(self, every_view: list[str], views: int, path: Path) -> np.ndarray:
         """Each sample's mean view (float32, as in memory), from a scratch map of every view."""
